@@ -1,0 +1,44 @@
+"""``predkin``: one console command, one subcommand per job.
+
+Each entry of COMMANDS names a module with ``register(subparsers)``; that function adds its
+subparser and sets ``func`` to the callable that runs it (``func(args) -> int``). The modules are
+imported to build the parser, so they keep heavy imports (torch, opensim) inside ``func``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = (
+    "envs.simulate_cli",
+    "envs.bench",
+    "optim.collocate_cli",
+    "optim.static_study",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="predkin",
+        description="Predictive kinematics of the Arm28 ball toss: simulate, optimize, learn, compare.",
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module_name in COMMANDS:
+        importlib.import_module(module_name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        # Bad input: one clear line, no traceback, non-zero exit.
+        print(f"predkin {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

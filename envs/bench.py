@@ -1,0 +1,130 @@
+"""``predkin bench``: speed figures, printed and written to ``bench.json`` (not timed tests).
+
+Suite ``engine`` (default): 2-s toss rollouts per second through the engine on all cores; the same
+model stepped by bare ``mujoco.rollout`` with precomputed controls into preallocated buffers (the
+limit on this machine); their ratio; environment steps per second; and, where opensim is
+installed, OpenSim's 2-s forward simulation of the same model and the speed ratio. Every figure is
+the best of ``--repeats`` runs inside one process, so ratios compare like with like on a shared
+machine.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+SUITES = ("engine",)
+
+
+def register(subparsers):
+    p = subparsers.add_parser("bench", help="speed benchmarks; prints figures and writes bench.json",
+                              description=__doc__)
+    p.add_argument("--suite", choices=SUITES, default="engine", help="which benchmark (default engine)")
+    p.add_argument("--model", default="arm28", help="arm model (default arm28)")
+    p.add_argument("--batch", type=int, default=64, help="rollouts per batch (default 64)")
+    p.add_argument("--repeats", type=int, default=3, help="take the best of this many runs (default 3)")
+    p.add_argument("--threads", type=int, default=None, help="rollout threads (default: all cores)")
+    p.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
+    p.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
+    p.set_defaults(func=run)
+
+
+def smooth_random_excitations(task, batch: int, seed: int = 0) -> np.ndarray:
+    """Cubic splines through 5 random knots per muscle (first knot: the static activations)."""
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(seed)
+    knots = rng.uniform(0.0, 0.6, (batch, 5, task.n_muscles))
+    knots[:, 0] = task.initial_activation
+    spline = CubicSpline(np.linspace(0.0, task.task.duration, 5), knots, axis=1)
+    return np.clip(spline(task.control_times[:-1]), 0.0, 1.0)
+
+
+def _best_time(fn, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, threads: int | None = None,
+                 opensim: bool = True) -> dict:
+    import gymnasium as gym
+    import mujoco
+
+    import envs  # noqa: F401 - registers the environments
+    from envs.rollout import RolloutEngine
+    from envs.task import TossTask
+
+    if batch < 1 or repeats < 1:
+        raise ValueError("--batch and --repeats must be >= 1")
+    task = TossTask(model=model).compile()
+    engine = RolloutEngine(task, nthread=threads)
+    exc = smooth_random_excitations(task, batch)
+    engine_s = _best_time(lambda: engine.simulate(exc), repeats)
+
+    # Bare mujoco.rollout: controls precomputed, outputs preallocated, no checks, no metrics.
+    ctrl = engine.controls(exc)
+    state0 = np.tile(task.initial_state, (batch, 1))
+    state = np.empty((batch, engine.n_steps, state0.shape[1]))
+    sensordata = np.empty((batch, engine.n_steps, task.model.nsensordata))
+    models = [task.model] * batch
+
+    def bare():
+        engine._pool.rollout(models, engine._datas, state0, ctrl, state=state, sensordata=sensordata,
+                             skip_checks=True, nstep=engine.n_steps, initial_warmstart=None)
+
+    bare_s = _best_time(bare, repeats)
+
+    env = gym.make(f"{model.capitalize()}Toss-v0")
+    env.reset(seed=0)
+    actions = exc[0]
+
+    def episode():
+        env.reset()
+        for a in actions:
+            env.step(a)
+
+    env_s = _best_time(episode, repeats)
+    result = {
+        "suite": "engine", "model": model, "batch": batch, "threads": engine.nthread,
+        "physics_steps_per_rollout": engine.n_steps, "timestep_s": task.model.opt.timestep,
+        "integrator": task.task.integrator,
+        "engine_rollouts_per_s": batch / engine_s, "bare_rollouts_per_s": batch / bare_s,
+        "engine_vs_bare_ratio": bare_s / engine_s, "env_steps_per_s": len(actions) / env_s,
+        "env_physics_steps_per_s": len(actions) * task.n_substeps / env_s,
+        "cores": os.cpu_count(), "mujoco": mujoco.__version__, "numpy": np.__version__,
+        "opensim_rollout_s": None, "speedup_vs_opensim": None,
+    }
+    engine.close()
+    if opensim:
+        result.update(_bench_opensim(task, exc[0], result["engine_rollouts_per_s"]))
+    return result
+
+
+def _bench_opensim(task, excitation, engine_rollouts_per_s) -> dict:
+    try:
+        import opensim
+    except ImportError:
+        return {"opensim": "not installed"}
+    from envs.opensim_model import forward_simulate_opensim
+
+    run = forward_simulate_opensim(task, excitation)
+    return {"opensim": opensim.__version__, "opensim_rollout_s": run.wall_s,
+            "speedup_vs_opensim": run.wall_s * engine_rollouts_per_s}
+
+
+def run(args) -> int:
+    from envs.records import write_json
+
+    result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+    path = write_json(f"{args.out}/bench.json", result)
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        shown = f"{value:.4g}" if isinstance(value, float) else value
+        print(f"{key:<{width}}  {shown}")
+    print(f"wrote {path}")
+    return 0

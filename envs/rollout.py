@@ -1,0 +1,179 @@
+"""The rollout engine: batches of excitation time series through MuJoCo's native ``mujoco.rollout``.
+
+In: excitations (batch x n_controls x n_muscles), each held for one control interval. Out: a
+:class:`Rollouts` record with joint angles and velocities, activations, tendon lengths, muscle
+forces, hand (and wrist) position and velocity at every control time ``t = 0, dt_c, ..., T``, and
+the task metrics of every rollout (``CompiledTask.metrics``, from the joint angles at every
+physics step).
+
+All rollouts of a call run in one ``mujoco.rollout`` call on a persistent thread pool (all cores by
+default): no Python runs per physics step. Results do not depend on the thread count.
+
+``mujoco.rollout`` records sensors before each step integrates (sensor row k is time k * dt), so
+one extra physics step is taken to read the sensors at exactly T. A MuJoCo warning (which makes
+``mujoco.rollout`` freeze the rest of that rollout), a non-finite state or a runaway velocity marks
+that rollout failed, with a reason; the others are unaffected.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from envs.task import CompiledTask, TaskMetrics
+
+MAX_JOINT_SPEED = 500.0
+"""rad/s above which a rollout is declared diverged (a toss peaks near 40 rad/s)."""
+
+
+def state_slices(model: mujoco.MjModel, spec: int = mujoco.mjtState.mjSTATE_FULLPHYSICS.value) -> dict[str, slice]:
+    """Where each component (time, qpos, qvel, act, ...) lies in a MuJoCo state vector of ``spec``."""
+    spec = int(spec)
+    out, offset, bit = {}, 0, 1
+    while bit <= spec:
+        if spec & bit:
+            size = mujoco.mj_stateSize(model, bit)
+            out[mujoco.mjtState(bit).name.removeprefix("mjSTATE_").lower()] = slice(offset, offset + size)
+            offset += size
+        bit <<= 1
+    return out
+
+
+def validate_excitations(excitations, n_controls: int, n_muscles: int) -> np.ndarray:
+    """(B, n_controls, n_muscles) float array, clipped to [0, 1]; wrong shapes and NaN/inf raise."""
+    exc = np.asarray(excitations, dtype=float)
+    if exc.ndim == 2:
+        exc = exc[None]
+    if exc.ndim != 3 or exc.shape[1:] != (n_controls, n_muscles):
+        raise ValueError(f"excitations must have shape (batch, {n_controls}, {n_muscles}) or "
+                         f"({n_controls}, {n_muscles}), got {np.shape(excitations)}")
+    if exc.shape[0] == 0:
+        raise ValueError("excitations: empty batch")
+    if not np.all(np.isfinite(exc)):
+        bad = np.argwhere(~np.isfinite(exc))[0]
+        raise ValueError(f"excitations contain NaN or inf (first at batch {bad[0]}, step {bad[1]}, muscle {bad[2]})")
+    return np.clip(exc, 0.0, 1.0)
+
+
+@dataclass
+class Rollouts:
+    """A batch of simulated tosses; arrays are (B, n_controls + 1, ...) at ``times`` unless noted."""
+
+    times: np.ndarray
+    excitation: np.ndarray  # (B, n_controls, n_muscles), as applied (clipped)
+    q: np.ndarray
+    qdot: np.ndarray
+    activation: np.ndarray
+    tendon_length: np.ndarray
+    muscle_force: np.ndarray  # N, tension positive
+    hand_pos: np.ndarray
+    hand_vel: np.ndarray
+    wrist_pos: np.ndarray
+    wrist_vel: np.ndarray
+    metrics: TaskMetrics
+
+    def __len__(self) -> int:
+        return self.q.shape[0]
+
+
+class RolloutEngine:
+    """Simulates batches of tosses of one compiled task."""
+
+    def __init__(self, task: CompiledTask, nthread: int | None = None):
+        self.task = task
+        self.model = task.model
+        self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        if self.nthread < 1:
+            raise ValueError(f"nthread must be >= 1, got {nthread}")
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        self._slices = state_slices(self.model)
+        m = self.model
+        self._sensor = {name: slice(m.sensor(name).adr[0], m.sensor(name).adr[0] + m.sensor(name).dim[0])
+                        for name in ("hand_pos", "hand_vel", "wrist_pos", "wrist_vel")}
+        self._joint_sensors = [m.sensor(f"{c}_pos").adr[0] for c in task.coordinates]
+        self._joint_vel_sensors = [m.sensor(f"{c}_vel").adr[0] for c in task.coordinates]
+        self._length_sensors = [m.sensor(f"{mu}_length").adr[0] for mu in task.muscles]
+        self._force_sensors = [m.sensor(f"{mu}_force").adr[0] for mu in task.muscles]
+        self.n_steps = task.n_controls * task.n_substeps + 1  # + 1: sensors at exactly T
+
+    def controls(self, excitations: np.ndarray) -> np.ndarray:
+        """Per-physics-step MuJoCo controls (B, n_steps, nu): held excitations, device actuators 0."""
+        t = self.task
+        batch = excitations.shape[0]
+        ctrl = np.zeros((batch, self.n_steps, self.model.nu))
+        ctrl[:, :-1, : t.n_muscles] = np.repeat(excitations, t.n_substeps, axis=1)
+        ctrl[:, -1, : t.n_muscles] = excitations[:, -1]
+        return ctrl
+
+    def raw(self, excitations: np.ndarray, initial_state: np.ndarray | None = None):
+        """One ``mujoco.rollout`` call: (state0, state, sensordata) at every physics step.
+
+        ``initial_state``: None (the task's static start), one full-physics state, or one per rollout.
+        """
+        ctrl = self.controls(excitations)
+        batch = ctrl.shape[0]
+        state0 = np.asarray(self.task.initial_state if initial_state is None else initial_state, dtype=float)
+        nstate = self.task.initial_state.size
+        if state0.shape == (nstate,):
+            state0 = np.tile(state0, (batch, 1))
+        elif state0.shape != (batch, nstate):
+            raise ValueError(f"initial_state must have shape ({nstate},) or ({batch}, {nstate}), got {state0.shape}")
+        state0 = np.ascontiguousarray(state0)
+        state = np.empty((batch, self.n_steps, nstate))
+        sensordata = np.empty((batch, self.n_steps, self.model.nsensordata))
+        self._pool.rollout([self.model] * batch, self._datas, state0, ctrl, state=state,
+                           sensordata=sensordata, skip_checks=True, nstep=self.n_steps,
+                           initial_warmstart=None)
+        return state0, state, sensordata
+
+    def simulate(self, excitations, initial_state: np.ndarray | None = None) -> Rollouts:
+        """Simulate a batch; ``initial_state`` as in :meth:`raw` (default: the static start)."""
+        t = self.task
+        exc = validate_excitations(excitations, t.n_controls, t.n_muscles)
+        state0, state, sens = self.raw(exc, initial_state)
+        s = self._slices
+
+        # Joint angles at every physics step, t = 0 .. T (state row k is time (k + 1) dt).
+        q_path = np.concatenate([state0[:, None, s["qpos"]], state[:, :-1, s["qpos"]]], axis=1)
+        failure = self._failures(state, state0)
+
+        idx = np.arange(t.n_controls + 1) * t.n_substeps
+        at = sens[:, idx]
+        act_rows = np.concatenate([state0[:, None, s["act"]], state[:, idx[1:] - 1, s["act"]]], axis=1)
+        point = "hand" if t.task.objective_point == "hand" else "wrist"
+        metrics = t.metrics(q_path, at[:, -1, self._sensor[f"{point}_pos"]],
+                            at[:, -1, self._sensor[f"{point}_vel"]], failure)
+        return Rollouts(
+            times=t.control_times.copy(), excitation=exc,
+            q=at[:, :, self._joint_sensors], qdot=at[:, :, self._joint_vel_sensors],
+            activation=act_rows[:, :, : t.n_muscles],
+            tendon_length=at[:, :, self._length_sensors], muscle_force=-at[:, :, self._force_sensors],
+            hand_pos=at[:, :, self._sensor["hand_pos"]], hand_vel=at[:, :, self._sensor["hand_vel"]],
+            wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
+            metrics=metrics)
+
+    def _failures(self, state: np.ndarray, state0: np.ndarray) -> list:
+        """Per rollout None, or why it failed (MuJoCo warning/reset, non-finite state, divergence)."""
+        s, dt = self._slices, self.model.opt.timestep
+        expected = state0[:, None, s["time"]][..., 0] + dt * np.arange(1, self.n_steps + 1)
+        time_ok = np.isclose(state[:, :, s["time"]][..., 0], expected, rtol=0, atol=dt * 1e-6)
+        finite = np.all(np.isfinite(state), axis=2)
+        speed_ok = np.all(np.abs(np.nan_to_num(state[:, :, s["qvel"]], nan=np.inf)) < MAX_JOINT_SPEED, axis=2)
+        out = []
+        for b in range(state.shape[0]):
+            reason = None
+            for ok, what in ((finite[b], "non-finite state"), (time_ok[b], "MuJoCo warning (simulation reset or frozen)"),
+                             (speed_ok[b], f"divergence (joint speed above {MAX_JOINT_SPEED:g} rad/s)")):
+                if not ok.all():
+                    k = int(np.argmin(ok))
+                    reason = f"{what} at t = {(k + 1) * dt:.4f} s"
+                    break
+            out.append(reason)
+        return out
+
+    def close(self):
+        self._pool.close()

@@ -1,0 +1,274 @@
+"""The vertical ball toss of the report, defined once for every method.
+
+:class:`TossTask` is frozen user input (model, horizon, control interval, environment, objective
+point, constraint ranges, joint stops); :meth:`TossTask.compile` validates it and returns a
+:class:`CompiledTask`: the MuJoCo model, the static start state and :meth:`CompiledTask.metrics`,
+the one function that turns a trajectory into task metrics. The rollout engine, the Gymnasium
+environment, the shooting problems, collocation and the RL evaluation all read it.
+
+Task (report section 3, with the report's later joint stops):
+
+- start at rest in the model's default pose (Arm28: shoulder 0, elbow 20 deg) with the muscle
+  activations that hold it statically (minimum sum of squared activations, ``optim.static``);
+- maximise the vertical velocity (m/s) at ``T = duration`` of the forearm-hand body's mass centre
+  (``objective_point="hand"``, the point of the report's own code) or of the wrist marker;
+- subject to, each as ``g >= 0``:
+  ``hand_anterior``: hand x at T (ground frame, x anterior) minus ``anterior_limit``;
+  ``elbow_hyperextension``: min over time of the elbow angle minus ``hyperextension_limit`` (0);
+  ``<coordinate>_lower`` / ``<coordinate>_upper``: every joint within its range at every instant
+  (path constraints, by default the model's coordinate ranges; the report's IPOPT runs used elbow
+  15 to 130 deg and shoulder -70 to 160 deg).
+- Passive joint stops (soft MuJoCo joint limits with the stiffness and damping of the report's
+  ``CoordinateLimitForce``) sit ``stop_margin`` outside the ranges, so a feasible toss never
+  touches one; they keep the unstable open-loop arm from spinning through the elbow.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import mujoco
+import numpy as np
+
+from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model
+from envs.models import ArmDefinition, get_definition
+from envs.muscle import MIN_ACTIVATION
+
+OBJECTIVE_POINTS = ("hand", "wrist")
+
+
+@dataclass(frozen=True)
+class TossTask:
+    """The toss, as data. Every field is validated by :meth:`compile`."""
+
+    model: str = "arm28"
+    """'arm28' (the report's model, 8 muscles) or 'arm26' (OpenSim's Arm26, 6 muscles)."""
+    duration: float = 2.0
+    """Horizon T in s."""
+    control_dt: float = 0.01
+    """Excitations are held for one control interval (s); a multiple of ``timestep``."""
+    timestep: float = 0.001
+    """Physics step (s)."""
+    integrator: str = "Euler"
+    """MuJoCo integrator: Euler, implicitfast, implicit or RK4. Euler at 1 ms is within 0.02 m/s of
+    RK4 at 0.1 ms on smooth random excitations and 2.4 times faster than RK4 at 1 ms."""
+    gravity: tuple[float, float, float] | None = None
+    """Gravity vector (m/s^2, y up); None: Earth's (0, -9.80665, 0)."""
+    hand_load: HandLoad = field(default_factory=HandLoad)
+    """A mass, ball or exercise-device load at the hand (``envs.mjcf.HandLoad``)."""
+    objective_point: str = "hand"
+    """'hand' (forearm-hand mass centre) or 'wrist' (r_radius_styloid marker)."""
+    ranges: dict[str, tuple[float, float]] | None = None
+    """Coordinate name -> (lower, upper) rad for the path constraints; None: model ranges."""
+    hyperextension_limit: float = 0.0
+    """Elbow angle (rad) below which the elbow is hyperextended."""
+    anterior_limit: float = 0.0
+    """Hand x (m) at T must be at least this (the torso's front at x = 0)."""
+    joint_stops: bool = True
+    """Passive joint stops outside the ranges."""
+    stop_margin: float = float(np.radians(5.0))
+    """How far (rad) outside each range its stop sits."""
+    start_pose: dict[str, float] | None = None
+    """Coordinate name -> start angle (rad); None: the model's default pose."""
+    tausmooth: float = 0.05
+    """Width of the smooth switch between activation and deactivation time constants."""
+
+    def compile(self) -> "CompiledTask":
+        return CompiledTask(self)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hand_load"] = asdict(self.hand_load)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TossTask":
+        data = dict(data)
+        unknown = set(data) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown task fields {sorted(unknown)}")
+        if "hand_load" in data and isinstance(data["hand_load"], dict):
+            data["hand_load"] = HandLoad(**{k: tuple(v) if isinstance(v, list) else v
+                                            for k, v in data["hand_load"].items()})
+        for key in ("gravity",):
+            if data.get(key) is not None:
+                data[key] = tuple(data[key])
+        if data.get("ranges") is not None:
+            data["ranges"] = {k: tuple(v) for k, v in data["ranges"].items()}
+        return cls(**data)
+
+
+@dataclass
+class TaskMetrics:
+    """Task metrics of a batch of rollouts (arrays of length B; ``constraints`` name -> (B,))."""
+
+    objective: np.ndarray
+    constraints: dict[str, np.ndarray]
+    violation: np.ndarray
+    feasible: np.ndarray
+    failed: np.ndarray
+    failure: list
+
+    def record(self, i: int = 0) -> dict:
+        """Rollout ``i`` as a JSON-ready dict (the metrics part of every result record)."""
+        return {
+            "objective_mps": None if self.failed[i] else float(self.objective[i]),
+            "constraints": {k: float(v[i]) for k, v in self.constraints.items()},
+            "violation": None if self.failed[i] else float(self.violation[i]),
+            "feasible": bool(self.feasible[i]),
+            "failure": self.failure[i],
+        }
+
+
+FEASIBILITY_TOL = 1e-9
+"""Total violation (rad or m) up to which a rollout counts as feasible (round-off only)."""
+
+
+class CompiledTask:
+    """A validated task: the MuJoCo model, start state, and the metrics function."""
+
+    def __init__(self, task: TossTask):
+        self.task = task
+        definition: ArmDefinition = get_definition(task.model)
+        self.definition = definition
+        self._validate()
+        self.coordinates = definition.coordinate_names
+        self.muscles = definition.muscle_names
+        joints = {j.name: j for j in definition.joints}
+        self.ranges = {name: tuple(map(float, (task.ranges or {}).get(name, joints[name].range)))
+                       for name in self.coordinates}
+        stops = None
+        if task.joint_stops:
+            stops = {}
+            for name, (lo, hi) in self.ranges.items():
+                stops[name] = JointStop(lo - task.stop_margin, hi + task.stop_margin,
+                                        stiffness=222.0 * 180.0 / np.pi, damping=0.83 * 180.0 / np.pi)
+        self.model_options = ModelOptions(
+            model=task.model, gravity=task.gravity, hand_load=task.hand_load, stops=stops,
+            timestep=task.timestep, integrator=task.integrator, tausmooth=task.tausmooth)
+        self.model = build_model(self.model_options)
+        self.n_substeps = int(round(task.control_dt / task.timestep))
+        self.n_controls = int(round(task.duration / task.control_dt))
+        self.n_muscles = len(self.muscles)
+        self.start_pose = np.array([(task.start_pose or {}).get(n, joints[n].default) for n in self.coordinates])
+        self.initial_activation = self._static_activations()
+        self.initial_state = self._initial_state()
+        self.control_times = np.arange(self.n_controls + 1) * task.control_dt
+        elbow = self.coordinates.index("r_elbow_flex")
+        self._elbow = elbow
+        self.constraint_names = ("hand_anterior", "elbow_hyperextension") + tuple(
+            f"{n}_{side}" for n in self.coordinates for side in ("lower", "upper"))
+
+    # -- validation -----------------------------------------------------------------------------
+    def _validate(self):
+        t = self.task
+        for name in ("duration", "control_dt", "timestep", "stop_margin", "hyperextension_limit",
+                     "anterior_limit", "tausmooth"):
+            if not np.isfinite(getattr(t, name)):
+                raise ValueError(f"task {name} must be finite, got {getattr(t, name)}")
+        if t.duration <= 0 or t.control_dt <= 0:
+            raise ValueError("task duration and control_dt must be positive")
+        ratio = t.control_dt / t.timestep
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"control_dt {t.control_dt} must be a whole multiple of timestep {t.timestep}")
+        steps = t.duration / t.control_dt
+        if abs(steps - round(steps)) > 1e-9:
+            raise ValueError(f"duration {t.duration} must be a whole multiple of control_dt {t.control_dt}")
+        if t.objective_point not in OBJECTIVE_POINTS:
+            raise ValueError(f"unknown objective_point {t.objective_point!r}; choose one of {OBJECTIVE_POINTS}")
+        if t.stop_margin < 0:
+            raise ValueError("stop_margin must be >= 0")
+        names = set(self.definition.coordinate_names)
+        for label, mapping in (("ranges", t.ranges), ("start_pose", t.start_pose)):
+            unknown = set(mapping or {}) - names
+            if unknown:
+                raise ValueError(f"task {label}: unknown coordinates {sorted(unknown)}; have {sorted(names)}")
+        for name, bounds in (t.ranges or {}).items():
+            lo, hi = bounds
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+                raise ValueError(f"task range of {name} must be finite with lower < upper, got {bounds}")
+
+    # -- start state ----------------------------------------------------------------------------
+    def static_pose_problem(self, pose: np.ndarray | None = None):
+        """The static-optimization data at a pose: muscle moment arms, force capacities, targets.
+
+        At rest, ``G a + tau_passive = qfrc_bias - qfrc_passive``: ``G`` (nv x nu) is the joint
+        torque per unit activation (tendon moment arm times the force-length gain at the pose),
+        ``tau_passive`` the torque of the muscles' passive forces and of any device load. Returns
+        ``optim.static.StaticModel`` with D = G / capacity and Fmax = capacity.
+        """
+        from optim.static import StaticModel
+
+        model, data = self.model, mujoco.MjData(self.model)
+        data.qpos[:] = self.start_pose if pose is None else pose
+        data.act[:] = 0.0
+        mujoco.mj_forward(model, data)
+        passive_force = data.actuator_force[: self.n_muscles].copy()
+        tau_passive = data.qfrc_actuator.copy()
+        required = data.qfrc_bias - data.qfrc_passive - tau_passive
+        capacity, torque_per_activation = np.empty(self.n_muscles), np.empty((model.nv, self.n_muscles))
+        for i in range(self.n_muscles):
+            data.act[:] = 0.0
+            data.act[i] = 1.0
+            mujoco.mj_forward(model, data)
+            capacity[i] = -(data.actuator_force[i] - passive_force[i])
+            torque_per_activation[:, i] = data.qfrc_actuator - tau_passive
+        if np.any(capacity <= 0):
+            weak = [m for m, c in zip(self.muscles, capacity) if c <= 0]
+            raise ValueError(f"muscles {weak} produce no active force at the start pose")
+        return StaticModel(
+            name=f"{self.task.model} static pose", muscle_names=self.muscles, dof_names=self.coordinates,
+            moment_arms=torque_per_activation / capacity, max_forces=capacity, targets=required)
+
+    def _static_activations(self) -> np.ndarray:
+        from optim.static import solve_static
+
+        problem = self.static_pose_problem()
+        result = solve_static(problem, criterion="activation", p=2.0,
+                              lower=np.full(self.n_muscles, MIN_ACTIVATION), upper=np.ones(self.n_muscles))
+        if not result.success:
+            raise ValueError(f"the muscles cannot hold the start pose statically ({result.status}); "
+                             "a lighter load or another pose is needed")
+        return np.clip(result.activations, MIN_ACTIVATION, 1.0)
+
+    def _initial_state(self) -> np.ndarray:
+        data = mujoco.MjData(self.model)
+        data.qpos[:] = self.start_pose
+        data.qvel[:] = 0.0
+        data.act[: self.n_muscles] = self.initial_activation
+        state = np.empty(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+        mujoco.mj_getState(self.model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        return state
+
+    def static_excitations(self) -> np.ndarray:
+        """Excitations (n_controls x n_muscles) that hold the start pose: the baseline control."""
+        return np.tile(self.initial_activation, (self.n_controls, 1))
+
+    # -- metrics --------------------------------------------------------------------------------
+    def metrics(self, q_path: np.ndarray, point_pos_T: np.ndarray, point_vel_T: np.ndarray,
+                failure: list | None = None) -> TaskMetrics:
+        """Task metrics from joint angles at every physics step and the objective point at T.
+
+        ``q_path``: (B, K, nq), the angles at t = 0, dt, ..., T; ``point_*_T``: (B, 3), position and
+        velocity of the objective point at T; ``failure``: per rollout None or the reason it failed.
+        """
+        q_path = np.asarray(q_path)
+        batch = q_path.shape[0]
+        failure = list(failure) if failure is not None else [None] * batch
+        failed = np.array([f is not None for f in failure])
+        cons = {
+            "hand_anterior": point_pos_T[:, 0] - self.task.anterior_limit,
+            "elbow_hyperextension": q_path[:, :, self._elbow].min(axis=1) - self.task.hyperextension_limit,
+        }
+        qmin, qmax = q_path.min(axis=1), q_path.max(axis=1)
+        for j, name in enumerate(self.coordinates):
+            lo, hi = self.ranges[name]
+            cons[f"{name}_lower"] = qmin[:, j] - lo
+            cons[f"{name}_upper"] = hi - qmax[:, j]
+        violation = sum(np.maximum(0.0, -g) for g in cons.values())
+        objective = point_vel_T[:, 1].astype(float).copy()
+        objective[failed] = np.nan
+        violation = np.where(failed, np.inf, violation)
+        for g in cons.values():
+            g[failed] = np.nan
+        feasible = ~failed & (violation <= FEASIBILITY_TOL)
+        return TaskMetrics(objective, cons, violation, feasible, failed, failure)

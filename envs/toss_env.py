@@ -1,0 +1,215 @@
+"""``Arm28Toss-v0`` / ``Arm26Toss-v0``: the report's vertical ball toss as a Gymnasium environment.
+
+## Action
+Muscle excitations in [0, 1]^n (n = 8 for Arm28: TRIlong, TRIlat, TRImed, BIClong, BICshort, BRA,
+DeltAnt, DeltPost; 6 for Arm26), held for one control interval (``control_dt``, default 10 ms, 200
+decisions per 2-s episode). Values outside [0, 1] are clipped; a wrong shape, NaN or inf raises
+ValueError.
+
+## Observation (float32)
+| index | what | unit |
+|---|---|---|
+| 0 .. nq-1 | joint angles r_shoulder_elev, r_elbow_flex | rad |
+| nq .. 2nq-1 | joint velocities | rad/s |
+| next n | muscle activations | - |
+| next 1 | time remaining T - t | s |
+| next 3 | hand position (forearm-hand mass centre), ground frame, y up | m |
+| next 3 | hand velocity | m/s |
+
+## Reward
+Sparse by default: 0 on every step but the last, where it is
+``objective - penalty_weight * violation``: the hand's vertical velocity at T (m/s) minus the
+weighted total constraint violation (``CompiledTask.metrics``: hand behind the torso in m, joint
+angles outside their ranges in rad). With ``dense_reward=True`` the same total is paid out as it
+accrues: each step gets the change of the objective point's vertical velocity and minus
+``penalty_weight`` times the growth of the running violation; the episode's return is identical
+for every trajectory, so the optimum does not move.
+
+## Starting state
+The model's default pose at rest with the static-optimization activations that hold it (the same
+start as every optimizer). ``reset_noise_scale`` adds uniform noise to the joint angles.
+
+## Episode end
+``terminated=True`` at T: the task ends there and the time remaining is observed, so it is a true
+terminal state, not a truncation. A numerical failure (non-finite state, MuJoCo warning) also
+terminates, with reward ``-failure_penalty``. ``info`` carries the task metrics at the end
+(``objective_mps``, ``constraints``, ``violation``, ``feasible``, ``failure``).
+
+## Arguments
+``model`` ('arm28'), ``gravity`` (None: Earth's; a number is its magnitude downward, or a
+3-vector), ``hand_load`` (None, a ``HandLoad`` or a dict of its fields), ``control_dt`` (0.01),
+``penalty_weight`` (10.0), ``dense_reward`` (False), ``reset_noise_scale`` (0.0),
+``failure_penalty`` (100.0), ``render_mode`` (None or 'rgb_array'), ``task`` (a whole
+``TossTask``, instead of the individual task options).
+
+## Version history
+v0: first version.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from envs.mjcf import HandLoad
+from envs.rollout import state_slices
+from envs.task import TossTask
+
+TASK_OPTIONS = ("model", "gravity", "hand_load", "control_dt")
+
+
+def _gravity(value):
+    if value is None:
+        return None
+    if np.isscalar(value):
+        if not np.isfinite(value):
+            raise ValueError(f"gravity must be finite, got {value}")
+        return (0.0, -float(value), 0.0)
+    g = tuple(float(x) for x in value)
+    if len(g) != 3:
+        raise ValueError(f"gravity must be a number or a 3-vector, got {value}")
+    return g
+
+
+def _hand_load(value) -> HandLoad:
+    if value is None:
+        return HandLoad()
+    if isinstance(value, HandLoad):
+        return value
+    if isinstance(value, dict):
+        unknown = set(value) - {f.name for f in dataclasses.fields(HandLoad)}
+        if unknown:
+            raise ValueError(f"hand_load: unknown fields {sorted(unknown)}")
+        return HandLoad(**value)
+    raise ValueError(f"hand_load must be None, a HandLoad or a dict, got {type(value).__name__}")
+
+
+class ArmTossEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
+
+    def __init__(self, model: str = "arm28", gravity=None, hand_load=None, control_dt: float = 0.01,
+                 penalty_weight: float = 10.0, dense_reward: bool = False, reset_noise_scale: float = 0.0,
+                 failure_penalty: float = 100.0, render_mode: str | None = None, task: TossTask | None = None,
+                 width: int = 480, height: int = 480):
+        if task is None:
+            task = TossTask(model=model, gravity=_gravity(gravity), hand_load=_hand_load(hand_load),
+                            control_dt=float(control_dt))
+        for name, value in (("penalty_weight", penalty_weight), ("reset_noise_scale", reset_noise_scale),
+                            ("failure_penalty", failure_penalty)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.task = task.compile()
+        self.penalty_weight, self.dense_reward = float(penalty_weight), bool(dense_reward)
+        self.reset_noise_scale, self.failure_penalty = float(reset_noise_scale), float(failure_penalty)
+        self.render_mode, self._size = render_mode, (height, width)
+        self.model = self.task.model
+        self.data = mujoco.MjData(self.model)
+        self._renderer = None
+        t = self.task
+        nq, n = self.model.nq, t.n_muscles
+        self.action_space = gym.spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2 * nq + n + 7,), dtype=np.float32)
+        self._slices = state_slices(self.model)
+        self._point = self.model.site("hand" if t.task.objective_point == "hand" else "wrist").id
+        self._hand = self.model.site("hand").id
+        self._q_path = np.empty((1, t.n_controls * t.n_substeps + 1, nq))
+
+    # -- Gymnasium API --------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        t, d = self.task, self.data
+        mujoco.mj_resetData(self.model, d)
+        mujoco.mj_setState(self.model, d, t.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        if self.reset_noise_scale > 0:
+            d.qpos[:] += self.np_random.uniform(-self.reset_noise_scale, self.reset_noise_scale, self.model.nq)
+        mujoco.mj_forward(self.model, d)
+        self._step, self._failure = 0, None
+        self._q_path[0, 0] = d.qpos
+        self._last_potential = self._potential()
+        return self._obs(), {}
+
+    def step(self, action):
+        t, d = self.task, self.data
+        a = np.asarray(action, dtype=float)
+        if a.shape != (t.n_muscles,):
+            raise ValueError(f"action must have shape ({t.n_muscles},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {a}")
+        if self._step >= t.n_controls:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        d.ctrl[: t.n_muscles] = np.clip(a, 0.0, 1.0)
+        start = self._step * t.n_substeps
+        for k in range(t.n_substeps):
+            mujoco.mj_step(self.model, d)
+            self._q_path[0, start + k + 1] = d.qpos
+        self._step += 1
+        mujoco.mj_forward(self.model, d)
+        self._check_failure()
+        done = self._step == t.n_controls or self._failure is not None
+        info = {}
+        if self._failure is not None:
+            reward = -self.failure_penalty
+            info = {"objective_mps": None, "feasible": False, "failure": self._failure}
+        elif done:
+            metrics = self._metrics()
+            info = metrics.record(0)
+            reward = float(metrics.objective[0] - self.penalty_weight * metrics.violation[0])
+            if self.dense_reward:
+                reward = self._dense_increment(metrics)
+        else:
+            reward = self._dense_increment(None) if self.dense_reward else 0.0
+        if self.render_mode == "rgb_array":
+            self.render()
+        return self._obs(), reward, done, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, *self._size)
+        self._renderer.update_scene(self.data, camera="side")
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- internals ------------------------------------------------------------------------------
+    def _obs(self) -> np.ndarray:
+        d, t = self.data, self.task
+        vel = np.empty(6)
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._hand, vel, 0)
+        remaining = t.task.duration - self._step * t.task.control_dt
+        return np.concatenate([d.qpos, d.qvel, d.act[: t.n_muscles], [remaining],
+                               d.site_xpos[self._hand], vel[3:]]).astype(np.float32)
+
+    def _metrics(self):
+        d, k = self.data, self._step * self.task.n_substeps + 1
+        vel = np.empty(6)
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._point, vel, 0)
+        return self.task.metrics(self._q_path[:, :k], d.site_xpos[self._point][None], vel[3:][None])
+
+    def _potential(self) -> float:
+        """Objective point's vertical velocity minus the weighted running violation so far."""
+        if self._step == 0:
+            return 0.0
+        m = self._metrics()
+        return float(m.objective[0] - self.penalty_weight * m.violation[0])
+
+    def _dense_increment(self, final_metrics) -> float:
+        potential = self._potential() if final_metrics is None else float(
+            final_metrics.objective[0] - self.penalty_weight * final_metrics.violation[0])
+        reward, self._last_potential = potential - self._last_potential, potential
+        return reward
+
+    def _check_failure(self):
+        d = self.data
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            self._failure = f"non-finite state at t = {d.time:.4f} s"
+        elif any(w.number > 0 for w in d.warning):
+            self._failure = f"MuJoCo warning at t = {d.time:.4f} s"

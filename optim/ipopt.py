@@ -1,0 +1,142 @@
+"""The one IPOPT wrapper of predkin (cyipopt, Ipopt 3.14 with MUMPS).
+
+Static optimization, shooting, direct collocation and the HS051 check all go through
+:func:`solve_ipopt`, so options, status reporting and call logging are the same everywhere.
+
+A problem is any object with cyipopt's method names: ``objective(x)``, ``gradient(x)``,
+``constraints(x)``, ``jacobian(x)`` and optionally ``jacobianstructure()``, ``hessian(x, lagrange,
+obj_factor)`` and ``hessianstructure()``. Without ``hessian`` the limited-memory approximation is
+used.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cyipopt
+import numpy as np
+
+# Ipopt's ApplicationReturnStatus codes (IpReturnCodes_inc.h).
+STATUS_NAMES = {
+    0: "Solve_Succeeded",
+    1: "Solved_To_Acceptable_Level",
+    2: "Infeasible_Problem_Detected",
+    3: "Search_Direction_Becomes_Too_Small",
+    4: "Diverging_Iterates",
+    5: "User_Requested_Stop",
+    6: "Feasible_Point_Found",
+    -1: "Maximum_Iterations_Exceeded",
+    -2: "Restoration_Failed",
+    -3: "Error_In_Step_Computation",
+    -4: "Maximum_CpuTime_Exceeded",
+    -5: "Maximum_WallTime_Exceeded",
+    -10: "Not_Enough_Degrees_Of_Freedom",
+    -11: "Invalid_Problem_Definition",
+    -12: "Invalid_Option",
+    -13: "Invalid_Number_Detected",
+    -100: "Unrecoverable_Exception",
+    -101: "NonIpopt_Exception_Thrown",
+    -102: "Insufficient_Memory",
+    -199: "Internal_Error",
+}
+SUCCESS_CODES = (0, 1)
+
+
+@dataclass
+class IpoptResult:
+    """What one IPOPT solve returned."""
+
+    x: np.ndarray
+    objective: float
+    constraints: np.ndarray
+    status: int
+    status_name: str
+    status_msg: str
+    success: bool
+    n_iter: int
+    wall_s: float
+    mult_g: np.ndarray
+    calls: dict = field(default_factory=dict)
+    """Number of calls of each callback (objective, gradient, constraints, jacobian, hessian)."""
+    call_log: list = field(default_factory=list)
+    """Order in which IPOPT called the callbacks (the report's Figure 8), if requested."""
+
+
+class _Recorder:
+    """Wraps the user's problem: counts and logs callback calls, tracks iterations."""
+
+    CALLBACKS = ("objective", "gradient", "constraints", "jacobian", "hessian")
+
+    def __init__(self, problem, log_calls: bool):
+        self._problem = problem
+        self._log_calls = log_calls
+        self.calls = {name: 0 for name in self.CALLBACKS}
+        self.call_log: list[str] = []
+        self.n_iter = 0
+        for name in ("jacobianstructure", "hessianstructure"):
+            if hasattr(problem, name):
+                setattr(self, name, getattr(problem, name))
+        for name in self.CALLBACKS:
+            if hasattr(problem, name):
+                setattr(self, name, self._counted(name, getattr(problem, name)))
+
+    def _counted(self, name, fn):
+        def call(*args):
+            self.calls[name] += 1
+            if self._log_calls:
+                self.call_log.append(name)
+            return fn(*args)
+
+        return call
+
+    def intermediate(self, alg_mod, iter_count, *args):
+        self.n_iter = int(iter_count)
+        user = getattr(self._problem, "intermediate", None)
+        if user is not None:
+            return user(alg_mod, iter_count, *args)
+        return True
+
+
+def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
+                log_calls: bool = False) -> IpoptResult:
+    """Solve ``min f(x) s.t. lb <= x <= ub, cl <= g(x) <= cu`` with IPOPT.
+
+    ``options`` are IPOPT options by name; an unknown name or a bad value raises ValueError.
+    Defaults: ``print_level=0``, ``sb='yes'`` (no banner), and the limited-memory Hessian when the
+    problem has no ``hessian`` method.
+    """
+    x0 = np.asarray(x0, dtype=float)
+    lb, ub = np.broadcast_to(np.asarray(lb, float), x0.shape), np.broadcast_to(np.asarray(ub, float), x0.shape)
+    cl, cu = np.asarray(cl, float).ravel(), np.asarray(cu, float).ravel()
+    if cl.shape != cu.shape:
+        raise ValueError(f"cl and cu differ in length: {cl.size} vs {cu.size}")
+    recorder = _Recorder(problem, log_calls)
+    nlp = cyipopt.Problem(n=x0.size, m=cl.size, problem_obj=recorder, lb=lb, ub=ub, cl=cl, cu=cu)
+    merged = {"print_level": 0, "sb": "yes"}
+    if not hasattr(problem, "hessian"):
+        merged["hessian_approximation"] = "limited-memory"
+    merged.update(options or {})
+    for name, value in merged.items():
+        try:
+            nlp.add_option(name, value)
+        except TypeError as err:
+            raise ValueError(f"invalid IPOPT option {name}={value!r}") from err
+    start = time.perf_counter()
+    x, info = nlp.solve(x0)
+    wall = time.perf_counter() - start
+    status = int(info["status"])
+    msg = info["status_msg"]
+    return IpoptResult(
+        x=np.asarray(x),
+        objective=float(info["obj_val"]),
+        constraints=np.asarray(info["g"]),
+        status=status,
+        status_name=STATUS_NAMES.get(status, f"status_{status}"),
+        status_msg=msg.decode() if isinstance(msg, bytes) else str(msg),
+        success=status in SUCCESS_CODES,
+        n_iter=recorder.n_iter,
+        wall_s=wall,
+        mult_g=np.asarray(info["mult_g"]),
+        calls=dict(recorder.calls),
+        call_log=recorder.call_log,
+    )

@@ -1,0 +1,27 @@
+import os
+
+# Headless rendering; must be set before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+from envs.task import TossTask  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def arm28():
+    return TossTask().compile()
+
+
+@pytest.fixture(scope="session")
+def arm26():
+    return TossTask(model="arm26").compile()
+
+
+@pytest.fixture(scope="session")
+def engine28(arm28):
+    from envs.rollout import RolloutEngine
+
+    engine = RolloutEngine(arm28)
+    yield engine
+    engine.close()
