@@ -222,9 +222,12 @@ class CompiledTask:
     def _static_activations(self) -> np.ndarray:
         from optim.static import solve_static
 
-        problem = self.static_pose_problem()
-        result = solve_static(problem, criterion="activation", p=2.0,
-                              lower=np.full(self.n_muscles, MIN_ACTIVATION), upper=np.ones(self.n_muscles))
+        try:
+            problem = self.static_pose_problem()
+            result = solve_static(problem, criterion="activation", p=2.0,
+                                  lower=np.full(self.n_muscles, MIN_ACTIVATION), upper=np.ones(self.n_muscles))
+        except ValueError as err:
+            raise ValueError(f"the muscles cannot hold the start pose statically: {err}") from err
         if not result.success:
             raise ValueError(f"the muscles cannot hold the start pose statically ({result.status}); "
                              "a lighter load or another pose is needed")

@@ -39,8 +39,9 @@ terminates, with reward ``-failure_penalty``. ``info`` carries the task metrics 
 ``model`` ('arm28'), ``gravity`` (None: Earth's; a number is its magnitude downward, or a
 3-vector), ``hand_load`` (None, a ``HandLoad`` or a dict of its fields), ``control_dt`` (0.01),
 ``penalty_weight`` (10.0), ``dense_reward`` (False), ``reset_noise_scale`` (0.0),
-``failure_penalty`` (100.0), ``render_mode`` (None or 'rgb_array'), ``task`` (a whole
-``TossTask``, instead of the individual task options).
+``failure_penalty`` (100.0), ``render_mode`` (None or 'rgb_array'), ``task`` (None, or a whole
+``TossTask`` instead of the individual task options), ``width`` and ``height`` of rendered frames
+(480, 480).
 
 ## Version history
 v0: first version.
@@ -87,6 +88,8 @@ def _hand_load(value) -> HandLoad:
 
 
 class ArmTossEnv(gym.Env):
+    __doc__ = __doc__  # the module docstring documents the environment, as Gymnasium's envs do
+
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
     def __init__(self, model: str = "arm28", gravity=None, hand_load=None, control_dt: float = 0.01,

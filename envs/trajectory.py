@@ -160,19 +160,17 @@ def read_excitations(path, task: CompiledTask) -> np.ndarray:
         header, rows, sep = text[start].split(), text[start + 1:], None
     else:
         header, rows, sep = [h.strip() for h in text[0].split(",")], text[1:], ","
+    missing = [m for m in ("time", *task.muscles) if m not in header]
+    unknown = [h for h in header if h != "time" and h not in task.muscles]
+    if missing or unknown:
+        raise ValueError(f"{path}: columns must be 'time' and the muscles {list(task.muscles)}; "
+                         f"missing {missing}, unknown {unknown}")
     try:
         table = np.array([[float(x) for x in (r.split(sep) if sep else r.split())] for r in rows if r.strip()])
     except ValueError as err:
         raise ValueError(f"{path}: non-numeric value ({err})") from None
     if table.ndim != 2 or table.shape[1] != len(header):
-        raise ValueError(f"{path}: rows do not match the header's {len(header)} columns")
-    if "time" not in header:
-        raise ValueError(f"{path}: no 'time' column")
-    missing = [m for m in task.muscles if m not in header]
-    unknown = [h for h in header if h != "time" and h not in task.muscles]
-    if missing or unknown:
-        raise ValueError(f"{path}: columns must be 'time' and the muscles {list(task.muscles)}; "
-                         f"missing {missing}, unknown {unknown}")
+        raise ValueError(f"{path}: no data rows, or rows that do not match the header's {len(header)} columns")
     time = table[:, header.index("time")]
     if not np.all(np.diff(time) > 0):
         raise ValueError(f"{path}: time must increase strictly")

@@ -1,0 +1,99 @@
+"""The one result record of every method (optimizers, collocation, learned controllers) and its run folder.
+
+A run folder ``runs/<name>/`` holds ``config.json`` (written before the run), ``result.json``
+(:class:`RunResult`), ``history.csv`` (rollouts against the best feasible objective so far), the
+best trajectory (``envs.trajectory``: CSV, .mot, .sto) and PNG plots: convergence, joint angles,
+excitations and activations, muscle lengths.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from envs.records import machine_info, write_json
+from envs.rollout import Rollouts
+from envs.task import CompiledTask
+
+
+@dataclass
+class RunResult:
+    """What every method reports; the metrics come from ``CompiledTask.metrics`` of its best rollout."""
+
+    method: str
+    model: str
+    seed: int | None
+    objective_mps: float | None
+    constraints: dict
+    violation: float | None
+    feasible: bool
+    n_rollouts: int
+    """Full 2-s rollouts (or environment episodes) the method used."""
+    wall_s: float
+    status: str
+    n_unique: int | None = None
+    """Distinct parameter vectors evaluated (shooting methods)."""
+    params: list | None = None
+    """Best parameter vector (spline methods), for ``predkin evaluate``."""
+    extra: dict = field(default_factory=dict)
+    """Method-specific numbers: iterations, IPOPT status, call counts, cost, ..."""
+
+    @classmethod
+    def from_rollout(cls, method: str, task: CompiledTask, rollouts: Rollouts, i: int = 0, **fields) -> "RunResult":
+        m = rollouts.metrics.record(i)
+        return cls(method=method, model=task.task.model, objective_mps=m["objective_mps"],
+                   constraints=m["constraints"], violation=m["violation"], feasible=m["feasible"], **fields)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def write_history(path, history) -> Path:
+    """``history``: rows (n_rollouts, best feasible objective so far or NaN, best objective of any kind)."""
+    rows = np.asarray(history, dtype=float).reshape(-1, 3)
+    np.savetxt(path, rows, delimiter=",", header="n_rollouts,best_feasible_mps,best_any_mps", comments="", fmt="%.10g")
+    return Path(path)
+
+
+def plot_convergence(path, history, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = np.asarray(history, dtype=float).reshape(-1, 3)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(rows[:, 0], rows[:, 2], color="0.6", lw=1, label="best objective (any)")
+    ax.plot(rows[:, 0], rows[:, 1], color="C0", lw=2, label="best feasible objective")
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("hand vertical velocity at T (m/s)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def write_config(out_dir, method: str, task: CompiledTask, options: dict) -> Path:
+    """``config.json``: the task and the method's options, written before the run starts."""
+    return write_json(Path(out_dir) / "config.json",
+                      {"method": method, "task": task.task.to_dict(), "options": options, "machine": machine_info()})
+
+
+def write_run(out_dir, result: RunResult, task: CompiledTask, best: Rollouts | None, history=None,
+              best_index: int = 0) -> dict[str, Path]:
+    """Write ``result.json``, ``history.csv``, the best trajectory and the plots into ``out_dir``."""
+    from envs.trajectory import write_trajectory
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"result": write_json(out / "result.json", result.to_dict())}
+    if history is not None and len(history):
+        paths["history"] = write_history(out / "history.csv", history)
+        paths["plot_convergence"] = plot_convergence(out / "convergence.png", history,
+                                                     f"{result.method} on {result.model}")
+    if best is not None:
+        paths.update(write_trajectory(task, best, out, i=best_index))
+    return paths

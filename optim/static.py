@@ -1,0 +1,337 @@
+"""Static optimization: share joint moments among redundant muscles (report DA-ANA-001, Appendix B).
+
+A model is data (:class:`StaticModel`): moment arms ``D`` (ndof x nmus, m), maximal forces ``Fmax``
+(N) and target moments ``M`` (N m). :func:`solve_static` finds muscle forces ``F`` with ``D F = M``
+and ``lower <= F / Fmax <= upper`` that minimize one criterion of :data:`CRITERIA`, with IPOPT
+(limited-memory Hessian, tol 1e-7, as in the report). With activation ``a = F / Fmax`` and prescale
+``c``:
+
+- ``poly``: ``sum (c a_i)^p`` over force variables (Eq. 10 with c = 1); ``poly-scaled`` has c = 10
+  (Eq. 14).
+- ``maxnorm``: ``(sum (c a_i)^p)^(1/p)`` over force variables (Eq. 15, gradient Eq. 16).
+- ``minmax``: minimize ``c s`` over ``(F, s)`` with ``a_i - s <= 0`` (bound formulation with a slack
+  variable, Eq. 17 to 24); ``p`` is unused.
+- ``activation``: OpenSim's ``sum (c a_i)^p`` over activation variables (Eq. 26, c = 1);
+  ``activation-scaled`` has c = 10.
+
+The force criteria solve for ``F`` in N, as the report's MATLAB code did; the activation criteria
+solve for ``a``, as OpenSim does. The variables' units change IPOPT's gradient-based scaling, which
+is what the report's study is about.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linprog
+
+from optim.ipopt import solve_ipopt
+
+REPORT_PRESCALE = 10.0
+"""The report's manual objective prescale (Eq. 14 and Figure 29)."""
+
+IPOPT_OPTIONS = {"hessian_approximation": "limited-memory", "tol": 1e-7}
+"""The only IPOPT options the report set (Appendix B.2); everything else is IPOPT's default."""
+
+CRITERIA = {
+    "poly": "sum (c F/Fmax)^p over forces, c = scale (Eq. 10)",
+    "poly-scaled": "poly with c = 10 (Eq. 14)",
+    "maxnorm": "(sum (c F/Fmax)^p)^(1/p) over forces (Eq. 15, 16)",
+    "minmax": "min c s subject to F/Fmax <= s, slack s (Eq. 17-24); p unused",
+    "activation": "OpenSim's sum (c a)^p over activations, c = scale (Eq. 26)",
+    "activation-scaled": "activation with c = 10 (Figure 29)",
+}
+"""Criterion name -> formula; ``c`` multiplies every activation in the criterion."""
+
+
+@dataclass(frozen=True)
+class _Criterion:
+    kind: str  # "poly", "maxnorm" or "minmax"
+    force_variables: bool  # True: IPOPT solves for F in N; False: for a = F / Fmax
+    prescale: float | None  # fixed by the name, or None to take the caller's scale
+
+
+_CRITERIA = {
+    "poly": _Criterion("poly", True, None),
+    "poly-scaled": _Criterion("poly", True, REPORT_PRESCALE),
+    "maxnorm": _Criterion("maxnorm", True, None),
+    "minmax": _Criterion("minmax", True, None),
+    "activation": _Criterion("poly", False, None),
+    "activation-scaled": _Criterion("poly", False, REPORT_PRESCALE),
+}
+
+
+def _float_array(value, what: str, model: str, ndim: int) -> np.ndarray:
+    array = np.array(value, dtype=float)
+    if array.ndim != ndim:
+        raise ValueError(f"model {model!r}: {what} must be {ndim}-D, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"model {model!r}: {what} has non-finite entries")
+    array.setflags(write=False)
+    return array
+
+
+def _names(value, what: str, model: str) -> tuple[str, ...]:
+    names = tuple(value)
+    if not all(isinstance(name, str) and name for name in names):
+        raise ValueError(f"model {model!r}: {what} must be non-empty strings, got {names}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"model {model!r}: {what} are not unique: {names}")
+    return names
+
+
+def check_reachable(moment_arms: np.ndarray, f_min: np.ndarray, f_max: np.ndarray,
+                    targets: np.ndarray, model: str) -> None:
+    """Raise ValueError unless some ``F`` with ``f_min <= F <= f_max`` (N) gives ``D F = M``.
+
+    A feasibility linear program (HiGHS): zero objective, the moment equalities and the bounds.
+    """
+    result = linprog(np.zeros(f_min.size), A_eq=moment_arms, b_eq=targets,
+                     bounds=np.column_stack([f_min, f_max]), method="highs")
+    if result.status != 0:
+        raise ValueError(f"model {model!r}: target moments {targets.tolist()} N m are unreachable "
+                         f"with muscle forces in [{f_min.min():g}, {f_max.max():g}] N "
+                         f"(feasibility LP: {result.message})")
+
+
+@dataclass(frozen=True, eq=False)
+class StaticModel:
+    """A musculoskeletal model at one pose, as data.
+
+    ``moment_arms`` D (ndof x nmus, m), ``max_forces`` Fmax (nmus, N, all > 0), ``targets`` M
+    (ndof, N m). Construction checks shapes, finiteness, Fmax > 0 and that ``D F = M`` is reachable
+    with ``0 <= F <= Fmax``; any failure raises ValueError.
+    """
+
+    name: str
+    muscle_names: tuple[str, ...]
+    dof_names: tuple[str, ...]
+    moment_arms: np.ndarray
+    max_forces: np.ndarray
+    targets: np.ndarray
+
+    def __post_init__(self):
+        muscles = _names(self.muscle_names, "muscle_names", self.name)
+        dofs = _names(self.dof_names, "dof_names", self.name)
+        arms = _float_array(self.moment_arms, "moment_arms", self.name, 2)
+        f_max = _float_array(self.max_forces, "max_forces", self.name, 1)
+        targets = _float_array(self.targets, "targets", self.name, 1)
+        if arms.shape != (len(dofs), len(muscles)):
+            raise ValueError(f"model {self.name!r}: moment_arms must be (ndof, nmus) = "
+                             f"({len(dofs)}, {len(muscles)}), got {arms.shape}")
+        if f_max.shape != (len(muscles),):
+            raise ValueError(f"model {self.name!r}: max_forces must have {len(muscles)} entries, "
+                             f"got shape {f_max.shape}")
+        if targets.shape != (len(dofs),):
+            raise ValueError(f"model {self.name!r}: targets must have {len(dofs)} entries, "
+                             f"got shape {targets.shape}")
+        if np.any(f_max <= 0):
+            bad = [name for name, f in zip(muscles, f_max) if f <= 0]
+            raise ValueError(f"model {self.name!r}: max_forces must be > 0 N; not so for {bad}")
+        check_reachable(arms, np.zeros_like(f_max), f_max, targets, self.name)
+        for field_name, value in (("muscle_names", muscles), ("dof_names", dofs), ("moment_arms", arms),
+                                  ("max_forces", f_max), ("targets", targets)):
+            object.__setattr__(self, field_name, value)
+
+    @property
+    def n_muscles(self) -> int:
+        return len(self.muscle_names)
+
+    def split_muscle(self, muscle: str, factor: float) -> StaticModel:
+        """Replace ``muscle`` by two parallel copies "<muscle> 1", "<muscle> 2" with its moment arms
+        and ``factor * Fmax`` each (factor 0.5: naive halves; :func:`holmberg_factor`: Holmberg)."""
+        if muscle not in self.muscle_names:
+            raise ValueError(f"model {self.name!r} has no muscle {muscle!r}; muscles: {self.muscle_names}")
+        i = self.muscle_names.index(muscle)
+        names = self.muscle_names[:i] + (f"{muscle} 1", f"{muscle} 2") + self.muscle_names[i + 1:]
+        f_max = np.insert(self.max_forces, i, self.max_forces[i])
+        f_max[i:i + 2] *= factor
+        return StaticModel(name=f"{self.name}, {muscle} split x{factor:.4g}", muscle_names=names,
+                           dof_names=self.dof_names,
+                           moment_arms=np.insert(self.moment_arms, i, self.moment_arms[:, i], axis=1),
+                           max_forces=f_max, targets=self.targets)
+
+
+def holmberg_factor(p: float) -> float:
+    """Fmax factor of each half of a muscle split in two that leaves the polynomial criterion of
+    order p unchanged: ``2^((1 - p) / p)`` (Eq. 25; Holmberg and Klarbring 2012)."""
+    return 2.0 ** ((1.0 - p) / p)
+
+
+LEG = StaticModel(
+    name="leg",
+    muscle_names=("Ilio", "Glut", "Hams", "Rect", "Vast", "Gast", "Sol", "Tib"),
+    dof_names=("hip", "knee", "ankle"),
+    moment_arms=[[0.050, -0.062, -0.072, 0.034, 0.000, 0.000, 0.000, 0.000],
+                 [0.000, 0.000, -0.034, 0.050, 0.042, -0.020, 0.000, 0.000],
+                 [0.000, 0.000, 0.000, 0.000, 0.000, -0.053, -0.053, 0.037]],
+    max_forces=[1917, 1967, 3878, 1718, 8531, 2596, 3734, 1233],
+    targets=[-50.0, 50.0, -50.0],
+)
+"""The report's 3-joint, 8-muscle leg (Figure 20, Eq. 5); PCSA = Fmax / 25e4 N/m^2, and
+sigma_max cancels from the criterion (Eq. 8 to 9)."""
+
+
+@dataclass
+class StaticResult:
+    """One static optimization: forces (N), activations F / Fmax, achieved moments D F (N m) and
+    what IPOPT reported."""
+
+    model: str
+    criterion: str
+    p: float | None
+    """Exponent; None for minmax."""
+    prescale: float
+    forces: np.ndarray
+    activations: np.ndarray
+    moments: np.ndarray
+    targets: np.ndarray
+    objective: float
+    status: int
+    status_name: str
+    status_msg: str
+    success: bool
+    n_iter: int
+    wall_s: float
+
+    @property
+    def moment_error(self) -> float:
+        """max |D F - M| in N m."""
+        return float(np.max(np.abs(self.moments - self.targets)))
+
+
+class _SmoothProblem:
+    """``sum (c x_i / u_i)^p`` or its p-th root, subject to ``A x = M``; x are forces (u = Fmax) or
+    activations (u = 1), and ``A = D Fmax / u``."""
+
+    def __init__(self, matrix: np.ndarray, unit: np.ndarray, p: float, prescale: float, root: bool):
+        self._matrix, self._unit, self._p, self._c, self._root = matrix, unit, p, prescale, root
+        self._rows, self._cols = np.nonzero(matrix)
+
+    def objective(self, x):
+        # |.| extends the criterion past 0: IPOPT relaxes bounds by 1e-8, and a tiny negative force
+        # to a non-integer power would be NaN.
+        terms = np.abs(self._c * x / self._unit)
+        if self._root:
+            # Factor out the largest term so that (y / ymax)^p cannot underflow to 0 at large p.
+            top = np.max(terms)
+            return top * np.sum((terms / top) ** self._p) ** (1.0 / self._p) if top > 0 else 0.0
+        return np.sum(terms ** self._p)
+
+    def gradient(self, x):
+        terms = np.abs(self._c * x / self._unit)
+        slope = np.sign(x) * self._c / self._unit
+        if self._root:
+            # d/dx_i (sum y^p)^(1/p) = (y_i / G)^(p-1) dy_i/dx_i (Eq. 16). At x = 0 (IPOPT evaluates
+            # the unprojected x0 for its gradient scaling) the norm has no gradient; 0 is its
+            # smallest subgradient.
+            norm = self.objective(x)
+            return (terms / norm) ** (self._p - 1.0) * slope if norm > 0 else np.zeros_like(x)
+        return self._p * terms ** (self._p - 1.0) * slope
+
+    def constraints(self, x):
+        return self._matrix @ x
+
+    def jacobianstructure(self):
+        return self._rows, self._cols
+
+    def jacobian(self, x):
+        return self._matrix[self._rows, self._cols]
+
+
+class _MinmaxProblem:
+    """``min c s`` over ``(x, s)`` subject to ``A x = M`` and ``x_i / u_i - s <= 0``."""
+
+    def __init__(self, matrix: np.ndarray, unit: np.ndarray, prescale: float):
+        n_dof, n_mus = matrix.shape
+        self._matrix, self._unit, self._c = matrix, unit, prescale
+        jac = np.block([[matrix, np.zeros((n_dof, 1))], [np.diag(1.0 / unit), -np.ones((n_mus, 1))]])
+        self._rows, self._cols = np.nonzero(jac)
+        self._values = jac[self._rows, self._cols]
+
+    def objective(self, x):
+        return self._c * x[-1]
+
+    def gradient(self, x):
+        grad = np.zeros_like(x)
+        grad[-1] = self._c
+        return grad
+
+    def constraints(self, x):
+        return np.concatenate([self._matrix @ x[:-1], x[:-1] / self._unit - x[-1]])
+
+    def jacobianstructure(self):
+        return self._rows, self._cols
+
+    def jacobian(self, x):
+        return self._values
+
+
+def _per_muscle(value, default: float, what: str, n: int) -> np.ndarray:
+    """A scalar or n values (None: ``default``) as n finite floats."""
+    array = np.asarray(default if value is None else value, dtype=float)
+    if array.shape not in ((), (n,)):
+        raise ValueError(f"{what} must be a scalar or {n} values (one per muscle), got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{what} must be finite, got {array}")
+    return np.broadcast_to(array, (n,))
+
+
+def solve_static(model: StaticModel, criterion: str = "activation", p: float = 2.0, scale: float = 1.0,
+                 lower=None, upper=None, x0=None) -> StaticResult:
+    """Minimize ``criterion`` (one of :data:`CRITERIA`) subject to ``D F = M`` and
+    ``lower <= F / Fmax <= upper``, with IPOPT.
+
+    ``p`` is the exponent (>= 1; unused by minmax), ``scale`` the prescale c of ``poly``,
+    ``maxnorm``, ``minmax`` and ``activation`` (the ``-scaled`` names fix c = 10). ``lower`` and
+    ``upper`` are activation bounds per muscle or scalars (default 0 and 1, within [0, 1]); ``x0``
+    is the initial activation per muscle (default ``lower``, as OpenSim starts from zero
+    activation). Bad arguments and unreachable targets raise ValueError; an IPOPT failure does not
+    (see ``success`` and ``status_name``).
+    """
+    if criterion not in _CRITERIA:
+        raise ValueError(f"unknown criterion {criterion!r}; valid: {', '.join(CRITERIA)}")
+    spec = _CRITERIA[criterion]
+    if not (np.isfinite(p) and p >= 1.0):
+        raise ValueError(f"exponent p must be finite and >= 1, got {p}")
+    if not (np.isfinite(scale) and scale > 0.0):
+        raise ValueError(f"scale must be finite and > 0, got {scale}")
+    if spec.prescale is not None and scale != 1.0:
+        raise ValueError(f"criterion {criterion!r} fixes the prescale at {spec.prescale:g}; "
+                         f"use {criterion.removesuffix('-scaled')!r} with scale={scale:g} instead")
+    prescale = scale if spec.prescale is None else spec.prescale
+
+    n = model.n_muscles
+    a_min, a_max = _per_muscle(lower, 0.0, "lower", n), _per_muscle(upper, 1.0, "upper", n)
+    if np.any(a_min < 0) or np.any(a_max > 1) or np.any(a_min > a_max):
+        raise ValueError(f"activation bounds need 0 <= lower <= upper <= 1, got lower={a_min}, upper={a_max}")
+    if np.any(a_min > 0) or np.any(a_max < 1):
+        check_reachable(model.moment_arms, a_min * model.max_forces, a_max * model.max_forces,
+                        model.targets, model.name)
+    a0 = a_min if x0 is None else _per_muscle(x0, 0.0, "x0", n)
+
+    unit = model.max_forces if spec.force_variables else np.ones(n)
+    matrix = model.moment_arms * (model.max_forces / unit)
+    options = dict(IPOPT_OPTIONS, jac_c_constant="yes")
+    if spec.kind == "minmax":
+        problem = _MinmaxProblem(matrix, unit, prescale)
+        start = np.append(a0 * unit, a0.max())
+        x_lb, x_ub = np.append(a_min * unit, 0.0), np.append(a_max * unit, np.inf)
+        c_lb, c_ub = np.concatenate([model.targets, np.full(n, -np.inf)]), np.concatenate([model.targets, np.zeros(n)])
+        options.update(jac_d_constant="yes", grad_f_constant="yes")
+    else:
+        problem = _SmoothProblem(matrix, unit, p, prescale, root=spec.kind == "maxnorm")
+        start = a0 * unit
+        x_lb, x_ub = a_min * unit, a_max * unit
+        c_lb = c_ub = model.targets
+    result = solve_ipopt(problem, start, x_lb, x_ub, c_lb, c_ub, options)
+
+    activations = result.x[:n] / unit
+    forces = activations * model.max_forces
+    return StaticResult(
+        model=model.name, criterion=criterion, p=None if spec.kind == "minmax" else float(p),
+        prescale=prescale, forces=forces, activations=activations, moments=model.moment_arms @ forces,
+        targets=model.targets.copy(), objective=result.objective, status=result.status,
+        status_name=result.status_name, status_msg=result.status_msg, success=result.success,
+        n_iter=result.n_iter, wall_s=result.wall_s,
+    )

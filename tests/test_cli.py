@@ -1,0 +1,66 @@
+"""The simulate and bench commands, end to end through ``agents.cli.main``."""
+import json
+
+import numpy as np
+import pytest
+
+from agents.cli import main
+
+
+def test_simulate_writes_every_output(tmp_path):
+    out = tmp_path / "sim"
+    assert main(["simulate", "--constant", "0.2", "--out", str(out)]) == 0
+    for name in ("config.json", "result.json", "trajectory.csv", "trajectory.mot", "trajectory_controls.sto",
+                 "trajectory_states.sto", "trajectory_joints.png", "trajectory_excitations.png",
+                 "trajectory_lengths.png"):
+        assert (out / name).stat().st_size > 0, name
+    result = json.loads((out / "result.json").read_text())
+    assert result["model"] == "arm28" and result["n_rollouts"] == 1
+    assert set(result["constraints"]) >= {"hand_anterior", "elbow_hyperextension"}
+    mot = (out / "trajectory.mot").read_text().splitlines()
+    assert "inDegrees=yes" in mot and mot[mot.index("endheader") + 1].split("\t") == [
+        "time", "r_shoulder_elev", "r_elbow_flex"]
+    table = np.loadtxt(out / "trajectory.mot", skiprows=mot.index("endheader") + 2)
+    assert table.shape == (201, 3) and table[0, 2] == pytest.approx(20.0)
+
+
+def test_simulate_reads_its_own_controls_back(tmp_path):
+    first, second = tmp_path / "a", tmp_path / "b"
+    assert main(["simulate", "--constant", "0.3", "--model", "arm26", "--out", str(first)]) == 0
+    # The .sto of excitations it wrote is a valid input, and so is a CSV.
+    assert main(["simulate", "--model", "arm26", "--excitations", str(first / "trajectory_controls.sto"),
+                 "--out", str(second)]) == 0
+    a = json.loads((first / "result.json").read_text())
+    b = json.loads((second / "result.json").read_text())
+    assert a["objective_mps"] == pytest.approx(b["objective_mps"], abs=1e-9)
+    csv = tmp_path / "exc.csv"
+    muscles = ["TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA"]
+    csv.write_text("time," + ",".join(muscles) + "\n0," + ",".join(["0.3"] * 6) + "\n2," + ",".join(["0.3"] * 6) + "\n")
+    assert main(["simulate", "--model", "arm26", "--excitations", str(csv), "--out", str(tmp_path / "c")]) == 0
+    c = json.loads((tmp_path / "c" / "result.json").read_text())
+    assert c["objective_mps"] == pytest.approx(a["objective_mps"], abs=1e-9)
+
+
+@pytest.mark.parametrize("text, message", [("time,TRIlong\n0,0.1\n", "missing"),
+                                           ("time,TRIlong,TRIlat,TRImed,BIClong,BICshort,BRA,Foo\n", "unknown"),
+                                           ("t,a\n", "missing")])
+def test_simulate_rejects_bad_excitation_files(tmp_path, capsys, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    assert main(["simulate", "--model", "arm26", "--excitations", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_simulate_rejects_a_missing_file_and_bad_constant(tmp_path, capsys):
+    assert main(["simulate", "--excitations", str(tmp_path / "nope.csv"), "--out", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["simulate", "--constant", "1.5", "--out", str(tmp_path)]) == 2
+
+
+def test_bench_writes_its_figures(tmp_path):
+    assert main(["bench", "--batch", "4", "--repeats", "1", "--no-opensim", "--out", str(tmp_path)]) == 0
+    bench = json.loads((tmp_path / "bench.json").read_text())
+    for key in ("engine_rollouts_per_s", "bare_rollouts_per_s", "engine_vs_bare_ratio", "env_steps_per_s",
+                "opensim_rollout_s", "speedup_vs_opensim", "cores", "mujoco"):
+        assert key in bench, key
+    assert bench["engine_rollouts_per_s"] > 0 and 0 < bench["engine_vs_bare_ratio"] <= 1.5

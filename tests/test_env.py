@@ -1,0 +1,158 @@
+"""The Gymnasium environments: API checks, parity with the engine, rewards, options, bad input."""
+import inspect
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401 - registers the environments
+from envs.mjcf import HandLoad
+from envs.rollout import RolloutEngine
+from envs.toss_env import ArmTossEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("Arm28Toss-v0")
+    yield e
+    e.close()
+
+
+def _episode(env, actions, seed=0):
+    obs, _ = env.reset(seed=seed)
+    u = env.unwrapped
+    qpos, act, rewards = [u.data.qpos.copy()], [u.data.act.copy()], []
+    for a in actions:
+        obs, r, terminated, truncated, info = env.step(a)
+        qpos.append(u.data.qpos.copy())
+        act.append(u.data.act.copy())
+        rewards.append(r)
+    return np.array(qpos), np.array(act), np.array(rewards), terminated, truncated, info
+
+
+@pytest.mark.parametrize("env_id", ["Arm28Toss-v0", "Arm26Toss-v0"])
+def test_gymnasium_and_sb3_checks(env_id):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    e = gym.make(env_id, render_mode="rgb_array")
+    check_env(e.unwrapped, skip_render_check=False)
+    sb3_check_env(e.unwrapped, warn=False)
+    n = 8 if env_id.startswith("Arm28") else 6
+    assert e.action_space.shape == (n,) and e.observation_space.shape == (2 * 2 + n + 7,)
+    assert e.unwrapped.model.nu == e.unwrapped.model.na == n
+    e.close()
+
+
+def test_env_and_engine_give_the_same_trajectory(env):
+    task = env.unwrapped.task
+    actions = np.random.default_rng(7).uniform(0, 1, (task.n_controls, task.n_muscles))
+    qpos, act, _, _, _, info = _episode(env, actions)
+    r = RolloutEngine(task).simulate(actions)
+    np.testing.assert_allclose(qpos, r.q[0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(act[:, : task.n_muscles], r.activation[0], rtol=0, atol=1e-10)
+    assert info["objective_mps"] == pytest.approx(r.metrics.objective[0], abs=1e-10)
+    assert info["violation"] == pytest.approx(r.metrics.violation[0], abs=1e-10)
+
+
+def test_episode_terminates_at_T_with_the_documented_reward(env):
+    task = env.unwrapped.task
+    actions = np.random.default_rng(1).uniform(0, 1, (task.n_controls, task.n_muscles))
+    _, _, rewards, terminated, truncated, info = _episode(env, actions)
+    assert terminated and not truncated
+    assert np.all(rewards[:-1] == 0.0)
+    expected = info["objective_mps"] - env.unwrapped.penalty_weight * info["violation"]
+    assert rewards[-1] == pytest.approx(expected)
+    assert set(info) >= {"objective_mps", "constraints", "violation", "feasible", "failure"}
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(actions[0])
+
+
+def test_dense_reward_has_the_same_return():
+    dense = gym.make("Arm28Toss-v0", dense_reward=True)
+    task = dense.unwrapped.task
+    actions = np.random.default_rng(2).uniform(0, 1, (task.n_controls, task.n_muscles))
+    _, _, rewards, _, _, info = _episode(dense, actions)
+    assert np.count_nonzero(rewards[:-1]) > 100
+    expected = info["objective_mps"] - dense.unwrapped.penalty_weight * info["violation"]
+    assert rewards.sum() == pytest.approx(expected, abs=1e-9)
+
+
+def test_reset_is_deterministic_and_noise_is_seeded():
+    noisy = gym.make("Arm28Toss-v0", reset_noise_scale=0.01)
+    a, _ = noisy.reset(seed=5)
+    b, _ = noisy.reset(seed=5)
+    c, _ = noisy.reset(seed=6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    plain = gym.make("Arm28Toss-v0")
+    d, _ = plain.reset(seed=1)
+    e, _ = plain.reset(seed=2)
+    np.testing.assert_array_equal(d, e)  # noise 0: the static start, whatever the seed
+
+
+def test_observation_layout(env):
+    obs, _ = env.reset(seed=0)
+    task = env.unwrapped.task
+    np.testing.assert_allclose(obs[:2], task.start_pose, atol=1e-6)
+    np.testing.assert_allclose(obs[4:12], task.initial_activation, atol=1e-6)
+    assert obs[12] == pytest.approx(2.0)
+    np.testing.assert_allclose(obs[16:19], 0.0, atol=1e-6)
+    assert obs.dtype == np.float32
+
+
+@pytest.mark.parametrize("action, message", [
+    (np.zeros(7), "shape"), (np.full(8, np.nan), "NaN"), (np.full(8, np.inf), "NaN or inf")])
+def test_bad_actions_raise(env, action, message):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+
+
+def test_out_of_range_actions_are_clipped(env):
+    env.reset(seed=0)
+    a, *_ = env.step(np.full(8, 3.0))
+    env.reset(seed=0)
+    b, *_ = env.step(np.ones(8))
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(model="arm99"), "unknown model"), (dict(gravity=(0, 1)), "gravity"), (dict(gravity=np.nan), "gravity"),
+    (dict(hand_load={"kind": "rocket"}), "hand load kind"), (dict(hand_load={"heft": 1}), "unknown fields"),
+    (dict(control_dt=0.0013), "multiple of timestep"), (dict(penalty_weight=-1.0), "penalty_weight"),
+    (dict(render_mode="ansi"), "render_mode")])
+def test_bad_options_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make("Arm28Toss-v0", **kwargs)
+
+
+def test_options_reach_the_model():
+    moon = gym.make("Arm28Toss-v0", gravity=1.62, hand_load={"kind": "ball", "mass": 0.06, "radius": 0.035},
+                    control_dt=0.05)
+    u = moon.unwrapped
+    np.testing.assert_allclose(u.model.opt.gravity, [0.0, -1.62, 0.0])
+    assert u.model.body("load").mass[0] == pytest.approx(0.06)
+    assert u.task.n_controls == 40
+    assert u.task.task.hand_load == HandLoad(kind="ball", mass=0.06, radius=0.035)
+
+
+def test_render_returns_an_image():
+    e = gym.make("Arm28Toss-v0", render_mode="rgb_array", width=160, height=120)
+    e.reset(seed=0)
+    frame = e.render()
+    assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    e.close()
+
+
+def test_docstring_arguments_match_the_signature():
+    """The Arguments section gives each constructor default as the signature does (reacher's 0.1/1 lesson)."""
+    doc = ArmTossEnv.__doc__
+    section = doc.split("## Arguments", 1)[1].split("##", 1)[0]
+    for name, param in inspect.signature(ArmTossEnv.__init__).parameters.items():
+        if name == "self":
+            continue
+        if name in ("width", "height"):
+            assert f"({ArmTossEnv.__init__.__defaults__[-2]}, {ArmTossEnv.__init__.__defaults__[-1]})" in section
+            continue
+        assert f"``{name}`` ({param.default!r}" in section, name

@@ -1,0 +1,197 @@
+"""The generated MuJoCo models: structure, muscle mapping, moment-arm signs, stops, loads."""
+import mujoco
+import numpy as np
+import pytest
+
+from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model
+from envs.models import ARM26, ARM28, get_definition
+from envs.muscle import (ACTIVE_LMAX, ACTIVE_LMIN, PASSIVE_FPMAX, PASSIVE_LMAX, thelen_active_force_length,
+                         thelen_passive_force_length, thelen_to_mujoco)
+from envs.task import TossTask
+
+
+@pytest.mark.parametrize("definition, n", [(ARM28, 8), (ARM26, 6)])
+def test_model_counts_and_names(definition, n):
+    m = build_model(ModelOptions(model=definition.name))
+    assert (m.nq, m.nv, m.nu, m.na, m.ntendon) == (2, 2, n, n, n)
+    assert [m.actuator(i).name for i in range(m.nu)] == list(definition.muscle_names)
+    assert [m.joint(i).name for i in range(m.njnt)] == ["r_shoulder_elev", "r_elbow_flex"]
+    for name in ("hand_pos", "hand_vel", "wrist_pos", "wrist_vel"):
+        assert m.sensor(name).dim[0] == 3
+    humerus = m.body("r_humerus")
+    assert humerus.mass[0] == pytest.approx(1.864572)
+    np.testing.assert_allclose(humerus.ipos, [0, -0.180496, 0])
+    np.testing.assert_allclose(m.body("r_ulna_radius_hand").pos, [0.0061, -0.2904, -0.0123])
+
+
+def test_unknown_model_and_options_are_rejected():
+    with pytest.raises(ValueError, match="unknown model"):
+        get_definition("arm99")
+    with pytest.raises(ValueError, match="integrator"):
+        ModelOptions(integrator="leapfrog")
+    with pytest.raises(ValueError, match="timestep"):
+        ModelOptions(timestep=0.0)
+    with pytest.raises(ValueError, match="gravity"):
+        ModelOptions(gravity=(0.0, np.nan, 0.0))
+
+
+def test_thelen_mapping():
+    tri = ARM28.muscle("TRIlong")
+    mj = thelen_to_mujoco(tri, tausmooth=0.05)
+    assert mj.force == pytest.approx(798.52 * np.cos(0.20943951))
+    # Normalised length 1 at l = l_slack + l_opt: lengthrange is l_slack + l_opt * (0.5, 1.5).
+    assert mj.lengthrange == pytest.approx((0.143 + 0.5 * 0.134, 0.143 + 1.5 * 0.134))
+    # Force-velocity slope at zero velocity matched to Thelen's: 2 / vmax_mj = (1 + 1/Af) / vmax.
+    assert 2.0 / mj.gainprm[6] == pytest.approx((1 + 1 / 0.3) / 10.0)
+    assert mj.dynprm == (0.01, 0.04, 0.05)
+
+
+def _mujoco_curves(L):
+    """MuJoCo's own muscle curves, evaluated through a one-muscle model at lengths L."""
+    m = build_model()
+    d = mujoco.MjData(m)
+    i = m.actuator("BRA").id
+    lopt, lslack = 0.0858, 0.0535
+    active, passive = [], []
+    for x in L:
+        d.act[:] = 0.0
+        d.act[i] = 1.0
+        gain = mujoco.mju_muscleGain(lslack + lopt * x, 0.0, m.actuator_lengthrange[i], m.actuator_acc0[i],
+                                     m.actuator_gainprm[i][:9])
+        bias = mujoco.mju_muscleBias(lslack + lopt * x, m.actuator_lengthrange[i], m.actuator_acc0[i],
+                                     m.actuator_biasprm[i][:9])
+        active.append(-gain / m.actuator_gainprm[i][2])
+        passive.append(-bias / m.actuator_gainprm[i][2])
+    return np.array(active), np.array(passive)
+
+
+def test_force_length_curves_follow_thelen():
+    L = np.linspace(0.4, 1.6, 25)
+    active, passive = _mujoco_curves(L)
+    assert np.abs(active - thelen_active_force_length(L)).max() < 0.07
+    assert np.abs(passive - thelen_passive_force_length(L)).max() < 0.25
+    # MuJoCo's defaults (lmin 0.5, lmax 1.6) would be far off: our fit is not the default.
+    assert (ACTIVE_LMIN, ACTIVE_LMAX) != (0.5, 1.6) and (PASSIVE_LMAX, PASSIVE_FPMAX) != (1.6, 1.3)
+
+
+def _moment_arms(task, q):
+    m = task.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_fwdPosition(m, d)
+    moment = np.zeros((m.nu, m.nv))
+    mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+    return moment  # d(length)/dq: negative for a muscle that flexes the joint when it shortens
+
+
+@pytest.mark.parametrize("model", ["arm28", "arm26"])
+def test_moment_arms_have_anatomical_signs(model):
+    task = TossTask(model=model).compile()
+    shoulder, elbow = 0, 1
+    flexors, extensors = ("BIClong", "BICshort", "BRA"), ("TRIlong", "TRIlat", "TRImed")
+    lo_s, hi_s = task.ranges["r_shoulder_elev"]
+    lo_e, hi_e = task.ranges["r_elbow_flex"]
+    for qs in np.linspace(lo_s, hi_s, 7):
+        # From 0.2 rad: Arm28 has no wrap at the elbow, and there BRA's straight path passes
+        # behind the joint near full extension (test_bra_moment_arm_near_extension).
+        for qe in np.linspace(lo_e + 0.2, hi_e, 7):
+            r = -_moment_arms(task, [qs, qe])  # torque per newton of tension
+            for name in flexors:
+                assert r[task.muscles.index(name), elbow] > 0, (name, qs, qe)
+            for name in extensors:
+                assert r[task.muscles.index(name), elbow] < 0, (name, qs, qe)
+            if model == "arm28":
+                assert r[task.muscles.index("DeltAnt"), shoulder] > 0, ("DeltAnt", qs)
+                assert r[task.muscles.index("DeltPost"), shoulder] < 0, ("DeltPost", qs)
+
+
+def test_bra_moment_arm_near_extension(arm28):
+    """Arm28 (no elbow wrap surface) gives BRA a small extension moment arm below ~0.13 rad, as
+    OpenSim 4.6 does on Arm28_Optimize.osim: -0.0016377 m at elbow 0.05 rad, 0.0033250 m at 0.3."""
+    bra = arm28.muscles.index("BRA")
+    assert -_moment_arms(arm28, [0.0, 0.05])[bra, 1] == pytest.approx(-0.0016377, abs=2e-6)
+    assert -_moment_arms(arm28, [0.0, 0.3])[bra, 1] == pytest.approx(0.0033250, abs=2e-6)
+
+
+def test_joint_stop_has_the_reports_stiffness():
+    k = 222.0 * 180.0 / np.pi  # N m / rad
+    lower = np.radians(-5.0)
+    m = build_model(ModelOptions(gravity=(0.0, 0.0, 0.0), stops={"r_elbow_flex": JointStop(lower, 2.4, k, 47.6)}))
+
+    def penetration(torque):
+        d = mujoco.MjData(m)
+        d.qpos[:] = [0.5, lower]
+        d.act[:] = 0.01
+        for _ in range(3000):
+            d.qfrc_applied[1] = -torque
+            mujoco.mj_step(m, d)
+        return lower - d.qpos[1]
+
+    measured = 200.0 / (penetration(300.0) - penetration(100.0))
+    assert measured == pytest.approx(k, rel=0.01)
+
+
+def test_stops_are_outside_the_task_ranges(arm28):
+    m = arm28.model
+    for name, (lo, hi) in arm28.ranges.items():
+        j = m.joint(name)
+        assert j.limited[0]
+        np.testing.assert_allclose(j.range, [lo - np.radians(5), hi + np.radians(5)])
+    free = TossTask(joint_stops=False).compile().model
+    assert not free.jnt_limited.any()
+
+
+@pytest.mark.parametrize("bad", [dict(kind="rocket"), dict(kind="mass"), dict(kind="ball", mass=0.1),
+                                 dict(kind="spring", stiffness=-1.0), dict(kind="damper", direction=(0, 0, 0))])
+def test_bad_hand_loads_are_rejected(bad):
+    with pytest.raises(ValueError):
+        HandLoad(**bad)
+
+
+def _hand_torques(load: HandLoad, qvel=(0.0, 0.0)):
+    m = build_model(ModelOptions(hand_load=load))
+    d = mujoco.MjData(m)
+    d.qpos[:] = [np.pi / 2, 0.0]
+    d.qvel[:] = qvel
+    d.act[:] = 0.0
+    mujoco.mj_forward(m, d)
+    device = d.qfrc_actuator.copy() if load.is_device else np.zeros(2)
+    if load.is_device:
+        device -= _muscle_torque(m, d)
+    # Gravity compensation (the inertial load) is a passive force in MuJoCo, not part of the bias.
+    return d.qfrc_bias - d.qfrc_passive, device
+
+
+def _muscle_torque(m, d):
+    moment = np.zeros((m.nu, m.nv))
+    mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+    return moment[:-1].T @ d.actuator_force[:-1]
+
+
+def test_hand_loads_act_as_described():
+    bias_none, _ = _hand_torques(HandLoad())
+    bias_mass, _ = _hand_torques(HandLoad(kind="mass", mass=2.0))
+    bias_inertial, _ = _hand_torques(HandLoad(kind="inertial", mass=2.0))
+    # Arm horizontal (shoulder 90 deg, elbow straight): a 2-kg weight at the wrist adds
+    # m g x to the shoulder's gravity torque; the weightless (inertial) mass adds nothing.
+    wrist_x = 0.0061 - 0.0011 + 0.2904 + 0.23559  # lever arm along the horizontal arm, approx
+    assert bias_mass[0] - bias_none[0] == pytest.approx(2.0 * 9.80665 * wrist_x, rel=0.05)
+    np.testing.assert_allclose(bias_inertial, bias_none, atol=1e-9)
+    _, force = _hand_torques(HandLoad(kind="constant_force", force=20.0))
+    assert force[0] == pytest.approx(-20.0 * wrist_x, rel=0.05)  # pulls the raised arm down
+    _, damper = _hand_torques(HandLoad(kind="damper", damping=10.0), qvel=(1.0, 0.0))
+    assert damper[0] < 0  # resists the motion
+    _, damper_rest = _hand_torques(HandLoad(kind="damper", damping=10.0))
+    np.testing.assert_allclose(damper_rest, 0.0, atol=1e-12)
+
+
+def test_spring_load_is_relaxed_in_the_start_pose():
+    spring = TossTask(hand_load=HandLoad(kind="spring", stiffness=500.0)).compile()
+    d = mujoco.MjData(spring.model)
+    d.qpos[:] = spring.start_pose
+    mujoco.mj_forward(spring.model, d)
+    assert d.actuator_force[-1] == pytest.approx(0.0, abs=1e-6)  # anchor written to 10 digits
+    d.qpos[0] += 0.3  # raise the arm: the spring pulls it back down (force along -y, torque < 0)
+    mujoco.mj_forward(spring.model, d)
+    assert d.actuator_force[-1] > 1.0
+    assert (d.qfrc_actuator - _muscle_torque(spring.model, d))[0] < -0.1
