@@ -36,8 +36,20 @@ class StudyModel:
     split_muscle: str | None
 
 
-MODELS: dict[str, StudyModel] = {"leg": StudyModel(build=lambda: LEG, split_muscle="Vast")}
-"""``--model`` choices; the arm models are added here."""
+def _arm_at_start_pose(model: str) -> StaticModel:
+    """The arm's muscles against gravity at the toss's start pose (moment arms and force capacity
+    from the MuJoCo model, ``CompiledTask.static_pose_problem``)."""
+    from envs.task import TossTask
+
+    return TossTask(model=model).compile().static_pose_problem()
+
+
+MODELS: dict[str, StudyModel] = {
+    "leg": StudyModel(build=lambda: LEG, split_muscle="Vast"),
+    "arm28": StudyModel(build=lambda: _arm_at_start_pose("arm28"), split_muscle=None),
+    "arm26": StudyModel(build=lambda: _arm_at_start_pose("arm26"), split_muscle=None),
+}
+"""``--model`` choices."""
 
 TABLE1_P = 2.0
 REPORT_TABLE1 = {

@@ -174,9 +174,26 @@ def test_cli_writes_tables_and_plots(tmp_path, capsys):
     assert "Table 1 poly baseline" in capsys.readouterr().out
 
 
+def test_cli_solves_the_arm_at_its_start_pose(tmp_path):
+    """The arm's static pose (the toss's initial activations) through the same solver and command."""
+    from envs.task import TossTask
+
+    assert cli.main(["static-opt", "--model", "arm28", "--criterion", "activation", "--p", "2",
+                     "--trials", "0", "--out", str(tmp_path)]) == 0
+    row = read_csv(tmp_path / "activations.csv")[0]
+    assert row["status"] == "Solve_Succeeded"
+    task = TossTask().compile()
+    # Bounds differ (the toss floors activation at 0.01), so compare muscle by muscle loosely only
+    # where the toss's floor is inactive: the extensors that hold the pose.
+    for name in ("TRIlong", "TRIlat", "TRImed"):
+        ours = task.initial_activation[task.muscles.index(name)]
+        key = next(k for k in row if k.startswith(name))
+        assert float(row[key]) == pytest.approx(ours, abs=0.011), name
+
+
 def test_cli_rejects_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        cli.main(["static-opt", "--model", "arm28", "--out", str(tmp_path)])
-    assert "invalid choice: 'arm28'" in capsys.readouterr().err
+        cli.main(["static-opt", "--model", "arm99", "--out", str(tmp_path)])
+    assert "invalid choice: 'arm99'" in capsys.readouterr().err
     assert cli.main(["static-opt", "--trials", "-1", "--out", str(tmp_path)]) == 2
     assert "--trials must be >= 0" in capsys.readouterr().err
