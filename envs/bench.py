@@ -1,5 +1,8 @@
 """``predkin bench``: speed figures, printed and written to ``bench.json`` (not timed tests).
 
+Suite ``collocation``: the report's pendulum by direct collocation (analytic and MuJoCo-numeric
+derivatives, T = 1 and 3 s; ``optim.pendulum.bench_pendulum``).
+
 Suite ``engine`` (default): 2-s toss rollouts per second through the engine on all cores; the same
 model stepped by bare ``mujoco.rollout`` with precomputed controls into preallocated buffers (the
 limit on this machine); their ratio; environment steps per second; and, where opensim is
@@ -14,7 +17,7 @@ import time
 
 import numpy as np
 
-SUITES = ("engine",)
+SUITES = ("engine", "collocation")
 
 
 def register(subparsers):
@@ -120,7 +123,12 @@ def _bench_opensim(task, excitation, engine_rollouts_per_s) -> dict:
 def run(args) -> int:
     from envs.records import write_json
 
-    result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+    if args.suite == "engine":
+        result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+    else:
+        from optim.pendulum import bench_pendulum
+
+        result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
     path = write_json(f"{args.out}/bench.json", result)
     width = max(len(k) for k in result)
     for key, value in result.items():
