@@ -245,13 +245,18 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
     <flag contact="disable"/>
   </option>
   <visual>
-    <global offwidth="640" offheight="480"/>
+    <global offwidth="1280" offheight="960"/>
   </visual>
-  <statistic center="0 -0.1 0.17" extent="0.8"/>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.95 0.96 0.98" rgb2="0.75 0.8 0.88" width="64" height="64"/>
+  </asset>
+  <statistic center="0.1 0 0.17" extent="0.8"/>
   <worldbody>
-    <light pos="0.8 0.5 1.5" dir="-0.5 -0.3 -1" directional="true"/>
-    <camera name="side" pos="0.25 -0.05 1.6" xyaxes="1 0 0 0 1 0" fovy="45"/>
-    <geom name="torso" type="box" pos="-0.1 -0.15 0.05" size="0.08 0.2 0.12" contype="0" conaffinity="0" rgba="0.7 0.7 0.75 0.5"/>
+    <light pos="0.5 0.8 2" dir="-0.2 -0.3 -1" directional="true" diffuse="0.8 0.8 0.8"/>
+    <!-- Sagittal view from the right (+z, lateral): x anterior to the right, y up. -->
+    <camera name="side" pos="0.15 0.0 2.0" xyaxes="1 0 0 0 1 0" fovy="40"/>
+    <!-- The torso; its front face is the plane x = 0 that the hand must end in front of. -->
+    <geom name="torso" type="box" pos="-0.09 -0.15 0.0" size="0.09 0.25 0.12" contype="0" conaffinity="0" rgba="0.55 0.6 0.7 0.6"/>
 {chr(10).join(ground)}
 {body_xml("ground", "    ")}
   </worldbody>
