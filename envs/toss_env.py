@@ -132,7 +132,7 @@ class ArmTossEnv(gym.Env):
         mujoco.mj_forward(self.model, d)
         self._step, self._failure = 0, None
         self._q_path[0, 0] = d.qpos
-        self._last_potential = self._potential()
+        self._last_potential = 0.0  # at rest in the start pose: no velocity, no violation
         return self._obs(), {}
 
     def step(self, action):
@@ -157,14 +157,16 @@ class ArmTossEnv(gym.Env):
         if self._failure is not None:
             reward = -self.failure_penalty
             info = {"objective_mps": None, "feasible": False, "failure": self._failure}
-        elif done:
+        elif done or self.dense_reward:
+            # The potential: objective-point vertical velocity minus weighted violation so far.
             metrics = self._metrics()
-            info = metrics.record(0)
-            reward = float(metrics.objective[0] - self.penalty_weight * metrics.violation[0])
-            if self.dense_reward:
-                reward = self._dense_increment(metrics)
+            potential = float(metrics.objective[0] - self.penalty_weight * metrics.violation[0])
+            reward = potential - self._last_potential if self.dense_reward else potential
+            self._last_potential = potential
+            if done:
+                info = metrics.record(0)
         else:
-            reward = self._dense_increment(None) if self.dense_reward else 0.0
+            reward = 0.0
         if self.render_mode == "rgb_array":
             self.render()
         return self._obs(), reward, done, False, info
@@ -196,19 +198,6 @@ class ArmTossEnv(gym.Env):
         vel = np.empty(6)
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._point, vel, 0)
         return self.task.metrics(self._q_path[:, :k], d.site_xpos[self._point][None], vel[3:][None])
-
-    def _potential(self) -> float:
-        """Objective point's vertical velocity minus the weighted running violation so far."""
-        if self._step == 0:
-            return 0.0
-        m = self._metrics()
-        return float(m.objective[0] - self.penalty_weight * m.violation[0])
-
-    def _dense_increment(self, final_metrics) -> float:
-        potential = self._potential() if final_metrics is None else float(
-            final_metrics.objective[0] - self.penalty_weight * final_metrics.violation[0])
-        reward, self._last_potential = potential - self._last_potential, potential
-        return reward
 
     def _check_failure(self):
         d = self.data
