@@ -15,6 +15,7 @@ COMMANDS = (
     "envs.bench",
     "optim.collocate_cli",
     "optim.static_study",
+    "envs.validate_opensim",
 )
 
 

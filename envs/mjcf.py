@@ -217,9 +217,11 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
         for i in range(2, len(muscle.path) + 1):
             path += wraps_after.get(i - 1, [])
             path.append(f'<site site="{muscle.name}_p{i}"/>')
-        tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1">'
-                       + "".join(path) + "</spatial>")
         mj = thelen_to_mujoco(muscle, options.tausmooth)
+        # The tendon's spring (beyond a dead band) is the stiff part of the passive force-length.
+        tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1" '
+                       f'stiffness="{mj.tendon_stiffness:.10g}" springlength="0 {mj.tendon_springlength:.10g}">'
+                       + "".join(path) + "</spatial>")
         actuators.append(
             f'<general name="{muscle.name}" tendon="{muscle.name}" dyntype="muscle" gaintype="muscle" '
             f'biastype="muscle" dynprm="{_vec(mj.dynprm)}" gainprm="{_vec(mj.gainprm)}" '

@@ -13,12 +13,16 @@ The mapping, per muscle:
 - Active force-length: Thelen's Gaussian ``exp(-(L - 1)^2 / KshapeActive)``; MuJoCo's piecewise
   quadratic bump on ``[lmin, lmax]`` is least-squares fitted to it over ``L`` in [0, 2]
   (MuJoCo's defaults 0.5/1.6 are far narrower, pitfall a).
-- Passive force-length: Thelen's ``(exp(KshapePassive (L - 1) / FmaxMuscleStrain) - 1) /
-  (exp(KshapePassive) - 1)``; MuJoCo's quadratic-then-linear curve with its own ``lmax`` and
-  ``fpmax`` (the bias parameters are separate from the gain parameters in a ``general``
-  actuator) fitted over ``L`` in [1, 1.6], where Thelen's curve reaches Fmax. Beyond 1.6 Thelen's
-  curve grows exponentially and MuJoCo's linearly: the deltoids reach such lengths only near the
-  ends of the shoulder range.
+- Passive force-length: Thelen's fibre curve ``(exp(KshapePassive (L_f - 1) / FmaxMuscleStrain) -
+  1) / (exp(KshapePassive) - 1)`` acts in series with Thelen's compliant tendon, which stretches
+  under the passive force; as a function of the rigid-tendon length ``L`` the series element is
+  far softer than the fibre curve alone beyond ``L = 1.5`` (e.g. DeltPost at ``L = 2``: 8.3 Fmax,
+  not 14.6). :func:`series_passive_force_length` solves that equilibrium, and per muscle it is
+  least-squares fitted (relative error, ``L`` in [1, 2]) by MuJoCo's quadratic-then-linear passive
+  curve (the bias parameters of a ``general`` actuator, separate from the gain's, ``lmax = 3``, its
+  own ``fpmax``) plus a linear spring on the tendon beyond a fitted length (MuJoCo's tendon
+  ``stiffness`` with a ``springlength`` dead band): three numbers per muscle, 10 to 15 % RMS
+  relative error where one MuJoCo curve alone is off by a factor of 2 at ``L = 1.25`` and 5 at 2.
 - Force-velocity: at zero velocity Thelen's slope is ``(1 + 1/Af) / vmax`` (per optimal length per
   second) and MuJoCo's ``2 / vmax``; we match the slope (pitfall b), ``vmax_mj = 2 vmax / (1 +
   1/Af)`` (4.6 for vmax = 10, Af = 0.3), and the eccentric plateau ``fvmax = Flen``.
@@ -34,6 +38,7 @@ the exact curve shapes above, and Thelen's linear extrapolation of the force-vel
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -42,20 +47,23 @@ from envs.models import Muscle
 # Least-squares fits of MuJoCo's curves to Thelen's (KshapeActive = 0.5, KshapePassive = 4,
 # FmaxMuscleStrain = 0.6, the values of every muscle of both models); see module docstring.
 ACTIVE_LMIN, ACTIVE_LMAX = -0.2246, 2.2246
-PASSIVE_LMAX, PASSIVE_FPMAX = 2.2272, 1.6059
+PASSIVE_LMAX = 3.0  # MuJoCo's passive curve: quadratic on [1, 2], then linear
 LENGTH_RANGE = (0.5, 1.5)  # MuJoCo's `range`: a convention once lengthrange is explicit
 MIN_ACTIVATION = 0.01
 
 
 @dataclass(frozen=True)
 class MujocoMuscle:
-    """The parameters of one MuJoCo ``general`` muscle actuator."""
+    """The parameters of one MuJoCo ``general`` muscle actuator and of its tendon's passive spring."""
 
     force: float
     lengthrange: tuple[float, float]
     gainprm: tuple[float, ...]
     biasprm: tuple[float, ...]
     dynprm: tuple[float, float, float]
+    tendon_stiffness: float
+    """N/m, acting beyond ``tendon_springlength``."""
+    tendon_springlength: float
 
 
 def thelen_to_mujoco(muscle: Muscle, tausmooth: float) -> MujocoMuscle:
@@ -66,11 +74,62 @@ def thelen_to_mujoco(muscle: Muscle, tausmooth: float) -> MujocoMuscle:
     lopt, lslack = muscle.optimal_fiber_length, muscle.tendon_slack_length
     lengthrange = (lslack + lopt * LENGTH_RANGE[0], lslack + lopt * LENGTH_RANGE[1])
     vmax = 2.0 * muscle.max_contraction_velocity / (1.0 + 1.0 / muscle.af)
+    fpmax, spring_start, spring_slope = fit_passive(lslack / lopt, muscle.fmax_tendon_strain)
     # fpmax is unused by the gain but must be positive to compile.
-    gainprm = (*LENGTH_RANGE, force, 1.0, ACTIVE_LMIN, ACTIVE_LMAX, vmax, PASSIVE_FPMAX, muscle.flen)
-    biasprm = (*LENGTH_RANGE, force, 1.0, ACTIVE_LMIN, PASSIVE_LMAX, vmax, PASSIVE_FPMAX, muscle.flen)
+    gainprm = (*LENGTH_RANGE, force, 1.0, ACTIVE_LMIN, ACTIVE_LMAX, vmax, fpmax, muscle.flen)
+    biasprm = (*LENGTH_RANGE, force, 1.0, ACTIVE_LMIN, PASSIVE_LMAX, vmax, fpmax, muscle.flen)
     dynprm = (muscle.activation_time_constant, muscle.deactivation_time_constant, tausmooth)
-    return MujocoMuscle(force, lengthrange, gainprm, biasprm, dynprm)
+    return MujocoMuscle(force, lengthrange, gainprm, biasprm, dynprm,
+                        tendon_stiffness=spring_slope * force / lopt, tendon_springlength=lslack + lopt * spring_start)
+
+
+def mujoco_passive_force_length(L, fpmax: float, spring_start: float, spring_slope: float):
+    """MuJoCo's passive curve (lmax = PASSIVE_LMAX) plus the tendon spring, in units of F0."""
+    L = np.asarray(L, dtype=float)
+    b = 0.5 * (1.0 + PASSIVE_LMAX)
+    x = (L - 1.0) / (b - 1.0)
+    curve = np.where(L <= 1.0, 0.0, np.where(L <= b, 0.5 * fpmax * x * x, fpmax * (0.5 + (L - b) / (b - 1.0))))
+    return curve + np.where(L > spring_start, spring_slope * (L - spring_start), 0.0)
+
+
+def thelen_tendon_force(strain, fmax_tendon_strain: float = 0.033):
+    """Thelen 2003's tendon force-strain curve (exponential toe, then linear), in units of Fmax."""
+    strain = np.asarray(strain, dtype=float)
+    toe_strain, k_toe, f_toe = 0.609 * fmax_tendon_strain, 3.0, 0.33
+    k_lin = 1.712 / fmax_tendon_strain
+    toe = f_toe / (np.exp(k_toe) - 1.0) * (np.exp(k_toe * strain / toe_strain) - 1.0)
+    return np.where(strain <= 0.0, 0.0, np.where(strain < toe_strain, toe, k_lin * (strain - toe_strain) + f_toe))
+
+
+def series_passive_force_length(L, slack_ratio: float, fmax_tendon_strain: float = 0.033):
+    """Passive force (units of Fmax) of Thelen's fibre in series with its tendon, against the
+    rigid-tendon normalised length ``L = (l_MT - l_slack) / l_opt`` (pennation neglected).
+
+    Equilibrium: tendon strain ``e`` with ``F_tendon(e) = F_passive(L - slack_ratio * e)``, where
+    ``slack_ratio = l_slack / l_opt``; solved by bisection (the difference rises with ``e``).
+    """
+    L = np.asarray(L, dtype=float)
+    lo, hi = np.zeros_like(L), np.maximum(L - 1.0, 0.0) / slack_ratio + 1e-12
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = thelen_tendon_force(mid, fmax_tendon_strain) > thelen_passive_force_length(L - slack_ratio * mid)
+        hi, lo = np.where(above, mid, hi), np.where(above, lo, mid)
+    return thelen_passive_force_length(L - slack_ratio * 0.5 * (lo + hi))
+
+
+@lru_cache(maxsize=None)
+def fit_passive(slack_ratio: float, fmax_tendon_strain: float) -> tuple[float, float, float]:
+    """(fpmax, spring start L, spring slope per unit L) fitted to the series passive curve."""
+    from scipy.optimize import least_squares
+
+    L = np.linspace(1.0, 2.0, 101)
+    target = series_passive_force_length(L, slack_ratio, fmax_tendon_strain)
+
+    def residual(p):
+        return (mujoco_passive_force_length(L, *p) - target) / (target + 0.05)
+
+    fit = least_squares(residual, x0=(2.8, 1.57, 8.0), bounds=([0.01, 1.0, 0.0], [20.0, 2.0, 100.0]))
+    return tuple(float(v) for v in fit.x)
 
 
 def thelen_active_force_length(L):

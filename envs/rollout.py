@@ -68,7 +68,7 @@ class Rollouts:
     qdot: np.ndarray
     activation: np.ndarray
     tendon_length: np.ndarray
-    muscle_force: np.ndarray  # N, tension positive
+    muscle_force: np.ndarray  # N, tension (actuator plus tendon spring)
     hand_pos: np.ndarray
     hand_vel: np.ndarray
     wrist_pos: np.ndarray
@@ -98,6 +98,9 @@ class RolloutEngine:
         self._joint_vel_sensors = [m.sensor(f"{c}_vel").adr[0] for c in task.coordinates]
         self._length_sensors = [m.sensor(f"{mu}_length").adr[0] for mu in task.muscles]
         self._force_sensors = [m.sensor(f"{mu}_force").adr[0] for mu in task.muscles]
+        tendons = [m.tendon(mu).id for mu in task.muscles]
+        self._spring_k = m.tendon_stiffness[tendons]
+        self._spring_start = m.tendon_lengthspring[tendons, 1]
         self.n_steps = task.n_controls * task.n_substeps + 1  # + 1: sensors at exactly T
 
     def controls(self, excitations: np.ndarray) -> np.ndarray:
@@ -144,6 +147,9 @@ class RolloutEngine:
         idx = np.arange(t.n_controls + 1) * t.n_substeps
         at = sens[:, idx]
         act_rows = np.concatenate([state0[:, None, s["act"]], state[:, idx[1:] - 1, s["act"]]], axis=1)
+        # Muscle tension: the actuator's force plus the tendon spring's (the stiff passive part).
+        length = at[:, :, self._length_sensors]
+        spring = self._spring_k * np.maximum(0.0, length - self._spring_start)
         point = "hand" if t.task.objective_point == "hand" else "wrist"
         metrics = t.metrics(q_path, at[:, -1, self._sensor[f"{point}_pos"]],
                             at[:, -1, self._sensor[f"{point}_vel"]], failure)
@@ -151,7 +157,7 @@ class RolloutEngine:
             times=t.control_times.copy(), excitation=exc,
             q=at[:, :, self._joint_sensors], qdot=at[:, :, self._joint_vel_sensors],
             activation=act_rows[:, :, : t.n_muscles],
-            tendon_length=at[:, :, self._length_sensors], muscle_force=-at[:, :, self._force_sensors],
+            tendon_length=length, muscle_force=-at[:, :, self._force_sensors] + spring,
             hand_pos=at[:, :, self._sensor["hand_pos"]], hand_vel=at[:, :, self._sensor["hand_vel"]],
             wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
             metrics=metrics)

@@ -231,7 +231,14 @@ class CompiledTask:
         if not result.success:
             raise ValueError(f"the muscles cannot hold the start pose statically ({result.status}); "
                              "a lighter load or another pose is needed")
-        return np.clip(result.activations, MIN_ACTIVATION, 1.0)
+        # IPOPT meets the torques to its tolerance (~1e-5 N m); the start must be at rest exactly,
+        # so remove the residual with the least-norm change of the muscles not at a bound.
+        a = np.clip(result.activations, MIN_ACTIVATION, 1.0)
+        torque_per_activation = problem.moment_arms * problem.max_forces
+        free = (a > MIN_ACTIVATION + 1e-6) & (a < 1.0 - 1e-6)
+        residual = torque_per_activation @ a - problem.targets
+        a[free] -= np.linalg.lstsq(torque_per_activation[:, free], residual, rcond=None)[0]
+        return a
 
     def _initial_state(self) -> np.ndarray:
         data = mujoco.MjData(self.model)

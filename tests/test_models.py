@@ -5,7 +5,7 @@ import pytest
 
 from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model
 from envs.models import ARM26, ARM28, get_definition
-from envs.muscle import (ACTIVE_LMAX, ACTIVE_LMIN, PASSIVE_FPMAX, PASSIVE_LMAX, thelen_active_force_length,
+from envs.muscle import (ACTIVE_LMAX, ACTIVE_LMIN, series_passive_force_length, thelen_active_force_length,
                          thelen_passive_force_length, thelen_to_mujoco)
 from envs.task import TossTask
 
@@ -46,32 +46,36 @@ def test_thelen_mapping():
     assert mj.dynprm == (0.01, 0.04, 0.05)
 
 
-def _mujoco_curves(L):
-    """MuJoCo's own muscle curves, evaluated through a one-muscle model at lengths L."""
+def _mujoco_curves(name, L):
+    """MuJoCo's active and passive (muscle bias plus tendon spring) curves of one muscle, in F0."""
     m = build_model()
-    d = mujoco.MjData(m)
-    i = m.actuator("BRA").id
-    lopt, lslack = 0.0858, 0.0535
-    active, passive = [], []
-    for x in L:
-        d.act[:] = 0.0
-        d.act[i] = 1.0
-        gain = mujoco.mju_muscleGain(lslack + lopt * x, 0.0, m.actuator_lengthrange[i], m.actuator_acc0[i],
-                                     m.actuator_gainprm[i][:9])
-        bias = mujoco.mju_muscleBias(lslack + lopt * x, m.actuator_lengthrange[i], m.actuator_acc0[i],
-                                     m.actuator_biasprm[i][:9])
-        active.append(-gain / m.actuator_gainprm[i][2])
-        passive.append(-bias / m.actuator_gainprm[i][2])
-    return np.array(active), np.array(passive)
+    i = m.actuator(name).id
+    muscle = ARM28.muscle(name)
+    lengths = muscle.tendon_slack_length + muscle.optimal_fiber_length * np.asarray(L)
+    f0 = m.actuator_gainprm[i][2]
+    active = np.array([-mujoco.mju_muscleGain(x, 0.0, m.actuator_lengthrange[i], m.actuator_acc0[i],
+                                              m.actuator_gainprm[i][:9]) for x in lengths]) / f0
+    bias = np.array([-mujoco.mju_muscleBias(x, m.actuator_lengthrange[i], m.actuator_acc0[i],
+                                            m.actuator_biasprm[i][:9]) for x in lengths]) / f0
+    t = m.tendon(name).id
+    spring = m.tendon_stiffness[t] * np.maximum(0.0, lengths - m.tendon_lengthspring[t, 1]) / f0
+    return active, bias + spring
 
 
-def test_force_length_curves_follow_thelen():
+@pytest.mark.parametrize("name", ["BRA", "BIClong", "DeltPost"])
+def test_force_length_curves_follow_thelen(name):
     L = np.linspace(0.4, 1.6, 25)
-    active, passive = _mujoco_curves(L)
+    active, _ = _mujoco_curves(name, L)
     assert np.abs(active - thelen_active_force_length(L)).max() < 0.07
-    assert np.abs(passive - thelen_passive_force_length(L)).max() < 0.25
-    # MuJoCo's defaults (lmin 0.5, lmax 1.6) would be far off: our fit is not the default.
-    assert (ACTIVE_LMIN, ACTIVE_LMAX) != (0.5, 1.6) and (PASSIVE_LMAX, PASSIVE_FPMAX) != (1.6, 1.3)
+    assert (ACTIVE_LMIN, ACTIVE_LMAX) != (0.5, 1.6)  # MuJoCo's defaults are far narrower
+    # Passive: Thelen's fibre in series with its compliant tendon; measured worst 30 % (L = 1.55, 2.0).
+    muscle = ARM28.muscle(name)
+    L = np.linspace(1.2, 2.0, 17)
+    _, passive = _mujoco_curves(name, L)
+    target = series_passive_force_length(L, muscle.tendon_slack_length / muscle.optimal_fiber_length)
+    assert np.abs(passive / target - 1).max() < 0.35
+    # ... and far closer to it than the fibre curve alone (rigid tendon) beyond 1.6.
+    assert thelen_passive_force_length(2.0) > 1.5 * target[-1]
 
 
 def _moment_arms(task, q):

@@ -1,0 +1,131 @@
+"""The OpenSim model built from our definition, and MuJoCo's agreement with it (needs opensim).
+
+Tolerances are the values measured on this machine (OpenSim 4.6, MuJoCo 4.0.1) with headroom; each
+test states the measured value.
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from envs.validate_opensim import Case
+
+opensim_test = pytest.mark.opensim
+
+# Path length, MuJoCo tendon vs OpenSim path, on a 25 x 25 grid of the coordinate ranges (mm).
+# Muscles without wraps are the same polyline in both (measured < 1e-12 mm). With wraps the MuJoCo
+# cylinders stand in for OpenSim's ellipsoids; measured maxima: Arm28 DeltAnt 0.86, DeltPost 1.71;
+# Arm26 TRIlong 2.76, BIClong 3.07, BRA 0.024, TRIlat/TRImed 0.002 (the TRI cylinder is kept).
+PATH_TOLERANCE_MM = {
+    "arm28": {"DeltAnt": 1.2, "DeltPost": 2.5},
+    "arm26": {"TRIlong": 4.0, "BIClong": 4.5, "BRA": 0.05, "TRIlat": 0.01, "TRImed": 0.01},
+}
+EXACT_MM = 1e-9
+
+
+def test_cases_parse_and_reject():
+    assert [Case.parse(c).name for c in ("static", "const:0.20", "ramp:1", "random:3")] == \
+        ["static", "const:0.2", "ramp:1", "random:3"]
+    for bad in ("const", "const:1.5", "random:-1", "random:0.5", "ramp:x", "spline:1", "static:1"):
+        with pytest.raises(ValueError):
+            Case.parse(bad)
+
+
+def test_product_imports_without_opensim():
+    """opensim is optional: the modules and the CLI parser import without it, and the command
+    reports the missing package as a clear error (exit 2), not a traceback."""
+    code = ("import sys; sys.modules['opensim'] = None\n"
+            "import envs.opensim_model, envs.validate_opensim\n"
+            "from agents.cli import main\n"
+            "sys.exit(main(['validate-opensim', '--model', 'arm28', '--cases', 'static', '--out', sys.argv[1]]))\n")
+    proc = subprocess.run([sys.executable, "-c", code, "unused"], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    assert "needs the optional opensim package" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def osim():
+    return pytest.importorskip("opensim")
+
+
+@opensim_test
+@pytest.mark.parametrize("model", ["arm28", "arm26"])
+def test_generated_model_follows_definition(osim, model, request):
+    from envs.opensim_model import build_opensim_model
+
+    task = request.getfixturevalue(model)
+    d = task.definition
+    m = build_opensim_model(d, stops=d.stops)
+    m.initSystem()
+    for b in d.bodies:
+        body = m.getBodySet().get(b.name)
+        assert body.getMass() == b.mass
+        np.testing.assert_array_equal(body.getMassCenter().to_numpy(), b.com)
+    for j in d.joints:
+        c = m.getCoordinateSet().get(j.name)
+        assert (c.getDefaultValue(), c.getRangeMin(), c.getRangeMax()) == (j.default, *j.range)
+    for spec in d.muscles:
+        mu = osim.Thelen2003Muscle.safeDownCast(m.getMuscles().get(spec.name))
+        assert (mu.get_max_isometric_force(), mu.get_optimal_fiber_length(), mu.get_tendon_slack_length(),
+                mu.get_pennation_angle_at_optimal(), mu.get_FmaxTendonStrain(), mu.get_ignore_tendon_compliance()) == \
+            (spec.max_isometric_force, spec.optimal_fiber_length, spec.tendon_slack_length, spec.pennation_angle,
+             spec.fmax_tendon_strain, False)
+        wraps = mu.getGeometryPath().getWrapSet()
+        assert [wraps.get(i).getWrapObjectName() for i in range(wraps.getSize())] == [w.wrap for w in spec.wraps]
+    stops = [f for f in (m.getForceSet().get(i) for i in range(m.getForceSet().getSize()))
+             if f.getConcreteClassName() == "CoordinateLimitForce"]
+    assert len(stops) == len(d.stops)
+
+
+@opensim_test
+@pytest.mark.parametrize("model", ["arm28", "arm26"])
+def test_path_lengths_match_mujoco_tendons(osim, model, request):
+    from envs.validate_opensim import path_check
+
+    result = path_check(request.getfixturevalue(model), n_grid=25)
+    for name, r in result["muscles"].items():
+        assert r["length_max_mm"] <= PATH_TOLERANCE_MM[model].get(name, EXACT_MM), (name, r)
+
+
+@opensim_test
+@pytest.mark.parametrize("model, case, shoulder, elbow", [
+    # Measured RMS joint-angle errors (deg) over the 2-s movement, MuJoCo's rigid-tendon mapping
+    # against OpenSim's compliant Thelen muscles (envs.validate_opensim). Bounds: 1.5 x measured.
+    ("arm28", "random:0", 5.05, 0.50),
+    ("arm26", "ramp:0.3", 1.45, 1.25),
+])
+def test_forward_comparison(osim, model, case, shoulder, elbow):
+    from envs.rollout import RolloutEngine
+    from envs.task import TossTask
+    from envs.validate_opensim import compare_case
+
+    task = TossTask(model=model).compile()
+    engine = RolloutEngine(task, nthread=1)
+    try:
+        result, mj, os_run = compare_case(task, engine, Case.parse(case), timing_repeats=1)
+    finally:
+        engine.close()
+    np.testing.assert_allclose(os_run.q[0], task.start_pose, atol=1e-12)
+    np.testing.assert_allclose(os_run.activation[0], task.initial_activation, atol=1e-12)
+    assert os_run.times.shape == mj.times.shape and np.all(os_run.times == mj.times)
+    assert result.rms_deg["r_shoulder_elev"] <= 1.5 * shoulder
+    assert result.rms_deg["r_elbow_flex"] <= 1.5 * elbow
+    assert result.rms_activation <= 1.5 * 0.0024
+    assert result.opensim_wall_s > 0 and result.mujoco_wall_s > 0
+
+
+@opensim_test
+def test_cli_writes_summary(osim, tmp_path):
+    from agents.cli import main
+
+    out = tmp_path / "v"
+    assert main(["validate-opensim", "--model", "arm28", "--cases", "const:0.2", "static", "--grid", "4",
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [c["case"] for c in summary["cases"]] == ["const:0.2", "static"]
+    assert set(summary["cases"][0]["rms_deg"]) == {"r_shoulder_elev", "r_elbow_flex"}
+    assert summary["static"]["arm28"]["paths"]["length_max_mm"] < 2.5
+    assert len((out / "summary.csv").read_text().splitlines()) == 1 + 2 * 2
+    assert (out / "arm28_const_0.2_joints.png").stat().st_size > 0
