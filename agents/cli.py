@@ -15,7 +15,12 @@ COMMANDS = (
     "envs.bench",
     "optim.collocate_cli",
     "optim.static_study",
+    "agents.train",
+    "agents.evaluate",
     "envs.validate_opensim",
+    "optim.optimize_cli",
+    "optim.fd_study",
+    "agents.render_cli",
 )
 
 

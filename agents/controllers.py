@@ -1,0 +1,109 @@
+"""Controller kinds beyond learned policies, for ``predkin evaluate``, ``render`` and ``compare``.
+
+- ``params``: a run folder (or its ``result.json``) whose record holds a spline parameter vector
+  (IPOPT, SLSQP, CMA-ES, PSO, the spline-constrained collocation reference); the task comes from
+  the folder's ``config.json``, the number of knots from the vector's length.
+- ``trajectory``: a run folder with ``trajectory.csv`` and ``config.json`` but no parameters (e.g.
+  the free-excitation collocation reference): its excitation columns, as applied.
+- ``excitations``: a CSV (``time`` plus one column per muscle, OpenSim names) or an OpenSim
+  controls ``.sto``; the model is the one whose muscles the columns name.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from agents.evaluate import Controller, Loader, register_loader
+from envs.models import MODELS
+from envs.task import TossTask
+
+
+def _record_path(path: Path) -> Path:
+    return path / "result.json" if path.is_dir() else path
+
+
+def _task_of(folder: Path) -> TossTask:
+    config = folder / "config.json"
+    if not config.exists():
+        raise FileNotFoundError(f"{folder}: no config.json to say which task this run solved")
+    return TossTask.from_dict(json.loads(config.read_text())["task"])
+
+
+def _has_params(path: Path) -> bool:
+    record = _record_path(path)
+    if record.name != "result.json" or not record.exists():
+        return False
+    return json.loads(record.read_text()).get("params") is not None
+
+
+def _tiled(excitations: np.ndarray):
+    return lambda episodes, seed: np.repeat(excitations[None], episodes, axis=0)
+
+
+def _load_params(path: Path) -> Controller:
+    from optim.spline import SplineParameterization
+
+    record_path = _record_path(path)
+    record = json.loads(record_path.read_text())
+    task = _task_of(record_path.parent)
+    compiled = task.compile()
+    params = np.asarray(record["params"], dtype=float)
+    if params.size % compiled.n_muscles:
+        raise ValueError(f"{record_path}: {params.size} parameters do not divide among {compiled.n_muscles} muscles")
+    spline = SplineParameterization(compiled, n_knots=params.size // compiled.n_muscles + 1)
+    return Controller(kind="params", method=record["method"], task=task, source=str(path),
+                      excitations=_tiled(spline.excitations(params)[0]), seed=record.get("seed"),
+                      n_rollouts=int(record.get("n_rollouts") or 0), wall_s=float(record.get("wall_s") or 0.0),
+                      extra={"n_knots": spline.n_knots})
+
+
+def _is_trajectory_run(path: Path) -> bool:
+    return path.is_dir() and (path / "trajectory.csv").exists() and (path / "config.json").exists()
+
+
+def _load_trajectory(path: Path) -> Controller:
+    task = _task_of(path)
+    compiled = task.compile()
+    with open(path / "trajectory.csv") as f:
+        header = f.readline().strip().split(",")
+    table = np.loadtxt(path / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    try:
+        columns = [header.index(f"{m}_excitation") for m in compiled.muscles]
+    except ValueError:
+        raise ValueError(f"{path}/trajectory.csv has no excitation column for every muscle") from None
+    if table.shape[0] != compiled.n_controls + 1:
+        raise ValueError(f"{path}/trajectory.csv has {table.shape[0]} rows, the task {compiled.n_controls + 1}")
+    record = json.loads((path / "result.json").read_text()) if (path / "result.json").exists() else {}
+    return Controller(kind="trajectory", method=record.get("method", path.name), task=task, source=str(path),
+                      excitations=_tiled(table[:-1, columns]), seed=record.get("seed"),
+                      n_rollouts=int(record.get("n_rollouts") or 0), wall_s=float(record.get("wall_s") or 0.0))
+
+
+def _is_excitation_file(path: Path) -> bool:
+    return path.is_file() and path.suffix in (".csv", ".sto") and path.name != "trajectory.csv"
+
+
+def _load_excitations(path: Path) -> Controller:
+    from envs.trajectory import read_excitations
+
+    text = path.read_text().splitlines()
+    header = set(text[0].replace(",", " ").split()) if path.suffix == ".csv" else set(
+        text[next(k for k, line in enumerate(text) if line.strip() == "endheader") + 1].split())
+    model = next((name for name, d in MODELS.items() if set(d.muscle_names) == header - {"time"}), None)
+    if model is None:
+        raise ValueError(f"{path}: its columns {sorted(header)} name the muscles of no model "
+                         f"({ {n: list(d.muscle_names) for n, d in MODELS.items()} })")
+    task = TossTask(model=model)
+    excitations = read_excitations(path, task.compile())
+    return Controller(kind="excitations", method="excitations", task=task, source=str(path),
+                      excitations=_tiled(excitations))
+
+
+register_loader(Loader("params", "a run folder or result.json holding a spline parameter vector", _has_params,
+                       _load_params))
+register_loader(Loader("trajectory", "a run folder with trajectory.csv and config.json", _is_trajectory_run,
+                       _load_trajectory))
+register_loader(Loader("excitations", "a CSV (time + one column per muscle) or an OpenSim controls .sto",
+                       _is_excitation_file, _load_excitations))

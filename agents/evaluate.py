@@ -1,0 +1,249 @@
+"""``predkin evaluate``: a controller rolled out through the rollout engine, in the one result record.
+
+    predkin evaluate runs/ppo --episodes 3 --out runs/ppo/evaluate
+
+A controller is anything that yields 10-ms excitation series for a task. A *loader* turns a path
+into a :class:`Controller`; loaders sit in a registry (:data:`LOADERS`) and :func:`find_loader`
+takes the first whose ``matches(path)`` holds, or the one named by ``--kind``. The metrics never
+come from a controller's own simulation: its excitations are replayed through
+:class:`envs.rollout.RolloutEngine`, so a policy, a spline parameter vector or a collocation
+solution are measured by the same engine as every optimizer. With ``--episodes`` > 1 the record
+holds the worst episode (they differ only if the controller is not deterministic under its seed).
+
+Kinds: ``sb3``, a ``predkin train`` run folder (its ``best_model``, else ``model``) or an SB3
+snapshot ``<stem>.zip`` beside ``<stem>.json`` and ``<stem>.vecnormalize.pkl``. Another module adds a
+kind with :func:`register_loader` and is listed in :data:`LOADER_MODULES` so the command imports it.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from envs.task import TossTask
+
+if TYPE_CHECKING:
+    from envs.rollout import Rollouts
+    from envs.task import CompiledTask
+    from optim.record import RunResult
+
+
+@dataclass
+class Controller:
+    """A loaded controller: what it is, where it came from, and its excitations."""
+
+    kind: str
+    """The loader that made it ('sb3', ...)."""
+    method: str
+    """Method name of the result record ('ppo', 'sac', 'cmaes', ...)."""
+    task: TossTask
+    """The task it controls; the engine is compiled from it."""
+    excitations: Callable[[int, int], np.ndarray]
+    """(episodes, seed) -> (episodes, n_controls, n_muscles) excitations, deterministic under the seed."""
+    source: str
+    """The path it was loaded from."""
+    seed: int | None = None
+    """Seed of the run that made it."""
+    n_rollouts: int = 0
+    """Rollouts or environment episodes spent making it (training episodes for a learned policy)."""
+    wall_s: float = 0.0
+    """Wall time spent making it (s)."""
+    extra: dict = field(default_factory=dict)
+    """Loader-specific facts, copied into the result's ``extra``."""
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate_controller` returns."""
+
+    result: "RunResult"
+    """The record of the reported (worst) episode."""
+    rollouts: "Rollouts"
+    """Every episode, as simulated by the engine."""
+    task: "CompiledTask"
+    """The compiled task they were simulated on."""
+    index: int
+    """Which rollout the record reports."""
+
+
+@dataclass(frozen=True)
+class Loader:
+    """One kind of controller file."""
+
+    kind: str
+    """Name, as given to ``--kind``."""
+    description: str
+    """One line for ``--help`` and error messages."""
+    matches: Callable[[Path], bool]
+    """Whether a path holds this kind."""
+    load: Callable[[Path], Controller]
+    """Path -> controller; raises ValueError or FileNotFoundError."""
+
+
+LOADERS: dict[str, Loader] = {}
+"""Registered kinds, in the order :func:`find_loader` tries them."""
+LOADER_MODULES: tuple[str, ...] = ("agents.controllers",)
+"""Modules imported before a lookup, each registering its kinds (the comparison adds its loaders here)."""
+
+
+def register_loader(loader: Loader) -> Loader:
+    if loader.kind in LOADERS:
+        raise ValueError(f"a controller loader of kind {loader.kind!r} is already registered")
+    LOADERS[loader.kind] = loader
+    return loader
+
+
+def find_loader(path: str | Path, kind: str | None = None) -> Loader:
+    for module in LOADER_MODULES:
+        importlib.import_module(module)
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"controller {path} does not exist")
+    known = "; ".join(f"{k}: {v.description}" for k, v in LOADERS.items())
+    if kind is not None:
+        if kind not in LOADERS:
+            raise ValueError(f"unknown controller kind {kind!r}; known kinds: {known}")
+        return LOADERS[kind]
+    for loader in LOADERS.values():
+        if loader.matches(path):
+            return loader
+    raise ValueError(f"{path} is not a controller of any known kind ({known})")
+
+
+def load_controller(path: str | Path, kind: str | None = None) -> Controller:
+    return find_loader(path, kind).load(Path(path))
+
+
+def evaluate_controller(controller: Controller, episodes: int = 1, seed: int = 0) -> Evaluation:
+    """Replay ``episodes`` excitation series of ``controller`` through the engine.
+
+    The record holds the worst episode; ``n_rollouts`` and ``wall_s`` are what making the
+    controller cost (for a learned policy: its training episodes and time).
+    """
+    from agents.train import rank
+    from envs.rollout import RolloutEngine
+    from optim.record import RunResult
+
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    task = controller.task.compile()
+    start = time.perf_counter()
+    excitations = controller.excitations(episodes, seed)
+    engine = RolloutEngine(task)
+    try:
+        rollouts = engine.simulate(excitations)
+    finally:
+        engine.close()
+    records = [rollouts.metrics.record(i) for i in range(len(rollouts))]
+    worst = min(range(len(records)), key=lambda i: rank(records[i]))
+    extra = {"kind": controller.kind, "source": controller.source, "eval_episodes": episodes, "eval_seed": seed,
+             "eval_wall_s": time.perf_counter() - start,
+             "episode_objectives_mps": [r["objective_mps"] for r in records],
+             "episode_feasible": [r["feasible"] for r in records], **controller.extra}
+    result = RunResult.from_rollout(controller.method, task, rollouts, i=worst, seed=controller.seed,
+                                    n_rollouts=controller.n_rollouts, wall_s=controller.wall_s,
+                                    status="evaluated", extra=extra)
+    return Evaluation(result, rollouts, task, worst)
+
+
+def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
+             kind: str | None = None):
+    """Load, evaluate and write ``result.json``, the trajectory and plots into ``out`` -> RunResult."""
+    from optim.record import write_config, write_run
+
+    controller = load_controller(path, kind)
+    evaluation = evaluate_controller(controller, episodes, seed)
+    out = Path(out) if out is not None else default_out(Path(path))
+    write_config(out, "evaluate", evaluation.task, {"source": str(path), "kind": controller.kind,
+                                                     "episodes": episodes, "seed": seed})
+    write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
+    return evaluation.result
+
+
+def default_out(path: Path) -> Path:
+    return path / "evaluate" if path.is_dir() else path.parent / f"{path.stem}_evaluate"
+
+
+# ------------------------------------------------------------------------------------------------
+# Kind 'sb3': a predkin train run folder or snapshot
+# ------------------------------------------------------------------------------------------------
+def _sb3_stem(path: Path) -> Path | None:
+    """The snapshot stem a path names: a run folder's best_model (else model), or <stem>.zip itself."""
+    if path.is_dir():
+        return next((path / name for name in ("best_model", "model")
+                     if (path / f"{name}.zip").exists() and (path / f"{name}.json").exists()), None)
+    if path.suffix == ".zip" and path.with_suffix(".json").exists():
+        return path.with_suffix("")
+    return None
+
+
+def _load_sb3(path: Path) -> Controller:
+    from agents.train import algorithm_class, make_eval_env, read_snapshot_meta, run_policy
+
+    stem = _sb3_stem(path)
+    if stem is None:
+        raise FileNotFoundError(f"{path}: no SB3 snapshot (a run folder with best_model.zip and best_model.json, "
+                                "or <stem>.zip beside <stem>.json)")
+    meta = read_snapshot_meta(stem)
+    vecnormalize = Path(f"{stem}.vecnormalize.pkl")
+    if not vecnormalize.exists():
+        raise FileNotFoundError(f"{vecnormalize} is missing: the policy's observation statistics are saved there")
+    cls = algorithm_class(meta["algo"])
+
+    def excitations(episodes: int, seed: int) -> np.ndarray:
+        from stable_baselines3.common.utils import set_random_seed
+
+        set_random_seed(seed)
+        venv = make_eval_env(meta, vecnormalize)
+        venv.seed(seed)
+        try:
+            model = cls.load(f"{stem}.zip", device="cpu")
+            series, _ = run_policy(model, venv, episodes)
+        finally:
+            venv.close()
+        return series
+
+    # A run folder's cost is its whole training (model.json, written at the end), not the steps up to the best snapshot.
+    final = stem.parent / "model.json"
+    run = json.loads(final.read_text()) if path.is_dir() and final.exists() else meta
+    return Controller(kind="sb3", method=meta["algo"], task=TossTask.from_dict(meta["task"]), excitations=excitations,
+                      source=str(stem), seed=meta["seed"], n_rollouts=run["episodes"], wall_s=run["wall_s"],
+                      extra={"env_id": meta["env_id"], "action_repeat": meta["action_repeat"],
+                             "snapshot_timesteps": meta["num_timesteps"], "snapshot_episodes": meta["episodes"],
+                             "training_timesteps": run["num_timesteps"], "training_evaluation": meta.get("evaluation")})
+
+
+register_loader(Loader("sb3", "a predkin train run folder, or an SB3 snapshot <stem>.zip beside <stem>.json",
+                       matches=lambda p: _sb3_stem(p) is not None, load=_load_sb3))
+
+
+# ------------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------------
+def register(subparsers):
+    import argparse
+
+    p = subparsers.add_parser("evaluate", help="roll a controller out through the engine; result record, trajectory, plots",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("controller", metavar="RUN_OR_MODEL", help="run folder or controller file")
+    p.add_argument("--episodes", type=int, default=1, help="deterministic episodes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the evaluation (default 0)")
+    p.add_argument("--kind", default=None, help=f"controller kind (default: detected; known: {', '.join(LOADERS)})")
+    p.add_argument("--out", default=None, help="output folder (default RUN/evaluate or <model>_evaluate)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind)
+    out = args.out or default_out(Path(args.controller))
+    violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
+    print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "
+          f"feasible {result.feasible}" + (f" (violated: {', '.join(violated)})" if violated else ""))
+    print(f"  made with {result.n_rollouts} rollouts/episodes in {result.wall_s:.0f} s; wrote {out}/result.json, trajectory, plots")
+    return 0

@@ -1,0 +1,657 @@
+"""``predkin train``: Stable-Baselines3 PPO or SAC on the toss, one script read top to bottom.
+
+    predkin train --algo ppo --env Arm28Toss-v0 --timesteps 1000000 --seed 0 --out runs/ppo
+
+Hyperparameters come per algorithm and environment from ``agents/configs/<algo>.yaml``
+(rl-baselines3-zoo style; ``--config FILE`` replaces the file; an unknown key or a wrong type is an
+error). Timesteps are *decision* steps of the wrapper below, each of which holds its excitation for
+``action_repeat`` 10-ms control intervals; ``n_rollouts`` of the result counts whole 2-s episodes.
+
+## Making the toss learnable without changing it
+- ``HoldAction`` holds each decision for k control intervals (k = 5: 50 ms, 40 decisions per
+  episode). The policy is still a 10-ms excitation series of the same task: evaluation replays
+  the 200 excitations it applied through the rollout engine.
+- Actions in [-1, 1] map to excitations piecewise linearly, -1 -> 0, 0 -> the static activations
+  that hold the start pose, 1 -> 1 (``action_centre: static``; 'mid' is (a + 1) / 2). The start
+  pose is a fine balance: 0.01 more excitation on every muscle throws the elbow into its stop.
+- The environment's dense reward (potential-based: the return of every trajectory equals the
+  sparse ``objective - penalty_weight * violation``) with gamma = 1, so the optimum is unchanged;
+  ``penalty_weight`` 50 rather than 10, so that violating is never worth its gain.
+- VecNormalize: observations normalised; rewards only scaled by a running return std (never
+  shifted). Its statistics are saved beside every model and loaded at evaluation with
+  ``training=False, norm_reward=False``.
+The deterministic score can drop sharply between evaluations, so the best evaluated snapshot
+(feasible first, then objective) is kept and is what the run reports.
+
+What was tried (PPO 64x64, seed 0, 4 envs, deterministic objective after 100k decision steps):
+hold 50 ms, centre 0.5, initial std 0.61, weight 10: 1.67 m/s, infeasible all along (elbow
+hyperextended into its stop from the first step); hold 100 ms: faster early (0.75 vs 0.38 at
+30k), same violation; centre static: the violation moved to the elbow's upper stop (0.09 rad)
+and stayed; sparse reward: no better (0.44; 1.69 best at 150k), though 1.5x cheaper per step;
+512 instead of 2048 decisions per update: 1.35; weight 50 or 200 with std 0.61: still
+infeasible; initial std 0.14 (``log_std_init: -2``): 2.32, faster, but pressed into the upper
+stop; std 0.14 with centre 0.5: 0.12, hyperextended. Std 0.14, centre static and weight 50
+together (the packaged config): feasible from 60k steps, 1.23 m/s at 100k, 3.05 at 150k.
+
+## Run folder (``optim.record``)
+``config.json`` (task and options, before training), ``result.json`` (the best snapshot replayed
+through ``RolloutEngine``; method ``ppo``/``sac``), ``history.csv``/``convergence.png`` (best
+feasible objective against training episodes), the best trajectory and plots,
+``learning_curve.csv``/``.png`` (deterministic evaluation against decision steps), ``best_model.*``
+and ``model.*`` snapshots (``.zip`` policy, ``.vecnormalize.pkl``, ``.json`` metadata),
+``checkpoints/step_<N>.*`` for ``--resume`` and ``tb/`` TensorBoard logs.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import inspect
+import json
+import time
+import typing
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+if typing.TYPE_CHECKING:
+    from optim.record import RunResult
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+ALGOS = ("ppo", "sac")
+
+
+def check_algo(algo: str) -> str:
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
+    return algo
+
+
+def algorithm_class(algo: str):
+    """The SB3 class of ``algo`` ('ppo' or 'sac')."""
+    import stable_baselines3
+
+    check_algo(algo)
+    return getattr(stable_baselines3, algo.upper())
+
+
+# ------------------------------------------------------------------------------------------------
+# Options: the command line, and one section of a YAML config, both strict
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class TrainOptions:
+    """One training run (the command line of ``predkin train``)."""
+
+    algo: str
+    """'ppo' or 'sac'."""
+    env: str = "Arm28Toss-v0"
+    """Gymnasium id (``import envs`` registers Arm28Toss-v0 and Arm26Toss-v0)."""
+    timesteps: int | None = None
+    """Total decision steps to train for (None: the config's ``n_timesteps``); with ``resume``, the
+    total including the steps already done."""
+    seed: int = 0
+    """Seed of the algorithm, the networks and the environments."""
+    out: str | None = None
+    """Run folder (None: ``runs/<algo>``)."""
+    config: str | None = None
+    """YAML file replacing ``agents/configs/<algo>.yaml``."""
+    resume: bool = False
+    """Continue from the last checkpoint in ``out/checkpoints``."""
+    n_envs: int | None = None
+    """Parallel environments (None: the config's); more than one runs them in subprocesses."""
+    eval_freq: int | None = None
+    """Decision steps between deterministic evaluations (None: the config's)."""
+    progress_bar: bool = True
+    """Show a tqdm progress bar."""
+
+    def __post_init__(self):
+        check_algo(self.algo)
+        for name in ("timesteps", "n_envs", "eval_freq"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.out is None:
+            self.out = f"runs/{self.algo}"
+
+
+@dataclass
+class RLConfig:
+    """One algorithm's settings for one environment: a section of ``agents/configs/<algo>.yaml``.
+
+    Keys that are not fields here are keyword arguments of the SB3 algorithm (``hyperparams``).
+    """
+
+    hyperparams: dict = field(default_factory=dict)
+    """Keyword arguments of the SB3 algorithm (learning_rate, n_steps, gamma, ...)."""
+    n_timesteps: int = 1_000_000
+    """Default training budget in decision steps."""
+    action_repeat: int = 5
+    """Control intervals each decision is held for (a divisor of the episode's 200)."""
+    action_centre: str = "static"
+    """Excitation at action 0: 'static' (the activations that hold the start pose) or 'mid' (0.5)."""
+    env_kwargs: dict = field(default_factory=dict)
+    """Options of ``gymnasium.make`` (dense_reward, penalty_weight, ...)."""
+    n_envs: int = 4
+    """Parallel training environments."""
+    normalize: dict = field(default_factory=lambda: {"norm_obs": True, "norm_reward": True})
+    """VecNormalize options (norm_obs, norm_reward, clip_obs, clip_reward, epsilon); its gamma is the algorithm's."""
+    eval_freq: int = 10_000
+    """Decision steps between deterministic evaluations."""
+    n_eval_episodes: int = 1
+    """Episodes per evaluation (the start is deterministic, so one suffices)."""
+    checkpoint_freq: int = 50_000
+    """Decision steps between checkpoints."""
+    policy: str = "MlpPolicy"
+    """SB3 policy name."""
+    policy_kwargs: dict = field(default_factory=dict)
+    """Policy options (net_arch, log_std_init, activation_fn as 'tanh'/'relu'/'elu', ...)."""
+
+
+_YAML_TYPES = (bool, int, float, str, list, tuple, dict, type(None))
+ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "LeakyReLU"}
+RESERVED = {"policy", "env", "seed", "tensorboard_log", "verbose", "device", "policy_kwargs", "_init_setup_model"}
+NORMALIZE_KEYS = {"norm_obs", "norm_reward", "clip_obs", "clip_reward", "epsilon"}
+ACTION_CENTRES = ("static", "mid")
+
+
+def _check_type(where: str, key: str, value, annotation):
+    """``value`` must be one of the plain types in ``annotation`` (an int is a float; a list may be a tuple)."""
+    if annotation is inspect.Parameter.empty:  # untyped (the env's gravity, hand_load): the receiver checks it
+        return value
+    options = typing.get_args(annotation) or (annotation,)
+    allowed = [typing.get_origin(a) or a for a in options]
+    allowed = [a for a in allowed if a in _YAML_TYPES]
+    if not allowed:
+        raise ValueError(f"{where}: {key} cannot be set from a config file")
+    if isinstance(value, list) and tuple in allowed and list not in allowed:
+        value = tuple(value)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not any((t is float and number) or (isinstance(value, t) and not (t is int and isinstance(value, bool)))
+               for t in allowed):
+        names = " or ".join("null" if t is type(None) else t.__name__ for t in allowed)
+        hint = " (YAML reads 3e-4 as a string: write 3.0e-4)" if isinstance(value, str) and float in allowed else ""
+        raise ValueError(f"{where}: {key} must be {names}, got {type(value).__name__} {value!r}{hint}")
+    return value
+
+
+def _check_keys(where: str, given: dict, signature_of, skip=()) -> dict:
+    """Keys of ``given`` against the parameters of ``signature_of``, with their annotated types."""
+    params = {k: p for k, p in inspect.signature(signature_of, eval_str=True).parameters.items() if k not in skip}
+    unknown = sorted(set(given) - set(params))
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; known: {sorted(params)}")
+    return {k: _check_type(where, k, v, params[k].annotation) for k, v in given.items()}
+
+
+def parse_config(algo: str, section: dict, where: str) -> RLConfig:
+    """Validate one env section of a config file; every problem raises ValueError naming the key."""
+    from envs.toss_env import ArmTossEnv
+
+    if not isinstance(section, dict):
+        raise ValueError(f"{where}: expected a mapping of options, got {type(section).__name__}")
+    cls = algorithm_class(algo)
+    hints = typing.get_type_hints(RLConfig)
+    own = {k: _check_type(where, k, v, hints[k]) for k, v in section.items() if k in hints and k != "hyperparams"}
+    rest = {k: v for k, v in section.items() if k not in own}
+    reserved = sorted(set(rest) & RESERVED)
+    if reserved or "hyperparams" in rest:
+        raise ValueError(f"{where}: {reserved or ['hyperparams']} are set by predkin train, not by the config")
+    config = RLConfig(hyperparams=_check_keys(where, rest, cls.__init__, skip={"self"} | RESERVED), **own)
+    for name in ("n_timesteps", "action_repeat", "n_envs", "eval_freq", "n_eval_episodes", "checkpoint_freq"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"{where}: {name} must be >= 1, got {getattr(config, name)}")
+    if config.action_centre not in ACTION_CENTRES:
+        raise ValueError(f"{where}: action_centre must be one of {ACTION_CENTRES}, got {config.action_centre!r}")
+    gamma = config.hyperparams.get("gamma", 0.99)
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"{where}: gamma must be in [0, 1], got {gamma}")
+    _check_keys(f"{where} env_kwargs", config.env_kwargs, ArmTossEnv.__init__, skip={"self", "task"})
+    unknown = sorted(set(config.normalize) - NORMALIZE_KEYS)
+    if unknown:
+        raise ValueError(f"{where} normalize: unknown keys {unknown}; known: {sorted(NORMALIZE_KEYS)}")
+    if config.policy not in cls.policy_aliases:
+        raise ValueError(f"{where}: policy must be one of {sorted(cls.policy_aliases)}, got {config.policy!r}")
+    kwargs = dict(config.policy_kwargs)
+    activation = kwargs.pop("activation_fn", None)
+    if activation is not None and activation not in ACTIVATIONS:
+        raise ValueError(f"{where} policy_kwargs: activation_fn must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    _check_keys(f"{where} policy_kwargs", kwargs, cls.policy_aliases[config.policy].__init__,
+                skip={"self", "observation_space", "action_space", "lr_schedule", "activation_fn"})
+    return config
+
+
+def load_config(algo: str, env_id: str, path: str | Path | None = None) -> RLConfig:
+    """The section ``env_id`` of ``path`` (default ``agents/configs/<algo>.yaml``)."""
+    import yaml
+
+    path = Path(path) if path is not None else CONFIG_DIR / f"{check_algo(algo)}.yaml"
+    if not path.exists():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: not valid YAML ({err})") from None
+    if not isinstance(data, dict) or env_id not in data:
+        have = sorted(data) if isinstance(data, dict) else []
+        raise ValueError(f"{path}: no section for {env_id!r} (sections: {have})")
+    return parse_config(algo, data[env_id], f"{path} [{env_id}]")
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment: hold each decision for k control intervals, actions in [-1, 1]
+# ------------------------------------------------------------------------------------------------
+class HoldAction(gym.Wrapper):
+    """Holds each action for ``k`` control intervals; actions in [-1, 1] become excitations in [0, 1].
+
+    The map is linear on each side of 0: -1 -> 0, 0 -> ``centre``, 1 -> 1 (``centre`` 0.5 makes it
+    (a + 1) / 2; the static activations make a fresh policy hold the start pose). The wrapped env
+    still steps every ``control_dt``; rewards of the k steps are summed (gamma = 1 within a
+    decision). At the episode's end ``info['excitations']`` holds the (n_controls, n) excitations
+    applied, padded with the last one if a numerical failure ended it early (the engine fails the
+    same way when they are replayed).
+    """
+
+    def __init__(self, env: gym.Env, k: int, centre: str = "static"):
+        super().__init__(env)
+        task = env.unwrapped.task
+        self.n_controls = task.n_controls
+        if k < 1 or self.n_controls % k:
+            raise ValueError(f"action_repeat must divide the episode's {self.n_controls} control intervals, got {k}")
+        if centre not in ACTION_CENTRES:
+            raise ValueError(f"action centre must be one of {ACTION_CENTRES}, got {centre!r}")
+        self.k = k
+        self.centre = task.initial_activation.copy() if centre == "static" else np.full(task.n_muscles, 0.5)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(task.n_muscles,), dtype=np.float32)
+        self._applied: list[np.ndarray] = []
+
+    def excitation(self, action) -> np.ndarray:
+        a, c = np.clip(np.asarray(action, dtype=float), -1.0, 1.0), self.centre
+        return np.where(a >= 0.0, c + a * (1.0 - c), c * (1.0 + a))
+
+    def reset(self, **kwargs):
+        self._applied = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        excitation = self.excitation(action)
+        total = 0.0
+        for _ in range(self.k):
+            obs, reward, terminated, truncated, info = self.env.step(excitation)
+            self._applied.append(excitation)
+            total += reward
+            if terminated or truncated:
+                series = np.array(self._applied)
+                pad = np.repeat(series[-1:], self.n_controls - len(series), axis=0)
+                info = {**info, "excitations": np.vstack([series, pad])}
+                break
+        return obs, total, terminated, truncated, info
+
+
+def make_env(env_id: str, env_kwargs: dict, action_repeat: int, action_centre: str) -> gym.Env:
+    """One training or evaluation environment: the registered env, held actions, episode statistics."""
+    from stable_baselines3.common.monitor import Monitor
+
+    import envs  # noqa: F401  (registers the toss environments, also inside subprocesses)
+
+    try:
+        env = gym.make(env_id, **env_kwargs)
+    except TypeError as err:  # an env option of the wrong kind
+        raise ValueError(f"env_kwargs for {env_id}: {err}") from None
+    return Monitor(HoldAction(env, action_repeat, action_centre))
+
+
+def make_vec_env(env_id: str, config: RLConfig, n_envs: int):
+    """``n_envs`` environments; in subprocesses (one per env) when there is more than one."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    thunk = functools.partial(make_env, env_id, config.env_kwargs, config.action_repeat, config.action_centre)
+    return SubprocVecEnv([thunk] * n_envs) if n_envs > 1 else DummyVecEnv([thunk])
+
+
+# ------------------------------------------------------------------------------------------------
+# Snapshots: <stem>.zip (policy), <stem>.vecnormalize.pkl, <stem>.json (what it is and how far it got)
+# ------------------------------------------------------------------------------------------------
+def save_snapshot(model, stem: Path, meta: dict, replay_buffer: bool = False) -> Path:
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    model.save(f"{stem}.zip")
+    model.get_vec_normalize_env().save(f"{stem}.vecnormalize.pkl")
+    if replay_buffer and hasattr(model, "replay_buffer"):
+        model.save_replay_buffer(f"{stem}.replay.pkl")
+    Path(f"{stem}.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return stem
+
+
+def read_snapshot_meta(stem: Path) -> dict:
+    path = Path(f"{stem}.json")
+    if not path.exists() or not Path(f"{stem}.zip").exists():
+        raise FileNotFoundError(f"no SB3 snapshot at {stem} (.zip and .json)")
+    return json.loads(path.read_text())
+
+
+def make_eval_env(meta: dict, vecnormalize: str | Path | None, normalize: dict | None = None):
+    """One deterministic evaluation env with the run's wrappers and frozen VecNormalize statistics."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = DummyVecEnv([functools.partial(make_env, meta["env_id"], meta["env_kwargs"], meta["action_repeat"],
+                                          meta["action_centre"])])
+    if vecnormalize is not None:
+        venv = VecNormalize.load(str(vecnormalize), venv)
+    else:
+        venv = VecNormalize(venv, **(normalize or {}))
+    venv.training, venv.norm_reward = False, False
+    return venv
+
+
+def run_policy(model, venv, episodes: int) -> tuple[np.ndarray, list[dict]]:
+    """Deterministic episodes in a one-env VecEnv: the (episodes, n_controls, n) excitations applied, final infos."""
+    series, infos = [], []
+    obs = venv.reset()
+    while len(series) < episodes:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, dones, step_infos = venv.step(action)
+        if dones[0]:  # the VecEnv has already reset; the episode's record is in its last info
+            series.append(step_infos[0]["excitations"])
+            infos.append(step_infos[0])
+    return np.stack(series), infos
+
+
+# ------------------------------------------------------------------------------------------------
+# Learning curve: deterministic evaluations against decision steps
+# ------------------------------------------------------------------------------------------------
+CURVE_COLUMNS = ("timesteps", "control_steps", "episodes", "wall_s", "objective_mps", "violation", "feasible",
+                 "best_feasible_mps")
+
+
+def rank(row: dict) -> tuple:
+    """Order of evaluations: feasible first, then objective; infeasible ones by objective - 10 * violation."""
+    if row["feasible"]:
+        return (1, row["objective_mps"])
+    if row["objective_mps"] is None:  # numerical failure
+        return (0, -np.inf)
+    return (0, row["objective_mps"] - 10.0 * row["violation"])
+
+
+def write_curve(path: Path, rows: list[dict]) -> Path:
+    extra = sorted({k for r in rows for k in r} - set(CURVE_COLUMNS))
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=[*CURVE_COLUMNS, *extra])
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def read_curve(path: Path) -> list[dict]:
+    """Rows of a learning_curve.csv with numbers, booleans and None restored."""
+    def value(key, text):
+        if key == "feasible":
+            return text == "True"
+        return None if text in ("", "None") else float(text)
+
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return [{k: value(k, v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def plot_curve(path: Path, rows: list[dict], title: str, reference_mps: float | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([r["timesteps"] for r in rows], dtype=float)
+    objective = np.array([np.nan if r["objective_mps"] is None else r["objective_mps"] for r in rows])
+    feasible = np.array([bool(r["feasible"]) for r in rows])
+    best = np.array([np.nan if r["best_feasible_mps"] is None else r["best_feasible_mps"] for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps[feasible], objective[feasible], "o", ms=3, color="C0", label="evaluation, feasible")
+    ax.plot(steps[~feasible], objective[~feasible], "x", ms=3, color="C3", label="evaluation, infeasible")
+    ax.step(steps, best, where="post", color="k", lw=1.5, label="best feasible so far")
+    if reference_mps is not None:
+        ax.axhline(reference_mps, color="C2", ls="--", lw=1, label=f"reference {reference_mps:.3f} m/s")
+        ax.axhline(0.9 * reference_mps, color="C2", ls=":", lw=1, label="90% of reference")
+    ax.set_xlabel("decision steps (environment steps of the hold wrapper)")
+    ax.set_ylabel("hand vertical velocity at T (m/s)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------
+# The one callback: episode count, evaluation and best snapshot, checkpoints, progress bar
+# ------------------------------------------------------------------------------------------------
+class TrainingMonitor:
+    """Counts training episodes; every ``eval_freq`` steps evaluates deterministically, logs the task
+    metrics to TensorBoard and the learning curve and keeps the best snapshot; every
+    ``checkpoint_freq`` steps writes a checkpoint for ``--resume``. SB3 drives it through
+    :func:`sb3_callback`, whose ``cb`` gives the model, step count, training env and logger."""
+
+    def __init__(self, out: Path, config: RLConfig, meta: dict, eval_env, curve: list[dict], best: dict | None,
+                 episodes: int, wall_before: float, progress_bar: bool):
+        self.out, self.config, self.meta, self.eval_env = out, config, meta, eval_env
+        self.curve, self.best = curve, best
+        self.episodes, self.wall_before = episodes, wall_before
+        self.progress_bar, self.pbar = progress_bar, None
+        self.start, self.start_steps = time.perf_counter(), 0
+
+    def progress(self, cb) -> dict:
+        """What a snapshot records about the run so far."""
+        return {**self.meta, "num_timesteps": int(cb.num_timesteps), "episodes": int(self.episodes),
+                "wall_s": self.wall_s()}
+
+    def wall_s(self) -> float:
+        return self.wall_before + time.perf_counter() - self.start
+
+    def steps_per_s(self, cb) -> float:
+        return (cb.num_timesteps - self.start_steps) / max(time.perf_counter() - self.start, 1e-9)
+
+    @staticmethod
+    def _due(cb, every: int) -> bool:
+        """True on the first step at or past each multiple of ``every`` (the VecEnv steps n_envs at a time)."""
+        return cb.num_timesteps // every > (cb.num_timesteps - cb.training_env.num_envs) // every
+
+    def on_start(self, cb) -> None:
+        self.start, self.start_steps = time.perf_counter(), cb.num_timesteps
+        if self.progress_bar:
+            from tqdm import tqdm
+
+            self.pbar = tqdm(total=cb.locals["total_timesteps"], initial=cb.num_timesteps, unit="step",
+                             desc=self.meta["algo"], smoothing=0.05, mininterval=2.0)
+        if not self.curve:
+            self.evaluate(cb)
+
+    def on_step(self, cb) -> bool:
+        self.episodes += int(np.sum(cb.locals["dones"]))
+        if self.pbar is not None:
+            self.pbar.update(cb.training_env.num_envs)
+        if self._due(cb, self.config.eval_freq):
+            self.evaluate(cb)
+        if self._due(cb, self.config.checkpoint_freq):
+            save_snapshot(cb.model, self.out / "checkpoints" / f"step_{cb.num_timesteps:09d}", self.progress(cb),
+                          replay_buffer=True)
+        return True
+
+    def on_end(self, cb) -> None:
+        if self.curve[-1]["timesteps"] != cb.num_timesteps:
+            self.evaluate(cb)
+        if self.pbar is not None:
+            self.pbar.close()
+
+    def evaluate(self, cb) -> dict:
+        from stable_baselines3.common.vec_env import sync_envs_normalization
+
+        sync_envs_normalization(cb.training_env, self.eval_env)
+        _, infos = run_policy(cb.model, self.eval_env, self.config.n_eval_episodes)
+        info = min(infos, key=rank)  # the worst episode counts
+        steps = int(cb.num_timesteps)
+        row = {"timesteps": steps, "control_steps": steps * self.config.action_repeat, "episodes": self.episodes,
+               "wall_s": round(self.wall_s(), 3), "objective_mps": info["objective_mps"],
+               "violation": info.get("violation"), "feasible": bool(info["feasible"])}
+        row.update({f"g_{k}": v for k, v in info.get("constraints", {}).items()})
+        if self.best is None or rank(row) > rank(self.best):
+            self.best = row
+            save_snapshot(cb.model, self.out / "best_model", {**self.progress(cb), "evaluation": row})
+        row["best_feasible_mps"] = self.best["objective_mps"] if self.best["feasible"] else None
+        self.curve.append(row)
+        for key in ("objective_mps", "violation", "feasible", "best_feasible_mps"):
+            if row[key] is not None:
+                cb.logger.record(f"eval/{key}", float(row[key]))
+        for key, value in info.get("constraints", {}).items():
+            cb.logger.record(f"eval/constraint/{key}", value)
+        cb.logger.record("time/steps_per_s", self.steps_per_s(cb))
+        cb.logger.record("rollout/episodes", self.episodes)
+        write_curve(self.out / "learning_curve.csv", self.curve)
+        plot_curve(self.out / "learning_curve.png", self.curve, f"{self.meta['algo']} on {self.meta['env_id']}")
+        if self.pbar is not None:
+            best = row["best_feasible_mps"]
+            self.pbar.set_postfix_str(f"eval {row['objective_mps'] or float('nan'):.3f} m/s, best feasible "
+                                      f"{float('nan') if best is None else best:.3f}")
+        return row
+
+
+def sb3_callback(monitor: TrainingMonitor):
+    """SB3's callback interface around ``monitor`` (built here, so importing this module needs no torch)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Callback(BaseCallback):
+        def _on_training_start(self) -> None:
+            monitor.on_start(self)
+
+        def _on_step(self) -> bool:
+            return monitor.on_step(self)
+
+        def _on_training_end(self) -> None:
+            monitor.on_end(self)
+
+    return Callback()
+
+
+# ------------------------------------------------------------------------------------------------
+# Training
+# ------------------------------------------------------------------------------------------------
+def _latest_checkpoint(folder: Path) -> Path | None:
+    stems = sorted(p.with_suffix("") for p in folder.glob("step_*.json"))
+    return stems[-1] if stems else None
+
+
+def train(options: TrainOptions) -> "RunResult":
+    """Train, keep the best evaluated snapshot, replay it through the engine; writes the run folder."""
+    import torch
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.evaluate import evaluate_controller, load_controller
+    from optim.record import write_config, write_run
+
+    out = Path(options.out)
+    cls = algorithm_class(options.algo)
+    config = load_config(options.algo, options.env, options.config)
+    config.n_envs = options.n_envs or config.n_envs
+    config.eval_freq = options.eval_freq or config.eval_freq
+    total = options.timesteps or config.n_timesteps
+    checkpoint = _latest_checkpoint(out / "checkpoints")
+    if options.resume:
+        if checkpoint is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+        saved = json.loads((out / "config.json").read_text())["options"]
+        now = json.loads(json.dumps(asdict(config)))  # as config.json holds it (tuples as lists)
+        if saved["algo"] != options.algo or saved["env"] != options.env or saved["config"] != now:
+            raise ValueError(f"--resume: {out} was trained with other options: {saved}")
+    elif checkpoint is not None or (out / "best_model.zip").exists():
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    torch.set_num_threads(1)  # small networks: the cores are better spent on the environments
+    set_random_seed(options.seed)
+    meta = {"algo": options.algo, "env_id": options.env, "env_kwargs": config.env_kwargs,
+            "action_repeat": config.action_repeat, "action_centre": config.action_centre, "seed": options.seed}
+
+    # Environments: evaluation (in this process, so a bad env option fails here, clearly; it gets a
+    # frozen copy of the training statistics) and training (normalising, in subprocesses).
+    gamma = config.hyperparams.get("gamma", 0.99)
+    eval_env = make_eval_env(meta, None, {**config.normalize, "gamma": gamma})
+    task = eval_env.venv.envs[0].unwrapped.task
+    meta["task"] = task.task.to_dict()
+    venv = make_vec_env(options.env, config, config.n_envs)
+    if options.resume:
+        venv = VecNormalize.load(f"{checkpoint}.vecnormalize.pkl", venv)
+    else:
+        venv = VecNormalize(venv, gamma=gamma, **config.normalize)
+
+    # The model: new, or the last checkpoint with its replay buffer.
+    if options.resume:
+        model = cls.load(f"{checkpoint}.zip", env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+        if Path(f"{checkpoint}.replay.pkl").exists():
+            model.load_replay_buffer(f"{checkpoint}.replay.pkl")
+        progress = read_snapshot_meta(checkpoint)
+        curve = [r for r in read_curve(out / "learning_curve.csv") if r["timesteps"] <= model.num_timesteps]
+        best = read_snapshot_meta(out / "best_model").get("evaluation") if (out / "best_model.json").exists() else None
+        episodes, wall_before = progress["episodes"], progress["wall_s"]
+    else:
+        write_config(out, options.algo, task, {**asdict(options), "config": asdict(config)})
+        policy_kwargs = dict(config.policy_kwargs)
+        if "activation_fn" in policy_kwargs:
+            policy_kwargs["activation_fn"] = getattr(torch.nn, ACTIVATIONS[policy_kwargs["activation_fn"]])
+        try:
+            model = cls(config.policy, venv, seed=options.seed, device="cpu", tensorboard_log=str(out / "tb"),
+                        policy_kwargs=policy_kwargs, **config.hyperparams)
+        except (AssertionError, TypeError) as err:  # SB3 checks its hyperparameters with asserts
+            raise ValueError(f"invalid {options.algo} hyperparameters: {err}") from None
+        curve, best, episodes, wall_before = [], None, 0, 0.0
+
+    # Learn.
+    monitor = TrainingMonitor(out, config, meta, eval_env, curve, best, episodes, wall_before, options.progress_bar)
+    callback = sb3_callback(monitor)
+    try:
+        model.learn(max(total - model.num_timesteps, 0), callback=callback, reset_num_timesteps=not options.resume,
+                    tb_log_name="run")
+    finally:
+        venv.close()
+    steps_per_s = monitor.steps_per_s(callback)  # wall clock, evaluations included
+    save_snapshot(model, out / "model", monitor.progress(callback))
+
+    # The best snapshot, replayed through the rollout engine like every optimizer's result.
+    evaluation = evaluate_controller(load_controller(out), episodes=1, seed=options.seed)
+    result = evaluation.result
+    result.status = f"trained {model.num_timesteps} steps"
+    result.extra.update({"timesteps": int(model.num_timesteps), "steps_per_s": steps_per_s,
+                         "control_steps": int(model.num_timesteps) * config.action_repeat,
+                         "best_at_timesteps": monitor.best["timesteps"], "final_evaluation": monitor.curve[-1]})
+    history = [(r["episodes"], np.nan if r["best_feasible_mps"] is None else r["best_feasible_mps"],
+                max(-np.inf if x["objective_mps"] is None else x["objective_mps"] for x in monitor.curve[: i + 1]))
+               for i, r in enumerate(monitor.curve)]
+    write_run(out, result, evaluation.task, evaluation.rollouts, history, best_index=evaluation.index)
+    return result
+
+
+# ------------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------------
+def register(subparsers):
+    p = subparsers.add_parser("train", help="train an SB3 PPO or SAC controller on the toss", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algo", choices=ALGOS, required=True, help="algorithm")
+    p.add_argument("--env", default="Arm28Toss-v0", help="environment id (default Arm28Toss-v0)")
+    p.add_argument("--timesteps", type=int, default=None, help="total decision steps (default: the config's n_timesteps)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--out", default=None, help="run folder (default runs/<algo>)")
+    p.add_argument("--config", default=None, help="YAML config replacing agents/configs/<algo>.yaml")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default: the config's)")
+    p.add_argument("--eval-freq", type=int, default=None, help="decision steps between evaluations (default: the config's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    options = TrainOptions(algo=args.algo, env=args.env, timesteps=args.timesteps, seed=args.seed, out=args.out,
+                           config=args.config, resume=args.resume, n_envs=args.n_envs, eval_freq=args.eval_freq,
+                           progress_bar=not args.no_progress)
+    result = train(options)
+    print(f"{result.method} on {result.model}: best snapshot {result.objective_mps} m/s, feasible {result.feasible}, "
+          f"{result.n_rollouts} training episodes, {result.wall_s:.0f} s")
+    print(f"  wrote {options.out}/result.json, learning_curve.csv/.png, best_model.zip, tb/")
+    return 0

@@ -1,0 +1,310 @@
+"""``predkin optimize``: shooting optimization of the toss by one method; a run folder and a summary.
+
+:func:`run_method` is the entry point for code (the comparison, the benchmark): one method on one
+task with a flat options dict, returning the run's :class:`optim.record.RunResult`, the best
+rollout and the history (rollouts, best feasible v so far, best v of any kind). Every method
+starts from the static-pose knots (feasible at t = 0) unless ``warm_start`` names a result.json
+with ``params`` or an excitation CSV/.sto (fitted to the spline by least squares).
+
+The reported point is the best feasible toss any rollout of the run found (by the task's own
+metrics), or, if none was feasible, the best of any kind; the solver's own final point is in
+``extra["final"]``.
+
+Run folder (``optim.record``): config.json (before the run), result.json, history.csv,
+convergence.png, the best trajectory and its plots; CMA-ES and PSO also checkpoint.pkl (every
+generation, for ``--resume``); IPOPT also ipopt_calls.csv and ipopt_calls.png (Figure 8).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from envs.simulate_cli import add_task_arguments, task_from_args
+
+METHODS = ("ipopt", "slsqp", "trust-constr", "cmaes", "pso")
+POPULATION_METHODS = ("cmaes", "pso")
+CHECKPOINT = "checkpoint.pkl"
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options every method takes."""
+
+    seed: int = 0
+    """Seed of the stochastic methods (CMA-ES, PSO); the gradient methods are deterministic."""
+    max_rollouts: int = 3000
+    """Budget of rollouts (each 2 s toss, finite-difference points included)."""
+    max_wall_s: float | None = None
+    """Optional wall-clock limit (s); the result then depends on the machine's speed."""
+    warm_start: str | None = None
+    """result.json with 'params', or an excitation CSV/.sto to fit; None: the static-pose knots."""
+    progress: bool = False
+    """Show a tqdm progress bar (the CLI turns it on)."""
+    polish_rollouts: int = 0
+    """CMA-ES and PSO only: rollouts of ``max_rollouts`` kept for an IPOPT polish of the best
+    feasible point found (the run is then labelled e.g. 'cmaes+ipopt'); 0: no polish."""
+
+    def __post_init__(self):
+        from optim.problem import require_integer  # lazily: the parser is built without the engine
+
+        require_integer("max_rollouts", self.max_rollouts, 1)
+        require_integer("seed", self.seed, 0)
+        require_integer("polish_rollouts", self.polish_rollouts, 0)
+        if self.polish_rollouts >= self.max_rollouts:
+            raise ValueError(f"polish_rollouts ({self.polish_rollouts}) must be below "
+                             f"max_rollouts ({self.max_rollouts})")
+        if self.max_wall_s is not None and not (np.isfinite(self.max_wall_s) and self.max_wall_s > 0):
+            raise ValueError(f"max_wall_s must be positive, got {self.max_wall_s}")
+
+
+def _method_options_class(method: str):
+    from optim.gradient import IpoptOptions, SLSQPOptions, TrustConstrOptions
+    from optim.population import CMAESOptions, PSOOptions
+
+    classes = {"ipopt": IpoptOptions, "slsqp": SLSQPOptions, "trust-constr": TrustConstrOptions,
+               "cmaes": CMAESOptions, "pso": PSOOptions}
+    if method not in classes:
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    return classes[method]
+
+
+DEFAULT_CONSTRAINTS = {method: "sampled" for method in METHODS}
+"""Constraint form per method unless set. Sampled rows: the gradient methods went further on them
+than on the few log-sum-exp rows, and the black-box methods need them for the time-averaged
+violation (``optim.population``)."""
+
+
+DEFAULT_STEPS = {"slsqp": 1e-4, "trust-constr": 1e-4}
+"""Finite-difference step per method unless set (else ProblemOptions' 1e-6). At the static pose
+the activation dynamics has a kink (forward and backward slopes differ by about 2x); from there
+SLSQP and trust-constr made progress on a 0.5-s toss with h = 1e-4 (0.40 and 0.11 m/s in 300
+rollouts) but not with 1e-6 (7e-6 and 0.08 m/s); IPOPT did better with 1e-6 (see optim.problem)."""
+
+
+def split_options(method: str, options: dict | None):
+    """(RunOptions, ProblemOptions, method options) from one flat dict; an unknown key raises."""
+    from optim.problem import ProblemOptions
+
+    method_class = _method_options_class(method)
+    options = dict(options or {})
+    groups = (RunOptions, ProblemOptions, method_class)
+    names = [{f.name for f in fields(cls)} for cls in groups]
+    unknown = sorted(set(options) - set().union(*names))
+    if unknown:
+        known = sorted(set().union(*names))
+        raise ValueError(f"unknown option(s) {unknown} for method {method!r}; known: {known}")
+    options.setdefault("constraints", DEFAULT_CONSTRAINTS[method])
+    if method in DEFAULT_STEPS:
+        options.setdefault("step", DEFAULT_STEPS[method])
+    if options.get("polish_rollouts") and method not in POPULATION_METHODS:
+        raise ValueError(f"polish_rollouts is for cmaes and pso, not {method}")
+    return tuple(cls(**{k: v for k, v in options.items() if k in group}) for cls, group in zip(groups, names))
+
+
+def warm_start_params(path, problem) -> np.ndarray:
+    """Knots from a result.json ('params') or an excitation file (least-squares fit), clipped into the box."""
+    from envs.trajectory import read_excitations
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"warm start {path} does not exist")
+    if path.suffix == ".json":
+        params = json.loads(path.read_text()).get("params")
+        if params is None:
+            raise ValueError(f"warm start {path} has no 'params'")
+        x = problem.spline.check(params)[0]
+    else:
+        x = problem.spline.fit(read_excitations(path, problem.task))
+    return np.clip(x, problem.lb, problem.ub)
+
+
+def run_method(method: str, task, options: dict | None = None, out: str | Path | None = None,
+               resume: bool = False):
+    """Run one method on ``task`` (TossTask or CompiledTask); returns (RunResult, best Rollouts, history).
+
+    ``options``: flat dict of RunOptions, ProblemOptions and the method's options (an unknown key
+    raises). ``out``: write the run folder there. ``resume``: continue from ``out``'s checkpoint.
+    """
+    from envs.task import CompiledTask
+    from optim.gradient import IpoptOptions
+    from optim.problem import ShootingProblem
+    from optim.record import RunResult, write_config, write_run
+
+    compiled = task if isinstance(task, CompiledTask) else task.compile()
+    run_options, problem_options, method_options = split_options(method, options)
+    problem = ShootingProblem(compiled, problem_options)
+    out = None if out is None else Path(out)
+    try:
+        x0 = (problem.spline.static_params() if run_options.warm_start is None
+              else warm_start_params(run_options.warm_start, problem))
+        resolved = {**asdict(run_options), **asdict(problem_options), **asdict(method_options)}
+        if out is not None and not resume:
+            out.mkdir(parents=True, exist_ok=True)
+            write_config(out, method, compiled, resolved)
+        start = time.perf_counter()
+        label = f"pso-{method_options.popsize}" if method == "pso" else method
+        if method in POPULATION_METHODS:
+            status, extra, final, wall = _run_population(method, problem, x0, run_options, method_options, out, resume)
+            if run_options.polish_rollouts and problem.best_feasible is not None:
+                start = time.perf_counter()
+                extra["polish"] = {"population_status": status, "from_mps": problem.best_feasible[0]}
+                remaining = None if run_options.max_wall_s is None else max(run_options.max_wall_s - wall, 1e-3)
+                status, polish, final = _run_gradient("ipopt", problem, problem.best_feasible[1],
+                                                      replace(run_options, max_wall_s=remaining), IpoptOptions())
+                extra["polish"].update(polish)
+                wall += time.perf_counter() - start
+                label += "+ipopt"
+        else:
+            if resume:
+                raise ValueError(f"--resume: only cmaes and pso checkpoint; {method} reruns from the start")
+            status, extra, final = _run_gradient(method, problem, x0, run_options, method_options)
+            wall = time.perf_counter() - start
+        best = problem.best_feasible or problem.best_any
+        x_best = best[1] if best is not None else final
+        best_rollouts = problem.rollout(x_best)
+        final_metrics = problem.rollout(final).metrics.record(0)
+        extra.update(problem.counters(), constraint_form=problem_options.constraints, n_constraints=problem.m,
+                     final={"objective_mps": final_metrics["objective_mps"], "feasible": final_metrics["feasible"],
+                            "violation": final_metrics["violation"], "params": final.tolist()})
+        result = RunResult.from_rollout(
+            label, compiled, best_rollouts, 0, seed=run_options.seed if method in POPULATION_METHODS else None,
+            n_rollouts=problem.n_rollouts, wall_s=wall, status=status, n_unique=problem.n_unique,
+            params=x_best.tolist(), extra=extra)
+        history = np.asarray(problem.history, dtype=float).reshape(-1, 3)
+        if out is not None:
+            write_run(out, result, compiled, best_rollouts, history)
+            if problem.call_log:  # IPOPT, or a polish
+                _write_call_order(out, problem.call_log)
+        return result, best_rollouts, history
+    finally:
+        problem.close()
+
+
+def _run_gradient(method, problem, x0, run_options: RunOptions, method_options):
+    from optim.gradient import call_order_summary, solve_ipopt_shooting, solve_scipy_shooting
+
+    if method == "ipopt":
+        run = solve_ipopt_shooting(problem, x0, method_options, run_options.max_rollouts, run_options.max_wall_s,
+                                   progress=run_options.progress)
+        run.extra["call_order"] = call_order_summary(problem.call_log)
+    else:
+        run = solve_scipy_shooting(problem, method, x0, method_options, run_options.max_rollouts,
+                                   run_options.max_wall_s, progress=run_options.progress)
+    return run.status, {"n_iter": run.n_iter, "success": run.success, **run.extra}, run.x
+
+
+def _run_population(method, problem, x0, run_options: RunOptions, method_options, out: Path | None, resume: bool):
+    from optim.population import CMAES, PSO, read_checkpoint, run_population
+
+    checkpoint = None if out is None else out / CHECKPOINT
+    state = None
+    if resume:
+        if checkpoint is None:
+            raise ValueError("resume needs the run folder")
+        if checkpoint.exists():  # else killed before its first generation: start afresh
+            state = read_checkpoint(checkpoint)
+    cls = CMAES if method == "cmaes" else PSO
+    optimizer = None if state is not None else cls(x0, problem.lb, problem.ub, run_options.seed, method_options)
+    budget = run_options.max_rollouts - run_options.polish_rollouts
+    run = run_population(optimizer, problem, budget, max_wall_s=run_options.max_wall_s,
+                         checkpoint=checkpoint, resume=state, progress=run_options.progress)
+    optimizer = run.extra.pop("optimizer")
+    final = optimizer.final_point()
+    return run.status, {"generations": run.generations, "popsize": optimizer.popsize}, final, run.wall_s
+
+
+def resume_method(out: str | Path):
+    """Continue the CMA-ES or PSO run in ``out`` (its config.json and checkpoint.pkl)."""
+    from envs.task import TossTask
+
+    out = Path(out)
+    config_path = out / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"--resume: {config_path} does not exist")
+    config = json.loads(config_path.read_text())
+    return run_method(config["method"], TossTask.from_dict(config["task"]), config["options"], out, resume=True)
+
+
+def _write_call_order(out: Path, call_log):
+    from optim.gradient import plot_call_order
+
+    rows = [f"{i},{name},{vector}" for i, (name, vector) in enumerate(call_log)]
+    (out / "ipopt_calls.csv").write_text("call,callback,vector\n" + "\n".join(rows) + "\n")
+    plot_call_order(out / "ipopt_calls.png", call_log, "IPOPT callback order (cf. report Figure 8)")
+
+
+def summary(result) -> str:
+    objective = "none" if result.objective_mps is None else f"{result.objective_mps:.4f} m/s"
+    return (f"{result.method} on {result.model}: objective {objective}, feasible {result.feasible}, "
+            f"rollouts {result.n_rollouts}, unique vectors {result.n_unique}, wall {result.wall_s:.1f} s, "
+            f"status {result.status}")
+
+
+def _parse_set(items: list[str]) -> dict:
+    """KEY=VALUE pairs; VALUE read as JSON where it parses (numbers, true, null, {...}), else a string."""
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def register(subparsers):
+    p = subparsers.add_parser("optimize",
+                              help="shooting optimization of the toss (IPOPT, SLSQP, trust-constr, CMA-ES, PSO)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", choices=METHODS, help="optimizer (required unless --resume)")
+    add_task_arguments(p)
+    p.add_argument("--knots", type=int, default=None,
+                   help="spline knots per muscle (default 5; arm26 in the report: 3)")
+    p.add_argument("--seed", type=int, default=None, help="seed of CMA-ES and PSO (default 0)")
+    p.add_argument("--max-rollouts", type=int, default=None, help="rollout budget (default 3000)")
+    p.add_argument("--popsize", type=int, default=None,
+                   help="CMA-ES population (default 4 + 3 ln n) or PSO particles (default 20)")
+    p.add_argument("--constraints", choices=("minmax", "sampled", "smooth"), default=None,
+                   help="constraint form (default sampled; see optim.problem)")
+    p.add_argument("--max-wall-s", type=float, default=None, help="wall-clock limit in s (default none)")
+    p.add_argument("--warm-start", default=None, metavar="FILE",
+                   help="start from a result.json's params or an excitation CSV/.sto fitted to the spline")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other option of run_method, e.g. --set penalty_weight=500 (repeatable)")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the CMA-ES/PSO run in DIR from its checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", default=None, help="run folder (required unless --resume)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.resume is not None:
+        flags = (("--method", args.method), ("--out", args.out), ("--warm-start", args.warm_start))
+        given = [flag for flag, value in flags if value is not None]
+        if given:
+            raise ValueError(f"--resume takes the run's own settings; drop {', '.join(given)}")
+        result, _, _ = resume_method(args.resume)
+        print(summary(result))
+        print(f"  wrote {args.resume}/result.json")
+        return 0
+    if args.method is None or args.out is None:
+        raise ValueError("--method and --out are required (or --resume DIR)")
+    options = _parse_set(args.set)
+    for key, value in (("n_knots", args.knots), ("seed", args.seed), ("max_rollouts", args.max_rollouts),
+                       ("popsize", args.popsize), ("constraints", args.constraints), ("max_wall_s", args.max_wall_s),
+                       ("warm_start", args.warm_start)):
+        if value is not None:
+            options[key] = value
+    options.setdefault("progress", not args.no_progress)
+    result, _, _ = run_method(args.method, task_from_args(args), options, args.out)
+    print(summary(result))
+    print(f"  wrote {args.out}/result.json, history.csv, convergence.png, the best trajectory and plots")
+    return 0

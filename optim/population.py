@@ -1,0 +1,332 @@
+"""Black-box shooting: CMA-ES (pycma's ask/tell) and particle swarm, through one ask/tell loop.
+
+Both optimizers expose ``ask() -> X (popsize, n)``, ``tell(X, evaluation)`` and ``stop() -> dict``
+(pycma's protocol); :func:`run_population` owns the loop: one ``problem.evaluate(X)`` (ONE engine
+call) per generation, the history, a tqdm progress bar, and a checkpoint after every generation
+(a pickle of the optimizer, numpy's global RNG, which pycma samples from, and the problem's
+counters, written atomically), so a run killed even by ``kill -9`` resumes from its last completed
+generation and ends exactly as an uninterrupted run with the same seed.
+
+Constraint measure. Fitness needs a violation that says how far from feasible a toss is. The task's
+own (min over time of the elbow angle) saturates near the joint stop, 5 deg beyond the range: a
+toss leaning on the stop for 1.5 s and one touching it for 10 ms look alike, so the search gets no
+direction back to feasibility. :func:`violation_measure` instead uses the problem's ``sampled``
+rows: the hand row's violation plus, per path constraint, the mean over the control intervals of
+its violation (rad; the time average). It is zero exactly when the task's constraints hold.
+
+CMA-ES constraint handling (``constraint_handling``):
+
+- ``penalty`` (default): fitness ``-v + penalty_weight * V`` (V the measure above, v in m/s).
+- ``al``: pycma's ``ConstrainedFitnessAL`` on one row per path constraint, ``g <= 0`` feasible:
+  ``-min_t c`` (rad) where it holds, so the multipliers see the margin, and
+  ``al_violation_scale * V_j`` where it is violated, so g keeps growing with the violation's
+  duration instead of saturating at the stop.
+
+Measured on the Arm28 toss, 3000 rollouts from the static pose, sigma0 0.1, population 14 (best
+feasible m/s): penalty 1000 x V: 5.34, 5.63, 5.62 (seeds 0-2); ``al``: 4.54, 2.62, 1.21; a
+penalty on the task's own min-over-time violation (``--constraints minmax``): 50 x: 2.00,
+5000 x: 2.93 (seed 0). pycma's AL on the task's min-over-time rows kept its multipliers too small
+(the stop-leaning tosses were ~0.09 rad infeasible at 7.2 m/s while the best feasible stayed 3.7).
+
+PSO: the global-best swarm with Clerc's constriction coefficients (inertia 0.7298, c1 = c2 =
+1.49618), velocities clamped to ``max_velocity`` of the box width, positions clipped into the box
+(the velocity component that hit a wall zeroed). Constraints by Deb's feasibility rules (no
+weight to tune): feasible beats infeasible; two feasible compare by v; two infeasible by V. A
+short vectorised implementation rather than pyswarms: pyswarms owns its loop (no ask/tell, so no
+per-generation checkpoint) and draws from numpy's global RNG; here the swarm carries its own
+``numpy.random.Generator``, which pickles with it.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from optim.problem import Evaluation, ShootingProblem, key_of, require_integer, require_positive
+
+CONSTRAINT_HANDLING = ("al", "penalty")
+FAILED_FITNESS = 1e3
+"""Fitness (m/s scale) of a diverged rollout: worse than any toss, but finite."""
+
+
+def violation_measure(problem: ShootingProblem, evaluation: Evaluation) -> np.ndarray:
+    """Per row of the batch, (B, 1 + 2 nq): the hand row's violation and per path constraint the time
+    average of its violation over the control intervals ('sampled' rows; other forms: the rows' own)."""
+    rows = np.where(evaluation.failed[:, None], 0.0, np.nan_to_num(evaluation.constraints))
+    violation = np.maximum(0.0, -rows)
+    if problem.options.constraints != "sampled":
+        return violation
+    n = problem.task.n_controls
+    return np.hstack([violation[:, :1], violation[:, 1:].reshape(len(rows), -1, n).mean(axis=2)])
+
+
+def _minimum_rows(problem: ShootingProblem, evaluation: Evaluation) -> np.ndarray:
+    """The min-over-time form of the rows, (B, 1 + 2 nq)."""
+    rows = np.nan_to_num(evaluation.constraints)
+    if problem.options.constraints != "sampled":
+        return rows
+    n = problem.task.n_controls
+    return np.hstack([rows[:, :1], rows[:, 1:].reshape(len(rows), -1, n).min(axis=2)])
+
+
+class AskTell(Protocol):
+    popsize: int
+
+    def ask(self) -> np.ndarray: ...
+
+    def tell(self, X: np.ndarray, evaluation: Evaluation, problem: ShootingProblem) -> None: ...
+
+    def stop(self) -> dict: ...
+
+    def final_point(self) -> np.ndarray: ...
+
+
+# -- CMA-ES ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CMAESOptions:
+    """CMA-ES (pycma) over the knots."""
+
+    popsize: int | None = None
+    """Population size; None: pycma's 4 + 3 ln(n) (14 for Arm28)."""
+    sigma0: float = 0.1
+    """Initial step size in knot units (the box is [0, 1])."""
+    constraint_handling: str = "penalty"
+    """'al' (pycma's ConstrainedFitnessAL) or 'penalty' (see the module docstring)."""
+    penalty_weight: float = 1000.0
+    """Fitness units (m/s) per rad of time-averaged violation ('penalty')."""
+    al_violation_scale: float = 100.0
+    """g per rad of time-averaged violation, for violated rows ('al')."""
+
+    def __post_init__(self):
+        if self.constraint_handling not in CONSTRAINT_HANDLING:
+            raise ValueError(f"unknown constraint_handling {self.constraint_handling!r}; "
+                             f"choose one of {CONSTRAINT_HANDLING}")
+        if self.popsize is not None:
+            require_integer("popsize", self.popsize, 2)
+        require_positive(self, "sigma0", "penalty_weight", "al_violation_scale")
+
+
+class _Lookup:
+    """f(x) and g(x) of the current generation, filled from its one batch evaluation, for
+    ConstrainedFitnessAL (which asks per x); picklable, unlike the problem."""
+
+    def __init__(self):
+        self.values: dict[bytes, tuple[float, np.ndarray]] = {}
+
+    def objective(self, x) -> float:
+        return self.values[key_of(np.asarray(x, float))][0]
+
+    def constraints(self, x) -> np.ndarray:
+        return self.values[key_of(np.asarray(x, float))][1]
+
+
+class CMAES:
+    """pycma's CMAEvolutionStrategy with the fitness of the module docstring."""
+
+    def __init__(self, x0, lb, ub, seed: int, options: CMAESOptions):
+        import cma
+
+        self.options = options
+        opts = {"bounds": [list(lb), list(ub)], "seed": seed + 1,  # pycma takes seed 0 as 'time'
+                "verbose": -9, "verb_log": 0, "maxiter": np.inf, "tolstagnation": np.inf}
+        if options.popsize is not None:
+            opts["popsize"] = int(options.popsize)
+        self.es = cma.CMAEvolutionStrategy(np.asarray(x0, float), options.sigma0, opts)
+        self.popsize = self.es.popsize
+        self._lookup = _Lookup()
+        self.al = None
+        if options.constraint_handling == "al":
+            # logging=0: no log files (pycma still makes an empty outcmaes/ folder in the working directory)
+            self.al = cma.ConstrainedFitnessAL(self._lookup.objective, self._lookup.constraints, archives=False,
+                                               logging=0)
+
+    def ask(self) -> np.ndarray:
+        return np.array(self.es.ask())
+
+    def tell(self, X: np.ndarray, evaluation: Evaluation, problem: ShootingProblem):
+        v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
+        measure = violation_measure(problem, evaluation)
+        if self.al is None:
+            fitness = -v + self.options.penalty_weight * measure.sum(axis=1)
+        else:
+            low = _minimum_rows(problem, evaluation)
+            g = np.where(low >= 0, -low, self.options.al_violation_scale * measure)
+            g[evaluation.failed] = self.options.al_violation_scale  # as if violated by 1 rad
+            self._lookup.values = {key_of(x): (-vi, gi) for x, vi, gi in zip(X, v, g)}
+            with warnings.catch_warnings():  # pycma notes a small spread of f or g while it sets its coefficients
+                warnings.filterwarnings("ignore", message=r"iqr\(f\)", category=UserWarning)
+                fitness = [self.al(x) for x in X]
+        self.es.tell(list(X), list(fitness))
+        if self.al is not None:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=r"iqr\(f\)", category=UserWarning)
+                self.al.update(self.es)
+            self._lookup.values = {}
+
+    def stop(self) -> dict:
+        return dict(self.es.stop())
+
+    def final_point(self) -> np.ndarray:
+        """pycma's favourite: the distribution mean."""
+        return np.asarray(self.es.result.xfavorite, float)
+
+
+# -- PSO --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PSOOptions:
+    """Global-best particle swarm over the knots."""
+
+    popsize: int = 20
+    """Particles (the report: 20 and 95)."""
+    inertia: float = 0.7298
+    """Velocity weight w (Clerc's constriction factor)."""
+    cognitive: float = 1.49618
+    """Pull c1 towards each particle's best."""
+    social: float = 1.49618
+    """Pull c2 towards the swarm's best."""
+    max_velocity: float = 0.2
+    """Velocity clamp, as a fraction of the box width per generation."""
+    init_spread: float = 0.3
+    """Initial particles uniform within +-init_spread (knot units) of the start point, clipped into
+    the box; the first particle is the start point itself."""
+
+    def __post_init__(self):
+        require_integer("popsize", self.popsize, 2)
+        require_positive(self, "inertia", "cognitive", "social", "max_velocity", "init_spread")
+
+
+def deb_better(v_a, V_a, v_b, V_b) -> np.ndarray:
+    """Deb's rules, elementwise: is a (objective v, violation V) better than b? (maximising v)."""
+    return np.where((V_a == 0) & (V_b == 0), v_a > v_b, V_a < V_b)
+
+
+class PSO:
+    """A vectorised global-best swarm with its own seeded generator."""
+
+    def __init__(self, x0, lb, ub, seed: int, options: PSOOptions):
+        self.options = options
+        self.popsize = int(options.popsize)
+        self.lb, self.ub = np.asarray(lb, float), np.asarray(ub, float)
+        self.rng = np.random.default_rng(seed)
+        n = self.lb.size
+        spread = options.init_spread
+        self.x = np.clip(np.asarray(x0, float) + self.rng.uniform(-spread, spread, (self.popsize, n)), self.lb, self.ub)
+        self.x[0] = x0
+        self.vmax = options.max_velocity * (self.ub - self.lb)
+        self.v = self.rng.uniform(-1, 1, (self.popsize, n)) * self.vmax * 0.1
+        self.pbest_x = self.x.copy()
+        self.pbest_v = np.full(self.popsize, -np.inf)
+        self.pbest_V = np.full(self.popsize, np.inf)
+        self.generation = 0
+
+    def ask(self) -> np.ndarray:
+        return self.x.copy()
+
+    def tell(self, X: np.ndarray, evaluation: Evaluation, problem: ShootingProblem):
+        o = self.options
+        v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
+        V = np.where(evaluation.failed, np.inf, violation_measure(problem, evaluation).sum(axis=1))
+        better = deb_better(v, V, self.pbest_v, self.pbest_V)
+        self.pbest_x[better], self.pbest_v[better], self.pbest_V[better] = X[better], v[better], V[better]
+        best = self._best()
+        r1, r2 = self.rng.random((2, *self.x.shape))
+        self.v = (o.inertia * self.v + o.cognitive * r1 * (self.pbest_x - self.x)
+                  + o.social * r2 * (self.pbest_x[best] - self.x))
+        self.v = np.clip(self.v, -self.vmax, self.vmax)
+        moved = self.x + self.v
+        self.x = np.clip(moved, self.lb, self.ub)
+        self.v[moved != self.x] = 0.0  # absorbed by the wall
+        self.generation += 1
+
+    def _best(self) -> int:
+        return int(np.lexsort((-self.pbest_v, self.pbest_V))[0])  # Deb's order: by V, then by v
+
+    def stop(self) -> dict:
+        return {}
+
+    def final_point(self) -> np.ndarray:
+        """The swarm's best particle memory."""
+        return self.pbest_x[self._best()].copy()
+
+
+# -- the shared loop ----------------------------------------------------------------------------------
+@dataclass
+class PopulationRun:
+    """What the loop returned; the best point is the problem's ``best_feasible``."""
+
+    status: str
+    generations: int
+    wall_s: float
+    extra: dict = field(default_factory=dict)
+
+
+def write_checkpoint(path: Path, state: dict):
+    """Pickle ``state`` to ``path`` atomically: a temporary file, fsync, then rename."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump(state, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: Path) -> dict:
+    with open(path, "rb") as fh:
+        return pickle.load(fh)
+
+
+def run_population(optimizer: AskTell, problem: ShootingProblem, max_rollouts: int, *,
+                   max_wall_s: float | None = None, checkpoint: Path | None = None, resume: dict | None = None,
+                   progress: bool = True, max_generations: int | None = None) -> PopulationRun:
+    """Ask, evaluate in one batch, tell, checkpoint; until the optimizer stops or a generation would
+    exceed ``max_rollouts``. ``resume``: a checkpoint dict (its optimizer replaces ``optimizer``).
+    ``max_generations`` ends the run early (a stand-in for a kill, in tests)."""
+    from tqdm import tqdm
+
+    generation, wall_before = 0, 0.0
+    if resume is not None:
+        optimizer = resume["optimizer"]
+        np.random.set_state(resume["np_random"])
+        problem.load_state_dict(resume["problem"])
+        generation, wall_before = resume["generation"], resume["wall_s"]
+    start = time.perf_counter()
+    status = "running"
+    bar = tqdm(total=max_rollouts, initial=problem.n_rollouts, unit="rollout", disable=not progress,
+               desc=type(optimizer).__name__, leave=False)
+    try:
+        while True:
+            stop = optimizer.stop()
+            if stop:
+                status = "stopped: " + ", ".join(f"{k}={v}" for k, v in stop.items())
+                break
+            if problem.n_rollouts + optimizer.popsize > max_rollouts:
+                status = f"rollout budget {max_rollouts} reached"
+                break
+            if max_wall_s is not None and wall_before + time.perf_counter() - start >= max_wall_s:
+                status = "wall-clock limit reached"
+                break
+            if max_generations is not None and generation >= max_generations:
+                status = f"stopped after {generation} generations"
+                break
+            X = optimizer.ask()
+            before = problem.n_rollouts
+            optimizer.tell(X, problem.evaluate(X), problem)
+            generation += 1
+            if checkpoint is not None:
+                write_checkpoint(checkpoint, {
+                    "optimizer": optimizer, "np_random": np.random.get_state(), "generation": generation,
+                    "problem": problem.state_dict(cache_entries=optimizer.popsize),
+                    "wall_s": wall_before + time.perf_counter() - start})
+            bar.update(problem.n_rollouts - before)
+            if problem.best_feasible is not None:
+                bar.set_postfix(best=f"{problem.best_feasible[0]:.3f} m/s")
+    finally:
+        bar.close()
+    return PopulationRun(status=status, generations=generation, wall_s=wall_before + time.perf_counter() - start,
+                         extra={"optimizer": optimizer})

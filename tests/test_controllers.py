@@ -1,0 +1,67 @@
+"""Controller kinds for evaluate/render: spline run folders, trajectory runs, excitation files."""
+import json
+
+import numpy as np
+import pytest
+
+from agents.cli import main
+from agents.evaluate import evaluate_controller, load_controller
+from optim.record import RunResult, write_config, write_run
+from optim.spline import SplineParameterization
+
+
+@pytest.fixture(scope="module")
+def spline_run(tmp_path_factory, arm28):
+    from envs.rollout import RolloutEngine
+
+    out = tmp_path_factory.mktemp("run")
+    sp = SplineParameterization(arm28)
+    params = np.random.default_rng(4).uniform(0.05, 0.4, sp.n_params)
+    rollouts = RolloutEngine(arm28).simulate(sp.excitations(params))
+    write_config(out, "cmaes", arm28, {"knots": 5})
+    result = RunResult.from_rollout("cmaes", arm28, rollouts, seed=3, n_rollouts=100, wall_s=1.5, status="test",
+                                    params=params.tolist())
+    write_run(out, result, arm28, rollouts)
+    return out, rollouts.metrics.objective[0]
+
+
+def test_params_run_folder_replays_to_the_same_objective(spline_run):
+    out, objective = spline_run
+    controller = load_controller(out)
+    assert controller.kind == "params" and controller.method == "cmaes" and controller.n_rollouts == 100
+    evaluation = evaluate_controller(controller)
+    assert evaluation.result.objective_mps == pytest.approx(objective, abs=1e-12)
+    assert load_controller(out / "result.json").kind == "params"
+
+
+def test_trajectory_and_excitation_files(spline_run, tmp_path):
+    out, objective = spline_run
+    traj = load_controller(out, kind="trajectory")
+    # trajectory.csv holds 10 significant digits
+    assert evaluate_controller(traj).result.objective_mps == pytest.approx(objective, abs=1e-8)
+    sto = load_controller(out / "trajectory_controls.sto")
+    assert sto.kind == "excitations" and sto.task.model == "arm28"
+    # the .sto holds 8-digit excitations: the same toss within that precision
+    assert evaluate_controller(sto).result.objective_mps == pytest.approx(objective, abs=1e-4)
+
+
+def test_unknown_controllers_are_rejected(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,Foo\n0,1\n")
+    with pytest.raises(ValueError, match="name the muscles of no model"):
+        load_controller(bad)
+    with pytest.raises(FileNotFoundError):
+        load_controller(tmp_path / "missing")
+    with pytest.raises(ValueError, match="unknown controller kind"):
+        load_controller(bad, kind="rocket")
+
+
+def test_evaluate_and_render_commands(spline_run, tmp_path):
+    out, objective = spline_run
+    assert main(["evaluate", str(out), "--out", str(tmp_path / "eval")]) == 0
+    record = json.loads((tmp_path / "eval" / "result.json").read_text())
+    assert record["objective_mps"] == pytest.approx(objective, abs=1e-12)
+    assert main(["render", str(out), "--out", str(tmp_path / "toss.gif"), "--width", "64", "--height", "48",
+                 "--every", "50"]) == 0
+    assert (tmp_path / "toss.gif").stat().st_size > 0
+    assert main(["render", str(out), "--out", str(tmp_path / "toss.avi")]) == 2

@@ -1,0 +1,205 @@
+"""Learned controllers: training smoke runs of PPO and SAC, evaluation through the engine, resume, strict configs."""
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from agents import evaluate as ev
+from agents.train import HoldAction, TrainOptions, load_config, read_curve, train
+
+ENV = "Arm28Toss-v0"
+SMALL = {
+    "ppo": {"n_envs": 2, "eval_freq": 512, "checkpoint_freq": 512, "n_steps": 128, "batch_size": 64, "n_epochs": 2,
+            "gamma": 1.0, "env_kwargs": {"dense_reward": True}, "policy_kwargs": {"net_arch": [32, 32]}},
+    "sac": {"n_envs": 1, "eval_freq": 500, "checkpoint_freq": 500, "learning_starts": 200, "batch_size": 64,
+            "buffer_size": 5000, "gamma": 1.0, "policy_kwargs": {"net_arch": [32, 32]}},
+}
+
+
+def write_config(path, section: dict, env_id: str = ENV):
+    path.write_text(yaml.safe_dump({env_id: section}))
+    return str(path)
+
+
+def small_run(tmp_path, algo: str, timesteps: int, **options):
+    config = write_config(tmp_path / f"{algo}.yaml", SMALL[algo])
+    out = tmp_path / algo
+    result = train(TrainOptions(algo=algo, timesteps=timesteps, seed=1, out=str(out), config=config,
+                                progress_bar=False, **options))
+    return out, result
+
+
+@pytest.fixture(scope="module", params=["ppo", "sac"])
+def run(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    out, result = small_run(tmp, request.param, 1024 if request.param == "ppo" else 1000)
+    return request.param, out, result
+
+
+def test_training_writes_the_run_folder(run):
+    algo, out, result = run
+    assert result.method == algo and result.model == "arm28"
+    for name in ("config.json", "result.json", "history.csv", "learning_curve.csv", "learning_curve.png",
+                 "best_model.zip", "best_model.vecnormalize.pkl", "model.zip", "trajectory.csv", "tb"):
+        assert (out / name).exists(), name
+    curve = read_curve(out / "learning_curve.csv")
+    assert curve[0]["timesteps"] == 0 and curve[-1]["timesteps"] == result.extra["timesteps"]
+    # Whole episodes are counted: 40 decisions each at action_repeat 5, in every env.
+    n_envs = SMALL[algo]["n_envs"]
+    assert result.n_rollouts == curve[-1]["episodes"] == n_envs * (result.extra["timesteps"] // n_envs // 40)
+    assert json.loads((out / "result.json").read_text())["method"] == algo
+
+
+def test_saved_model_evaluates_to_the_training_metrics(run):
+    """The engine's replay of the reloaded best snapshot equals what the env reported at training time."""
+    _, out, result = run
+    at_training = json.loads((out / "best_model.json").read_text())["evaluation"]
+    again = ev.evaluate(out, episodes=2, seed=5, out=out / "evaluate")
+    assert again.objective_mps == result.objective_mps == at_training["objective_mps"]
+    assert again.violation == pytest.approx(at_training["violation"], abs=1e-12)
+    assert again.feasible == at_training["feasible"]
+    assert again.constraints == result.constraints
+    assert again.n_rollouts == result.n_rollouts  # a run folder reports its whole training
+    assert (out / "evaluate" / "result.json").exists()
+
+
+def test_evaluation_is_deterministic_under_a_seed(run):
+    _, out, _ = run
+    controller = ev.load_controller(out)
+    first, second = controller.excitations(2, 7), controller.excitations(1, 7)
+    assert first.shape == (2, 200, 8)
+    np.testing.assert_array_equal(first[0], second[0])
+    np.testing.assert_array_equal(first[0], first[1])
+    # Held for 5 control intervals: the series changes at most every 50 ms.
+    assert np.all(first[0].reshape(40, 5, 8) == first[0].reshape(40, 5, 8)[:, :1])
+
+
+def test_resume_continues_from_the_last_checkpoint(tmp_path):
+    out, first = small_run(tmp_path, "ppo", 1024)
+    with pytest.raises(ValueError, match="--resume"):
+        small_run(tmp_path, "ppo", 2048)
+    _, resumed = small_run(tmp_path, "ppo", 2048, resume=True)
+    curve = read_curve(out / "learning_curve.csv")
+    steps = [r["timesteps"] for r in curve]
+    assert steps == sorted(steps) and steps[-1] == 2048 and resumed.extra["timesteps"] == 2048
+    # The episodes in progress at the checkpoint are lost: fresh environments start at reset.
+    assert first.n_rollouts < resumed.n_rollouts <= 2 * (2048 // 2 // 40)
+    assert json.loads((out / "model.json").read_text())["num_timesteps"] == 2048
+
+
+def test_resume_needs_a_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        small_run(tmp_path, "ppo", 1024, resume=True)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"n_stepz": 64}, "unknown keys \\['n_stepz'\\]"),
+    ({"gamma": "high"}, "gamma must be float"),
+    ({"learning_rate": "3e-4"}, "write 3.0e-4"),
+    ({"gamma": 1.5}, "gamma must be in \\[0, 1\\]"),
+    ({"n_envs": 0}, "n_envs must be >= 1"),
+    ({"seed": 3}, "set by predkin train"),
+    ({"env_kwargs": {"dense": True}}, "env_kwargs: unknown keys \\['dense'\\]"),
+    ({"normalize": {"norm_obz": True}}, "normalize: unknown keys"),
+    ({"policy_kwargs": {"net_arch": [8], "activation_fn": "swish"}}, "activation_fn must be one of"),
+    ({"policy_kwargs": {"netarch": [8]}}, "policy_kwargs: unknown keys"),
+    ({"policy": "CnnPolicyX"}, "policy must be one of"),
+])
+def test_invalid_configs_are_clear_errors(tmp_path, change, message):
+    path = write_config(tmp_path / "bad.yaml", {**SMALL["ppo"], **change})
+    with pytest.raises(ValueError, match=message):
+        load_config("ppo", ENV, path)
+
+
+def test_invalid_values_are_caught_before_training(tmp_path):
+    for change, message in (({"action_repeat": 3}, "action_repeat must divide"),
+                            ({"batch_size": 1}, "invalid ppo hyperparameters")):
+        path = write_config(tmp_path / "bad.yaml", {**SMALL["ppo"], "n_envs": 1, **change})
+        with pytest.raises(ValueError, match=message):
+            train(TrainOptions(algo="ppo", timesteps=256, out=str(tmp_path / "bad"), config=path, progress_bar=False))
+
+
+def test_missing_section_and_unknown_algorithm(tmp_path):
+    path = write_config(tmp_path / "other.yaml", SMALL["ppo"], env_id="Arm26Toss-v0")
+    with pytest.raises(ValueError, match="no section for 'Arm28Toss-v0'"):
+        load_config("ppo", ENV, path)
+    with pytest.raises(ValueError, match="unknown algorithm 'dqn'"):
+        TrainOptions(algo="dqn")
+    with pytest.raises(ValueError, match="unknown algorithm 'dqn'"):
+        load_config("dqn", ENV)
+    from agents.cli import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["train", "--algo", "dqn"])
+    assert err.value.code == 2
+
+
+def test_packaged_configs_are_valid():
+    for algo in ("ppo", "sac"):
+        for env_id in ("Arm28Toss-v0", "Arm26Toss-v0"):
+            assert load_config(algo, env_id).hyperparams["gamma"] == 1.0
+
+
+def test_hold_action_wrapper_records_the_excitations():
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+
+    env = HoldAction(gym.make(ENV), 10, "mid")
+    env.reset(seed=0)
+    action = np.linspace(-1.0, 1.0, 8, dtype=np.float32)
+    for _ in range(20):
+        _, _, terminated, _, info = env.step(action)
+    assert terminated and info["excitations"].shape == (200, 8)
+    np.testing.assert_allclose(info["excitations"], np.tile((action + 1) / 2, (200, 1)))
+    # Centred on the static activations: action 0 holds the start pose; -1 and 1 are still 0 and 1.
+    static = HoldAction(gym.make(ENV), 10, "static")
+    rest = static.unwrapped.task.initial_activation
+    np.testing.assert_allclose(static.excitation(np.zeros(8)), rest)
+    np.testing.assert_allclose(static.excitation(np.full(8, -1.0)), 0.0)
+    np.testing.assert_allclose(static.excitation(np.full(8, 1.0)), 1.0)
+    np.testing.assert_allclose(static.excitation(np.full(8, 0.5)), rest + 0.5 * (1 - rest))
+    with pytest.raises(ValueError, match="must divide"):
+        HoldAction(gym.make(ENV), 7)
+
+
+def test_controller_registry_takes_new_kinds(tmp_path, arm28):
+    """A new kind is a Loader; evaluate runs it through the same engine and record."""
+    path = tmp_path / "half.txt"
+    path.write_text("0.5")
+    kind = ev.Loader("constant", "a text file with one excitation for every muscle",
+                     matches=lambda p: p.suffix == ".txt",
+                     load=lambda p: ev.Controller(kind="constant", method="constant", task=arm28.task,
+                                                  excitations=lambda n, seed: np.full((n, 200, 8), float(p.read_text())),
+                                                  source=str(p)))
+    ev.register_loader(kind)
+    try:
+        with pytest.raises(ValueError, match="already registered"):
+            ev.register_loader(kind)
+        result = ev.evaluate(path, out=tmp_path / "out")
+        assert result.method == "constant" and result.objective_mps is not None
+        assert (tmp_path / "out" / "trajectory.csv").exists()
+    finally:
+        del ev.LOADERS["constant"]
+    with pytest.raises(ValueError, match="not a controller of any known kind"):
+        ev.evaluate(path)
+    with pytest.raises(ValueError, match="unknown controller kind"):
+        ev.evaluate(path, kind="nope")
+    with pytest.raises(FileNotFoundError):
+        ev.evaluate(tmp_path / "missing")
+
+
+def test_bench_rl_reports_a_finished_run(run, tmp_path):
+    from agents.bench_rl import bench_rl
+
+    algo, out, result = run
+    figures = bench_rl(run=out, reference=8.0)
+    assert figures["algo"] == algo and figures["steps_per_s"] > 0 and figures["reference_mps"] == 8.0
+    assert figures["episodes"] == result.n_rollouts and figures["curve"][0][0] == 0
+    expected = None if not result.feasible else result.objective_mps / 8.0
+    assert figures["fraction_of_reference"] == expected
+    infeasible = tmp_path / "reference.json"
+    infeasible.write_text(json.dumps({"objective_mps": 9.0, "feasible": False}))
+    with pytest.raises(ValueError, match="not a feasible result"):
+        bench_rl(run=out, reference=infeasible)
