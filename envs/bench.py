@@ -3,6 +3,13 @@
 Suite ``collocation``: the report's pendulum by direct collocation (analytic and MuJoCo-numeric
 derivatives, T = 1 and 3 s; ``optim.pendulum.bench_pendulum``).
 
+Suite ``shooting``: every shooting method on the default Arm28 toss from the static pose, best
+feasible objective, rollouts and wall time (``optim.bench_shooting``; ``--max-rollouts``,
+``--seeds``, ``--reference`` m/s for the fraction of the spline-constrained collocation optimum).
+
+Suite ``rl``: PPO (``--algo``) trained on Arm28Toss-v0, steps per second, the learning curve and
+the final deterministic objective (``agents.bench_rl``; ``--timesteps``, ``--reference``).
+
 Suite ``engine`` (default): 2-s toss rollouts per second through the engine on all cores; the same
 model stepped by bare ``mujoco.rollout`` with precomputed controls into preallocated buffers (the
 limit on this machine); their ratio; environment steps per second; and, where opensim is
@@ -17,7 +24,7 @@ import time
 
 import numpy as np
 
-SUITES = ("engine", "collocation")
+SUITES = ("engine", "collocation", "shooting", "rl")
 
 
 def register(subparsers):
@@ -29,6 +36,12 @@ def register(subparsers):
     p.add_argument("--repeats", type=int, default=3, help="take the best of this many runs (default 3)")
     p.add_argument("--threads", type=int, default=None, help="rollout threads (default: all cores)")
     p.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
+    p.add_argument("--max-rollouts", type=int, default=3000, help="shooting: rollout budget per method (default 3000)")
+    p.add_argument("--seeds", default="0,1,2", help="shooting: seeds of the stochastic methods (default 0,1,2)")
+    p.add_argument("--reference", type=float, default=None,
+                   help="shooting/rl: the spline-constrained collocation objective in m/s, for the fractions")
+    p.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="rl: algorithm (default ppo)")
+    p.add_argument("--timesteps", type=int, default=None, help="rl: training steps (default: the config's)")
     p.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
     p.set_defaults(func=run)
 
@@ -125,14 +138,25 @@ def run(args) -> int:
 
     if args.suite == "engine":
         result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
-    else:
+    elif args.suite == "collocation":
         from optim.pendulum import bench_pendulum
 
         result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
+    elif args.suite == "shooting":
+        from optim.bench_shooting import DEFAULT_METHODS, bench_shooting
+
+        seeds = tuple(int(s) for s in args.seeds.split(","))
+        result = bench_shooting(DEFAULT_METHODS, args.max_rollouts, seeds, args.reference, out=args.out)
+    else:
+        from agents.bench_rl import bench_rl
+
+        result = bench_rl(args.algo, args.timesteps, out=args.out, reference=args.reference, progress_bar=True)
     path = write_json(f"{args.out}/bench.json", result)
     width = max(len(k) for k in result)
     for key, value in result.items():
         shown = f"{value:.4g}" if isinstance(value, float) else value
+        if isinstance(value, list):
+            shown = f"{len(value)} entries (see bench.json)"
         print(f"{key:<{width}}  {shown}")
     print(f"wrote {path}")
     return 0
