@@ -142,7 +142,7 @@ class RolloutEngine:
 
         # Joint angles at every physics step, t = 0 .. T (state row k is time (k + 1) dt).
         q_path = np.concatenate([state0[:, None, s["qpos"]], state[:, :-1, s["qpos"]]], axis=1)
-        failure = self._failures(state, state0)
+        failure = self.failures(state, state0)
 
         idx = np.arange(t.n_controls + 1) * t.n_substeps
         at = sens[:, idx]
@@ -162,7 +162,7 @@ class RolloutEngine:
             wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
             metrics=metrics)
 
-    def _failures(self, state: np.ndarray, state0: np.ndarray) -> list:
+    def failures(self, state: np.ndarray, state0: np.ndarray) -> list:
         """Per rollout None, or why it failed (MuJoCo warning/reset, non-finite state, divergence)."""
         s, dt = self._slices, self.model.opt.timestep
         expected = state0[:, None, s["time"]][..., 0] + dt * np.arange(1, self.n_steps + 1)

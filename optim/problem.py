@@ -256,7 +256,7 @@ class ShootingProblem:
         state0, state, sens = self.engine.raw(self.spline.excitations(X))
         # Joint angles at every physics step t = 0 .. T (state row k is time (k + 1) dt).
         q_path = np.concatenate([state0[:, None, self._qpos], state[:, :-1, self._qpos]], axis=1)
-        failure = self.engine._failures(state, state0)
+        failure = self.engine.failures(state, state0)
         metrics = self.task.metrics(q_path, sens[:, -1, self._point_pos], sens[:, -1, self._point_vel], failure)
         rows = self._rows(q_path, sens[:, -1, self._point_pos][:, 0])
         rows[metrics.failed] = np.nan
