@@ -21,6 +21,7 @@ COMMANDS = (
     "optim.optimize_cli",
     "optim.fd_study",
     "agents.render_cli",
+    "agents.compare",
 )
 
 

@@ -153,7 +153,7 @@ def evaluate_controller(controller: Controller, episodes: int = 1, seed: int = 0
 
 
 def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
-             kind: str | None = None):
+             kind: str | None = None) -> "RunResult":
     """Load, evaluate and write ``result.json``, the trajectory and plots into ``out`` -> RunResult."""
     from optim.record import write_config, write_run
 
@@ -209,14 +209,15 @@ def _load_sb3(path: Path) -> Controller:
             venv.close()
         return series
 
-    # A run folder's cost is its whole training (model.json, written at the end), not the steps up to the best snapshot.
+    # A run folder's cost is its whole training (model.json, written at the end), not the steps to its best snapshot.
     final = stem.parent / "model.json"
     run = json.loads(final.read_text()) if path.is_dir() and final.exists() else meta
     return Controller(kind="sb3", method=meta["algo"], task=TossTask.from_dict(meta["task"]), excitations=excitations,
                       source=str(stem), seed=meta["seed"], n_rollouts=run["episodes"], wall_s=run["wall_s"],
                       extra={"env_id": meta["env_id"], "action_repeat": meta["action_repeat"],
                              "snapshot_timesteps": meta["num_timesteps"], "snapshot_episodes": meta["episodes"],
-                             "training_timesteps": run["num_timesteps"], "training_evaluation": meta.get("evaluation")})
+                             "training_timesteps": run["num_timesteps"],
+                             "training_evaluation": meta.get("evaluation")})
 
 
 register_loader(Loader("sb3", "a predkin train run folder, or an SB3 snapshot <stem>.zip beside <stem>.json",
@@ -229,7 +230,8 @@ register_loader(Loader("sb3", "a predkin train run folder, or an SB3 snapshot <s
 def register(subparsers):
     import argparse
 
-    p = subparsers.add_parser("evaluate", help="roll a controller out through the engine; result record, trajectory, plots",
+    p = subparsers.add_parser("evaluate",
+                              help="roll a controller out through the engine; result record, trajectory, plots",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("controller", metavar="RUN_OR_MODEL", help="run folder or controller file")
     p.add_argument("--episodes", type=int, default=1, help="deterministic episodes (default 1)")
@@ -245,5 +247,6 @@ def run(args) -> int:
     violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
     print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "
           f"feasible {result.feasible}" + (f" (violated: {', '.join(violated)})" if violated else ""))
-    print(f"  made with {result.n_rollouts} rollouts/episodes in {result.wall_s:.0f} s; wrote {out}/result.json, trajectory, plots")
+    print(f"  made with {result.n_rollouts} rollouts/episodes in {result.wall_s:.0f} s; "
+          f"wrote {out}/result.json, trajectory, plots")
     return 0

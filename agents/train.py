@@ -216,7 +216,8 @@ def parse_config(algo: str, section: dict, where: str) -> RLConfig:
     kwargs = dict(config.policy_kwargs)
     activation = kwargs.pop("activation_fn", None)
     if activation is not None and activation not in ACTIVATIONS:
-        raise ValueError(f"{where} policy_kwargs: activation_fn must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        raise ValueError(f"{where} policy_kwargs: activation_fn must be one of {sorted(ACTIVATIONS)}, "
+                         f"got {activation!r}")
     _check_keys(f"{where} policy_kwargs", kwargs, cls.policy_aliases[config.policy].__init__,
                 skip={"self", "observation_space", "action_space", "lr_schedule", "activation_fn"})
     return config
@@ -412,6 +413,7 @@ def plot_curve(path: Path, rows: list[dict], title: str, reference_mps: float | 
     if reference_mps is not None:
         ax.axhline(reference_mps, color="C2", ls="--", lw=1, label=f"reference {reference_mps:.3f} m/s")
         ax.axhline(0.9 * reference_mps, color="C2", ls=":", lw=1, label="90% of reference")
+        ax.set_ylim(top=max(ax.get_ylim()[1], 1.03 * reference_mps))  # axhline does not rescale
     ax.set_xlabel("decision steps (environment steps of the hold wrapper)")
     ax.set_ylabel("hand vertical velocity at T (m/s)")
     ax.set_title(title)
@@ -588,7 +590,8 @@ def train(options: TrainOptions) -> "RunResult":
             model.load_replay_buffer(f"{checkpoint}.replay.pkl")
         progress = read_snapshot_meta(checkpoint)
         curve = [r for r in read_curve(out / "learning_curve.csv") if r["timesteps"] <= model.num_timesteps]
-        best = read_snapshot_meta(out / "best_model").get("evaluation") if (out / "best_model.json").exists() else None
+        has_best = (out / "best_model.json").exists()
+        best = read_snapshot_meta(out / "best_model").get("evaluation") if has_best else None
         episodes, wall_before = progress["episodes"], progress["wall_s"]
     else:
         write_config(out, options.algo, task, {**asdict(options), "config": asdict(config)})
@@ -635,13 +638,15 @@ def register(subparsers):
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", choices=ALGOS, required=True, help="algorithm")
     p.add_argument("--env", default="Arm28Toss-v0", help="environment id (default Arm28Toss-v0)")
-    p.add_argument("--timesteps", type=int, default=None, help="total decision steps (default: the config's n_timesteps)")
+    p.add_argument("--timesteps", type=int, default=None,
+                   help="total decision steps (default: the config's n_timesteps)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--out", default=None, help="run folder (default runs/<algo>)")
     p.add_argument("--config", default=None, help="YAML config replacing agents/configs/<algo>.yaml")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default: the config's)")
-    p.add_argument("--eval-freq", type=int, default=None, help="decision steps between evaluations (default: the config's)")
+    p.add_argument("--eval-freq", type=int, default=None,
+                   help="decision steps between evaluations (default: the config's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 

@@ -1,11 +1,14 @@
 """``predkin bench``: speed figures, printed and written to ``bench.json`` (not timed tests).
 
 Suite ``collocation``: the report's pendulum by direct collocation (analytic and MuJoCo-numeric
-derivatives, T = 1 and 3 s; ``optim.pendulum.bench_pendulum``).
+derivatives, T = 1 and 3 s; ``optim.pendulum.bench_pendulum``), and the toss references (b) and
+(a) of ``--model`` solved from scratch, without the cache (``optim.reference.bench_reference``;
+``--no-reference`` skips them).
 
 Suite ``shooting``: every shooting method on the default Arm28 toss from the static pose, best
 feasible objective, rollouts and wall time (``optim.bench_shooting``; ``--max-rollouts``,
-``--seeds``, ``--reference`` m/s for the fraction of the spline-constrained collocation optimum).
+``--seeds``; the fractions are of the spline-constrained reference (b), taken from the
+reference cache, or ``--reference`` m/s).
 
 Suite ``rl``: PPO (``--algo``) trained on Arm28Toss-v0, steps per second, the learning curve and
 the final deterministic objective (``agents.bench_rl``; ``--timesteps``, ``--reference``).
@@ -39,7 +42,9 @@ def register(subparsers):
     p.add_argument("--max-rollouts", type=int, default=3000, help="shooting: rollout budget per method (default 3000)")
     p.add_argument("--seeds", default="0,1,2", help="shooting: seeds of the stochastic methods (default 0,1,2)")
     p.add_argument("--reference", type=float, default=None,
-                   help="shooting/rl: the spline-constrained collocation objective in m/s, for the fractions")
+                   help="shooting/rl: the spline-constrained reference in m/s, for the fractions "
+                        "(default: reference (b) from the cache, computed if missing)")
+    p.add_argument("--no-reference", action="store_true", help="collocation: skip the arm references")
     p.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="rl: algorithm (default ppo)")
     p.add_argument("--timesteps", type=int, default=None, help="rl: training steps (default: the config's)")
     p.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
@@ -133,6 +138,16 @@ def _bench_opensim(task, excitation, engine_rollouts_per_s) -> dict:
             "speedup_vs_opensim": run.wall_s * engine_rollouts_per_s}
 
 
+def _spline_reference(args, model: str) -> float:
+    """``--reference``, else the objective of reference (b) of ``model``'s default toss."""
+    if args.reference is not None:
+        return args.reference
+    from envs.task import TossTask
+    from optim.reference import ReferenceSettings, reference
+
+    return reference(TossTask(model=model), ReferenceSettings(spline=True)).result.objective_mps
+
+
 def run(args) -> int:
     from envs.records import write_json
 
@@ -142,15 +157,21 @@ def run(args) -> int:
         from optim.pendulum import bench_pendulum
 
         result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
+        if not args.no_reference:
+            from optim.reference import bench_reference
+
+            result["reference"] = bench_reference(args.model)
     elif args.suite == "shooting":
         from optim.bench_shooting import DEFAULT_METHODS, bench_shooting
 
         seeds = tuple(int(s) for s in args.seeds.split(","))
-        result = bench_shooting(DEFAULT_METHODS, args.max_rollouts, seeds, args.reference, out=args.out)
+        reference_mps = _spline_reference(args, "arm28")
+        result = bench_shooting(DEFAULT_METHODS, args.max_rollouts, seeds, reference_mps, out=args.out)
     else:
         from agents.bench_rl import bench_rl
 
-        result = bench_rl(args.algo, args.timesteps, out=args.out, reference=args.reference, progress_bar=True)
+        result = bench_rl(args.algo, args.timesteps, out=args.out, reference=_spline_reference(args, "arm28"),
+                          progress_bar=True)
     path = write_json(f"{args.out}/bench.json", result)
     width = max(len(k) for k in result)
     for key, value in result.items():

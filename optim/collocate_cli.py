@@ -5,6 +5,13 @@ status, wall_s, success; with ``--derivatives both`` also every run under ``runs
 agreement) and, for trajectories, ``DIR/<model>.png`` (joint angle and torque against time, like
 the report's Figures 18 and 19).
 
+``arm28`` and ``arm26`` solve the toss reference (``optim.reference``: multiple shooting on the
+simulator, so the result replays open loop): (a) free excitations, or (b) with ``--spline`` the
+spline's knots. The reference comes from (and goes to) the cache under ``--cache`` (default
+``runs/reference``); ``--recompute`` solves again. ``DIR`` gets the RunResult record plus the
+fields above, the trajectory (CSV, .mot, .sto) and plots of joint angles, excitations and
+activations.
+
 Models are entries of :data:`MODELS` (name -> runner); a runner takes the parsed arguments and
 the output folder and returns the record to write. Other models register the same way.
 """
@@ -17,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson")
+SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson", "multiple-shooting")
 DERIVATIVE_CHOICES = ("analytic", "numeric", "both")
 
 
@@ -54,9 +61,19 @@ def _plot_pendulum(runs, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _reject(model: str, args: argparse.Namespace, names: tuple[str, ...]) -> None:
+    """ValueError naming the options of ``names`` that were given but do not apply to ``model``."""
+    given = [name for name in names if getattr(args, name, None) not in (None, False)]
+    if given:
+        raise ValueError(f"{model} takes none of --{', --'.join(given)}")
+
+
 def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, solve_pendulum
 
+    _reject("pendulum", args, ("spline", "guesses", "recompute"))
+    if args.scheme == "multiple-shooting":
+        raise ValueError("the pendulum is solved by collocation; multiple-shooting is for arm28 and arm26")
     duration = 1.0 if args.duration is None else args.duration
     nodes = 100 if args.nodes is None else args.nodes
     scheme = args.scheme or "report"
@@ -82,9 +99,7 @@ def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
 def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
     from optim.hs051 import REPORT_ITERATIONS, solve_hs051
 
-    given = [name for name in ("duration", "nodes", "scheme", "derivatives") if getattr(args, name) is not None]
-    if given:
-        raise ValueError(f"hs051 takes none of --{', --'.join(given)}")
+    _reject("hs051", args, ("duration", "nodes", "scheme", "derivatives", "spline", "guesses", "recompute"))
     result = solve_hs051()
     print(f"HS051: {result.status_name}, {result.n_iter} iterations (report: {REPORT_ITERATIONS}), "
           f"f = {result.objective:.3e}")
@@ -95,23 +110,79 @@ def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
     }
 
 
+def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
+    def run_arm(args: argparse.Namespace, out: Path) -> dict:
+        from dataclasses import replace
+
+        from envs.task import TossTask
+        from optim.record import write_run
+        from optim.reference import ReferenceSettings, reference
+
+        if args.scheme not in (None, "multiple-shooting"):
+            raise ValueError(f"{model}: --scheme {args.scheme} is not offered: a collocation solution of the arm "
+                             "does not replay open loop (issue 4); the reference uses multiple-shooting")
+        if args.derivatives not in (None, "numeric"):
+            raise ValueError(f"{model}: only numeric derivatives (MuJoCo's transition derivatives) are offered")
+        task = TossTask(model=model, duration=2.0 if args.duration is None else args.duration)
+        compiled = task.compile()
+        settings = ReferenceSettings(spline=args.spline)
+        if args.nodes is not None:
+            segments = args.nodes - 1
+            if segments < 1 or compiled.n_controls % segments:
+                raise ValueError(f"--nodes must be 1 + a divisor of the {compiled.n_controls} control intervals, "
+                                 f"got {args.nodes}")
+            settings = replace(settings, block=compiled.n_controls // segments)
+        if args.guesses is not None:
+            settings = replace(settings, n_guesses=args.guesses)
+        ref = reference(task, settings, args.cache, recompute=args.recompute)
+        result, extra = ref.result, ref.result.extra
+        write_run(out, result, compiled, ref.rollouts)
+        spread = extra["spread"]
+        print(f"{result.method} on {model}: {result.objective_mps:.4f} m/s replayed "
+              f"({extra['replay']['objective_method_mps']:.4f} by the method, relative error "
+              f"{extra['replay']['relative_error']:.1e}), feasible {result.feasible}, {result.status}, "
+              f"{extra['iterations']} iterations, {result.wall_s:.1f} s"
+              + (" (cached)" if ref.from_cache else ""))
+        print(f"guesses: {spread['n']}, feasible {spread['n_feasible']}, best {spread.get('best_mps', float('nan')):.4f}, "
+              f"worst {spread.get('worst_mps', float('nan')):.4f} m/s; cache {ref.path}")
+        record = result.to_dict()
+        record.update(
+            objective=result.objective_mps, cost=extra["cost"], peak_control=extra["peak_control"],
+            iterations=extra["iterations"], ipopt_status=extra["ipopt_status"],
+            ipopt_status_name=extra["ipopt_status_name"], from_cache=ref.from_cache, cache=str(ref.path),
+            success=bool(result.feasible and extra["replay"]["within_tolerance"]),
+            plots=["trajectory_joints.png", "trajectory_excitations.png", "trajectory_lengths.png"])
+        return record
+
+    return run_arm
+
+
 MODELS: dict[str, Callable[[argparse.Namespace, Path], dict]] = {
     "pendulum": _run_pendulum,
     "hs051": _run_hs051,
+    "arm28": _run_arm("arm28"),
+    "arm26": _run_arm("arm26"),
 }
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "collocate", help="direct collocation with IPOPT (the report's pendulum; HS051)",
+        "collocate", help="direct collocation with IPOPT (the report's pendulum; HS051; arm toss references)",
         description="Solve a direct-collocation problem with IPOPT; write result.json and plots.")
     parser.add_argument("model", metavar="{" + ",".join(MODELS) + "}", help="what to solve")
-    parser.add_argument("--duration", type=float, default=None, help="movement time T (s); default 1")
-    parser.add_argument("--nodes", type=int, default=None, help="collocation nodes N; default 100")
+    parser.add_argument("--duration", type=float, default=None, help="movement time T (s); default 1 (arm: 2)")
+    parser.add_argument("--nodes", type=int, default=None,
+                        help="collocation nodes N; default 100 (arm: shooting nodes, default 201, one per 10 ms)")
     parser.add_argument("--scheme", choices=SCHEME_CHOICES, default=None,
-                        help="report: the report's three-point formulation (default)")
+                        help="report: the report's three-point formulation (default; arm: multiple-shooting)")
     parser.add_argument("--derivatives", choices=DERIVATIVE_CHOICES, default=None,
-                        help="analytic, numeric (MuJoCo), or both overlaid (default)")
+                        help="analytic, numeric (MuJoCo), or both overlaid (default; arm: numeric)")
+    parser.add_argument("--spline", action="store_true",
+                        help="arm: reference (b), excitations in the 32-knot spline space (default: (a), free)")
+    parser.add_argument("--guesses", type=int, default=None, help="arm: initial guesses (default 5)")
+    parser.add_argument("--recompute", action="store_true", help="arm: solve again instead of using the cache")
+    parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
+                        help="arm: reference cache folder (default runs/reference)")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.set_defaults(func=run)
 

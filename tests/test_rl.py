@@ -168,11 +168,13 @@ def test_controller_registry_takes_new_kinds(tmp_path, arm28):
     """A new kind is a Loader; evaluate runs it through the same engine and record."""
     path = tmp_path / "half.txt"
     path.write_text("0.5")
+    def load(p):
+        level = float(p.read_text())
+        return ev.Controller(kind="constant", method="constant", task=arm28.task, source=str(p),
+                             excitations=lambda n, seed: np.full((n, 200, 8), level))
+
     kind = ev.Loader("constant", "a text file with one excitation for every muscle",
-                     matches=lambda p: p.suffix == ".txt",
-                     load=lambda p: ev.Controller(kind="constant", method="constant", task=arm28.task,
-                                                  excitations=lambda n, seed: np.full((n, 200, 8), float(p.read_text())),
-                                                  source=str(p)))
+                     matches=lambda p: p.suffix == ".txt", load=load)
     ev.register_loader(kind)
     try:
         with pytest.raises(ValueError, match="already registered"):

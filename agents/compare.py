@@ -1,0 +1,469 @@
+"""``predkin compare``: every method on one toss, against the two references; one table, one set of plots.
+
+Methods (``--methods``, default all): the multiple-shooting references (a) ``reference-free``
+(excitations free every 10 ms) and (b) ``reference-spline`` (the 32-knot spline space; the
+fractions in the table are of (b)), the shooting methods ``ipopt``, ``slsqp``, ``cmaes``,
+``pso-20`` and ``pso-95`` (``optim.optimize_cli.run_method``, cold from the static-pose knots)
+and the learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin
+train`` folder given by ``--ppo`` / ``--sac``). Every result is replayed through the same engine
+and judged by the same task metrics.
+
+Budgets (:data:`BUDGETS`): ``--quick`` (about 10 minutes on 2 cores) and the full one; the
+stochastic methods (CMA-ES, PSO, PPO, SAC) run ``--seeds`` seeds, the deterministic ones once.
+The references come from the cache (``--cache``, default ``runs/reference``) and are computed
+there if missing; a cached reference's ``wall_s`` is the time it took when it was computed.
+
+``DIR`` gets one run folder per method and seed (``DIR/<method>/seed<k>/``: result.json,
+trajectory, plots), ``table.md`` and ``table.csv`` (objective median, min and max over seeds;
+fraction of reference (b); feasible fraction; rollouts; wall time), ``result.json`` (every run,
+the budgets, the machine), ``convergence.png`` (best feasible objective against rollouts, every
+method on one axis; learned controllers against training episodes), ``joints.png`` (joint
+angles and hand velocity of each method's best run), ``excitations.png`` and ``toss.gif``
+(each method's best toss beside reference (b), rendered offscreen; ``--no-render`` skips it).
+``--resume`` keeps the finished runs in ``DIR`` and continues the others (CMA-ES and PSO from
+their last generation, training from its last checkpoint).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+REFERENCES = ("reference-free", "reference-spline")
+SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
+LEARNED = ("ppo", "sac")
+METHODS = REFERENCES + SHOOTING + LEARNED
+STOCHASTIC = ("cmaes", "pso-20", "pso-95", "ppo", "sac")
+ENV_IDS = {"arm28": "Arm28Toss-v0", "arm26": "Arm26Toss-v0"}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What each method may spend."""
+
+    seeds: int
+    """Seeds of the stochastic methods (0 .. seeds - 1)."""
+    max_rollouts: int
+    """Rollouts per shooting run (finite-difference points included)."""
+    timesteps: dict
+    """Decision steps of training per learned method."""
+    reference: dict = field(default_factory=dict)
+    """ReferenceSettings fields that differ from the defaults."""
+
+
+BUDGETS = {
+    "quick": Budget(seeds=1, max_rollouts=2000, timesteps={"ppo": 20_000, "sac": 2_000},
+                    reference={"n_guesses": 2}),
+    "full": Budget(seeds=3, max_rollouts=3000, timesteps={"ppo": 1_000_000, "sac": 200_000}),
+}
+
+
+@dataclass
+class MethodRun:
+    """One run of one method: its record, its replayed best toss, its convergence history."""
+
+    method: str
+    seed: int | None
+    result: "RunResult"
+    rollouts: "Rollouts"
+    history: np.ndarray | None
+    """Rows (rollouts or training episodes, best feasible m/s so far, best m/s of any kind)."""
+    path: Path | None
+    reused: bool = False
+    """Taken from an earlier run (the cache, a finished folder, ``--ppo``/``--sac``) instead of run now."""
+
+
+def _rank(run: MethodRun) -> tuple:
+    objective = run.result.objective_mps
+    return bool(run.result.feasible), -np.inf if objective is None else objective
+
+
+def reference_settings(budget: Budget, spline: bool):
+    from optim.reference import ReferenceSettings
+
+    # (a) also starts from (b), one more guess; its own guesses can be fewer.
+    settings = replace(ReferenceSettings(spline=spline), **budget.reference)
+    if not spline and budget.reference.get("n_guesses"):
+        settings = replace(settings, n_guesses=max(1, settings.n_guesses - 1))
+    return settings
+
+
+# ---- running the methods ---------------------------------------------------------------------
+def run_reference(task, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
+    from optim.record import write_run
+    from optim.reference import reference
+
+    ref = reference(task, reference_settings(budget, spline), cache)
+    method = REFERENCES[int(spline)]
+    write_run(out / method, ref.result, task.compile(), ref.rollouts)
+    return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
+
+
+def run_shooting(method: str, task, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
+    from optim.optimize_cli import CHECKPOINT, run_method
+
+    name, _, popsize = method.partition("-")
+    options = {"seed": seed, "max_rollouts": budget.max_rollouts, "progress": True}
+    if popsize:
+        options["popsize"] = int(popsize)
+    continuing = resume and (folder / CHECKPOINT).exists()
+    result, rollouts, history = run_method(name, task, options, folder, resume=continuing)
+    return MethodRun(method, seed if method in STOCHASTIC else None, result, rollouts, history, folder)
+
+
+def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
+    from agents.train import TrainOptions, load_config, train
+
+    env_id = ENV_IDS[task.model]
+    timesteps = budget.timesteps[method]
+    # Short budgets still evaluate (and keep the best snapshot) a few times.
+    eval_freq = min(load_config(method, env_id).eval_freq, max(1, timesteps // 4))
+    continuing = resume and any((folder / "checkpoints").glob("*.zip"))
+    train(TrainOptions(algo=method, env=env_id, timesteps=timesteps, seed=seed, out=str(folder), resume=continuing,
+                       eval_freq=eval_freq, progress_bar=True))
+    return load_run(method, folder)
+
+
+def load_run(method: str, folder: Path, reused: bool = False) -> MethodRun:
+    """A finished run folder (shooting or training), its controller replayed through the engine."""
+    from agents.evaluate import evaluate_controller, load_controller
+    from optim.record import RunResult
+
+    record = json.loads((folder / "result.json").read_text())
+    fields_ = set(RunResult.__dataclass_fields__)
+    result = RunResult(**{k: v for k, v in record.items() if k in fields_})
+    evaluation = evaluate_controller(load_controller(folder), episodes=1, seed=result.seed or 0)
+    replayed = evaluation.result.objective_mps
+    if replayed is None or result.objective_mps is None or abs(replayed - result.objective_mps) > 1e-9 * max(
+            1.0, abs(result.objective_mps)):
+        raise ValueError(f"{folder}: its controller replays to {replayed} m/s, not the recorded "
+                         f"{result.objective_mps} m/s (another model or task?)")
+    history_path = folder / "history.csv"
+    history = np.loadtxt(history_path, delimiter=",", skiprows=1, ndmin=2) if history_path.exists() else None
+    return MethodRun(method, result.seed if method in STOCHASTIC else None, result, evaluation.rollouts, history,
+                     folder, reused)
+
+
+def _check_learned_run(method: str, folder: Path, model: str) -> Path:
+    folder = Path(folder)
+    meta = folder / "model.json"
+    if not meta.exists() or not (folder / "result.json").exists():
+        raise ValueError(f"--{method} {folder}: not a finished `predkin train` folder (no model.json/result.json)")
+    info = json.loads(meta.read_text())
+    algo, env = info.get("algo"), info.get("env_id")
+    if algo != method or env != ENV_IDS[model]:
+        raise ValueError(f"--{method} {folder}: a {algo} run on {env}, not {method} on {ENV_IDS[model]}")
+    return folder
+
+
+# ---- the comparison ----------------------------------------------------------------------------
+@dataclass
+class CompareOptions:
+    """One comparison (the command line of ``predkin compare``)."""
+
+    out: str
+    model: str = "arm28"
+    quick: bool = False
+    seeds: int | None = None
+    """Seeds of the stochastic methods (None: the budget's)."""
+    methods: tuple = METHODS
+    learned_runs: dict = field(default_factory=dict)
+    """method -> finished ``predkin train`` folder to evaluate instead of training."""
+    cache: str | None = "runs/reference"
+    resume: bool = False
+    render: bool = True
+    task: "TossTask | None" = None
+    """None: the model's default toss. Another task (tests use a short one) excludes the learned
+    methods, whose environments are registered on the default toss."""
+    budget_override: Budget | None = None
+    """A budget other than the quick and full ones (tests)."""
+
+    def __post_init__(self):
+        from envs.task import TossTask
+
+        if self.model not in ENV_IDS:
+            raise ValueError(f"unknown model {self.model!r}; choose from {', '.join(ENV_IDS)}")
+        if self.task is None:
+            self.task = TossTask(model=self.model)
+        elif self.task.model != self.model:
+            raise ValueError(f"task is a {self.task.model} toss, not {self.model}")
+        if self.task != TossTask(model=self.model) and any(m in LEARNED for m in self.methods):
+            raise ValueError("the learned methods train on the default toss; drop them for another task")
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ValueError(f"unknown or no methods {unknown}; choose from {', '.join(METHODS)}")
+        if self.seeds is not None and (isinstance(self.seeds, bool) or int(self.seeds) != self.seeds
+                                       or self.seeds < 1):
+            raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
+        for method, folder in self.learned_runs.items():
+            if method not in LEARNED:
+                raise ValueError(f"learned_runs: {method!r} is not one of {', '.join(LEARNED)}")
+            self.learned_runs[method] = _check_learned_run(method, folder, self.model)
+
+    @property
+    def budget(self) -> Budget:
+        budget = self.budget_override or BUDGETS["quick" if self.quick else "full"]
+        return budget if self.seeds is None else replace(budget, seeds=int(self.seeds))
+
+
+def compare(options: CompareOptions) -> dict:
+    """Run every method of ``options``; write the table, the plots and ``result.json``; -> summary."""
+    from envs.records import machine_info, write_json
+
+    out, budget, task = Path(options.out), options.budget, options.task
+    out.mkdir(parents=True, exist_ok=True)
+    cache = None if options.cache is None else Path(options.cache)
+    start = time.perf_counter()
+    runs: list[MethodRun] = []
+    for method in options.methods:
+        seeds = range(budget.seeds) if method in STOCHASTIC and method not in options.learned_runs else [0]
+        for seed in seeds:
+            folder = out / method / f"seed{seed}"
+            t0 = time.perf_counter()
+            print(f"[compare] {method}" + (f" seed {seed}" if method in STOCHASTIC else "") + " ...", flush=True)
+            if method in REFERENCES:
+                run = run_reference(task, budget, method == "reference-spline", cache, out)
+            elif method in options.learned_runs:
+                run = load_run(method, options.learned_runs[method], reused=True)
+            elif options.resume and (folder / "result.json").exists():
+                run = load_run(method, folder, reused=True)
+            elif method in SHOOTING:
+                run = run_shooting(method, task, budget, seed, folder, options.resume)
+            else:
+                run = run_learned(method, task, budget, seed, folder, options.resume)
+            runs.append(run)
+            print(f"[compare] {method}: {_fmt(run.result.objective_mps)} m/s, feasible {run.result.feasible}, "
+                  f"{run.result.n_rollouts} rollouts, {run.result.wall_s:.1f} s"
+                  + (" (reused)" if run.reused else f" ({time.perf_counter() - t0:.0f} s now)"), flush=True)
+    wall = time.perf_counter() - start
+
+    reference_mps = next((r.result.objective_mps for r in runs if r.method == "reference-spline"), None)
+    rows = table_rows(runs, reference_mps)
+    compiled = task.compile()
+    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall),
+             "table_csv": write_table_csv(out / "table.csv", rows),
+             "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
+             "joints": plot_joints(out / "joints.png", best_runs(runs), compiled),
+             "excitations": plot_excitations(out / "excitations.png", best_runs(runs), compiled)}
+    if options.render:
+        paths["video"] = render_comparison(out / "toss.gif", best_runs(runs), compiled)
+    summary = {"model": options.model, "task": task.to_dict(), "budget": budget_name(options),
+               "budgets": asdict(budget),
+               "wall_s": wall, "reference_spline_mps": reference_mps, "table": rows,
+               "runs": [{**r.result.to_dict(), "label": r.result.method, "method": r.method, "seed": r.seed,
+                         "path": str(r.path), "reused": r.reused} for r in runs],
+               "files": {k: str(v) for k, v in paths.items()}, "machine": machine_info(),
+               "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    write_json(out / "result.json", summary)
+    return summary
+
+
+def budget_name(options: CompareOptions) -> str:
+    return "custom" if options.budget_override else "quick" if options.quick else "full"
+
+
+def best_runs(runs: list[MethodRun]) -> list[MethodRun]:
+    """The best run of each method, in the order the methods ran."""
+    best: dict[str, MethodRun] = {}
+    for run in runs:
+        if run.method not in best or _rank(run) > _rank(best[run.method]):
+            best[run.method] = run
+    return list(best.values())
+
+
+def table_rows(runs: list[MethodRun], reference_mps: float | None) -> list[dict]:
+    rows = []
+    for method in dict.fromkeys(r.method for r in runs):
+        group = [r for r in runs if r.method == method]
+        values = np.array([np.nan if r.result.objective_mps is None else r.result.objective_mps for r in group])
+        median = float(np.nanmedian(values)) if np.isfinite(values).any() else None
+        rows.append({
+            "method": method, "runs": len(group),
+            "objective_median_mps": median,
+            "objective_min_mps": float(np.nanmin(values)) if median is not None else None,
+            "objective_max_mps": float(np.nanmax(values)) if median is not None else None,
+            "fraction_of_spline_reference": (median / reference_mps if median is not None and reference_mps
+                                             else None),
+            "feasible_fraction": float(np.mean([r.result.feasible for r in group])),
+            "rollouts_median": float(np.median([r.result.n_rollouts for r in group])),
+            "wall_s_median": float(np.median([r.result.wall_s for r in group])),
+            "reused": all(r.reused for r in group),
+        })
+    return rows
+
+
+def _fmt(value, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def write_table_csv(path: Path, rows: list[dict]) -> Path:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float) -> Path:
+    budget = options.budget
+    lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
+             f"Hand vertical velocity at T = {options.task.duration:g} s (m/s), every result replayed open loop "
+             f"through the same engine. "
+             f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "
+             f"Shooting: {budget.max_rollouts} rollouts per run, cold from the static pose; learned: "
+             + ", ".join(f"{k} {v:,} decision steps" for k, v in budget.timesteps.items() if k in options.methods)
+             + f" (rollouts = training episodes); stochastic methods over {budget.seeds} seed(s). "
+             f"Whole comparison: {wall_s:.0f} s.", "",
+             "| method | runs | objective median (min - max) | fraction of (b) | feasible | rollouts | wall s |",
+             "|---|---:|---|---:|---:|---:|---:|"]
+    for r in rows:
+        spread = (f"{_fmt(r['objective_median_mps'])} ({_fmt(r['objective_min_mps'])} - "
+                  f"{_fmt(r['objective_max_mps'])})" if r["runs"] > 1 else _fmt(r["objective_median_mps"]))
+        fraction = "-" if r["fraction_of_spline_reference"] is None else f"{100 * r['fraction_of_spline_reference']:.1f}%"
+        note = " (cached)" if r["reused"] else ""
+        lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
+                     f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# ---- plots -------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path, dpi: int) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _colours(methods) -> dict:
+    return {m: f"C{i % 10}" for i, m in enumerate(METHODS) if m in methods}
+
+
+def plot_convergence_all(path: Path, runs: list[MethodRun], model: str) -> Path:
+    plt = _pyplot()
+    colours = _colours({r.method for r in runs})
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    labelled = set()
+    for run in runs:
+        label = None if run.method in labelled else run.method
+        labelled.add(run.method)
+        if run.method in REFERENCES:
+            ax.axhline(run.result.objective_mps, color=colours[run.method], ls="--", lw=1.2, label=label)
+        elif run.history is not None and len(run.history):
+            x = np.maximum(run.history[:, 0], 1)
+            ax.step(x, run.history[:, 1], where="post", color=colours[run.method], lw=1.4,
+                    ls=":" if run.method in LEARNED else "-", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("rollouts (learned controllers: training episodes)")
+    ax.set_ylabel("best feasible hand velocity at T (m/s)")
+    ax.set_title(f"Convergence on {model}")
+    ax.legend(fontsize=8, ncol=2)
+    return _save(fig, path, 110)
+
+
+def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
+    plt = _pyplot()
+    colours = _colours({r.method for r in runs})
+    fig, axes = plt.subplots(1, len(task.coordinates) + 1, figsize=(5 * (len(task.coordinates) + 1), 4))
+    for run in runs:
+        t, style = run.rollouts.times, {"color": colours[run.method], "lw": 1.3,
+                                        "ls": "--" if run.method in REFERENCES else "-"}
+        for j, name in enumerate(task.coordinates):
+            axes[j].plot(t, np.degrees(run.rollouts.q[0, :, task.model.joint(name).qposadr[0]]), **style)
+        axes[-1].plot(t, run.rollouts.hand_vel[0, :, 1], label=f"{run.method} ({_fmt(run.result.objective_mps, 2)})",
+                      **style)
+    for j, name in enumerate(task.coordinates):
+        axes[j].set_title(name)
+        axes[j].set_ylabel("angle (deg)")
+    axes[-1].set_title("hand vertical velocity")
+    axes[-1].set_ylabel("m/s")
+    axes[-1].legend(fontsize=7)
+    for ax in axes:
+        ax.set_xlabel("time (s)")
+    return _save(fig, path, 100)
+
+
+def plot_excitations(path: Path, runs: list[MethodRun], task) -> Path:
+    plt = _pyplot()
+    colours = _colours({r.method for r in runs})
+    n = task.n_muscles
+    cols = 4
+    fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(16, 3.2 * ((n + cols - 1) // cols)),
+                             sharex=True, sharey=True, squeeze=False)
+    for run in runs:
+        t = run.rollouts.times[:-1]
+        for k in range(n):
+            axes.flat[k].step(t, run.rollouts.excitation[0, :, k], where="post", color=colours[run.method], lw=1,
+                              ls="--" if run.method in REFERENCES else "-", label=run.method if k == 0 else None)
+    for k, name in enumerate(task.muscles):
+        axes.flat[k].set_title(name)
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.supxlabel("time (s)")
+    fig.supylabel("excitation")
+    return _save(fig, path, 90)
+
+
+def render_comparison(path: Path, runs: list[MethodRun], task, size: int = 240, every: int = 5) -> Path:
+    """One video: a tile per method's best toss, reference (b) first, labelled with its objective."""
+    from envs.render import render_frames, write_video
+
+    ordered = sorted(runs, key=lambda r: r.method != "reference-spline")
+    tiles = []
+    for run in ordered:
+        m = run.rollouts.metrics.record(0)
+        label = f"{run.method} {_fmt(m['objective_mps'], 2)}" + ("" if m["feasible"] else " (inf.)")
+        tiles.append(render_frames(task, run.rollouts, width=size, height=size, every=every, label=label))
+    cols = min(len(tiles), 3)
+    blank = np.zeros_like(tiles[0][0])
+    frames = []
+    for k in range(len(tiles[0])):
+        cells = [t[k] for t in tiles] + [blank] * (-len(tiles) % cols)
+        frames.append(np.vstack([np.hstack(cells[i: i + cols]) for i in range(0, len(cells), cols)]))
+    return write_video(frames, path, fps=1.0 / (task.task.control_dt * every))
+
+
+# ---- command line ------------------------------------------------------------------------------
+def register(subparsers):
+    p = subparsers.add_parser("compare", help="every method against the references: table.md/csv, plots, video",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="the quick budgets (about 10 minutes on 2 cores)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds of the stochastic methods (default: the budget's)")
+    p.add_argument("--model", choices=sorted(ENV_IDS), default="arm28", help="arm model (default arm28)")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--ppo", default=None, help="a finished `predkin train --algo ppo` folder to evaluate, not train")
+    p.add_argument("--sac", default=None, help="a finished `predkin train --algo sac` folder to evaluate, not train")
+    p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
+    p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
+    p.add_argument("--no-render", action="store_true", help="skip the video")
+    p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
+    options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
+                             learned_runs=learned, cache=args.cache, resume=args.resume, render=not args.no_render)
+    summary = compare(options)
+    print(Path(summary["files"]["table_md"]).read_text())
+    print(f"wrote {args.out}/table.md, table.csv, result.json, " + ", ".join(
+        Path(v).name for k, v in summary["files"].items() if not k.startswith("table")))
+    return 0

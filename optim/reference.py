@@ -1,0 +1,873 @@
+"""Toss references by direct multiple shooting on the simulator itself, computed once and cached.
+
+A reference is the best open-loop excitation series found for a :class:`envs.task.TossTask`:
+(a) ``free``: excitations free at every control interval (the upper reference); (b) ``spline``:
+excitations confined to the shooting methods' spline space (``optim.spline``: 32 knots for
+Arm28). Replayed open loop through :class:`envs.rollout.RolloutEngine`, each must reproduce its
+own objective, so the transition is the simulator's own (a collocation solution of the
+continuous dynamics does not survive an open-loop replay of this unstable arm).
+
+Multiple shooting. Nodes s_k = (qpos, qvel, act) at t_k = k L dt_c, k = 0 .. N (N = n_controls / L,
+s_0 the task's static start, fixed); controls U (n_controls x n_muscles). Segment k is L control
+intervals of MuJoCo steps (10 per interval: the engine's dynamics exactly):
+
+    (F_k(s_k, U_k) - s_{k+1}) / state_scale = 0      defects
+    lo + margin <= q(t) <= hi - margin               every physics step inside a segment
+                                                     (at the nodes: bounds of s_k)
+    hand_x(s_N) - anterior_limit >= margin           (m)
+    minimise  -objective_scale * v_hand,y(s_N)       (m/s)
+
+``margin`` (1e-6 rad or m) keeps the replay strictly feasible despite the solver's tolerances.
+Spline (b): the free knots K (within the spline's bounds) replace U as variables and
+U = clip(W K + W_0 a_0, 0, 1) feeds every segment, exactly as in the shooting methods: MuJoCo
+clamps the excitations to their range and its transition derivatives are zero there, which is
+the derivative of the clip (result.json records how much of the spline is clipped). Constraining
+0 <= W K + W_0 a_0 <= 1 instead (1 600 linear rows on 32 knots) made the KKT systems degenerate:
+MUMPS kept enlarging its workspace and one guess ran for over 20 minutes. Every segment shares K,
+so the per-segment curvature updates below all refine the 32-dimensional curvature in K.
+
+Derivatives. The segment Jacobians come from MuJoCo's one-step transition derivatives
+(``mjd_transitionFD``, central differences, skipping the position stage where it can) at every
+physics step, chained over the segment: 2 000 calls per iteration (one thread: the binding holds
+the GIL), at about the cost of one batched call of N (1 + nx + L n_muscles) forward-difference
+rollouts, but accurate to ~1e-9 instead of ~1e-5, which had left IPOPT's dual infeasibility
+stalled near 0.2. The Lagrangian is a sum of per-segment terms, so its Hessian
+is block diagonal: one (nx + L n_muscles)^2 block per segment plus the (nq + nv)^2 endpoint block
+(differences of ``mj_forward``). ``hessian='block-bfgs'`` (default) keeps one damped-BFGS
+matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T lambda_k (partitioned
+quasi-Newton); ``'finite-difference'`` takes every block by second differences of the segment
+map (one batched rollout call of N (1 + n + n (n + 1) / 2), n = nx + L n_muscles: ~10 times the
+cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
+
+Several initial guesses (``n_guesses``): the static excitations and random spline perturbations
+of them, shrunk until the arm stays within its ranges; for (a) also the best (b). Each is solved
+to convergence; the best replayed feasible one is kept and the spread is recorded.
+
+Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
+model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
+:func:`reference` returns it without recomputing.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from envs.rollout import RolloutEngine, Rollouts, state_slices
+from envs.task import CompiledTask, TossTask
+from optim.collocation import coo_sum_index
+from optim.ipopt import solve_ipopt
+from optim.record import RunResult, write_run
+from optim.spline import SplineParameterization
+
+VERSION = 1
+"""Bumped when the method changes what it returns; part of the cache key."""
+DEFAULT_CACHE = Path("runs") / "reference"
+HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
+TRANSITION_EPS = 1e-6  # central differences: error ~ eps^2 f''' against rounding ~ 1e-16 / eps
+SECOND_STEP = np.finfo(float).eps ** (1 / 3)  # forward second differences: truncation h f''' against rounding eps f / h^2
+POCKET_TOL = 1e-9
+"""Constraint violation (scaled defects, rad, m) below which an evaluated point is a trajectory."""
+REPLAY_TOL = 0.01
+"""The replayed objective must be within this relative error of the method's own."""
+
+
+# ---- the simulator over shooting segments ----------------------------------------------------
+class Segments:
+    """Batched simulation of shooting segments: L control intervals from given (qpos, qvel, act)."""
+
+    def __init__(self, task: CompiledTask, block: int = 1, nthread: int | None = None):
+        if int(block) != block or block < 1 or task.n_controls % block:
+            raise ValueError(f"block must be a whole divisor of the {task.n_controls} control intervals, got {block}")
+        self.task, self.model, self.block = task, task.model, int(block)
+        self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        s = state_slices(self.model)
+        self.state_index = np.concatenate([np.arange(s[k].start, s[k].stop) for k in ("qpos", "qvel", "act")])
+        self._qpos = np.arange(s["qpos"].start, s["qpos"].stop)
+        self.nq, self.nv, self.na = self.model.nq, self.model.nv, self.model.na
+        self.nx = self.state_index.size
+        self.n_steps = self.block * task.n_substeps
+        self.steps_run = 0
+        """Physics steps simulated so far, perturbed steps of the transition derivatives included."""
+
+    def full_state(self, x: np.ndarray) -> np.ndarray:
+        """(B, nx) -> (B, nstate) MuJoCo full-physics states (time 0; the dynamics do not read it)."""
+        full = np.tile(self.task.initial_state, (x.shape[0], 1))
+        full[:, 0] = 0.0
+        full[:, self.state_index] = x
+        return full
+
+    def _controls(self, u: np.ndarray) -> np.ndarray:
+        ctrl = np.zeros((u.shape[0], self.n_steps, self.model.nu))
+        ctrl[:, :, : self.task.n_muscles] = np.repeat(u, self.task.n_substeps, axis=1)
+        return ctrl
+
+    def _rollout(self, start: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        state = np.empty((start.shape[0], self.n_steps, start.shape[1]))
+        self._pool.rollout([self.model] * start.shape[0], self._datas, start, ctrl, state=state,
+                           skip_checks=True, nstep=self.n_steps, initial_warmstart=None)
+        self.steps_run += start.shape[0] * self.n_steps
+        return state
+
+    def run(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Simulate B segments from states x (B, nx) with excitations u (B, L, n_muscles): the end
+        states (B, nx) and the angles at the physics steps strictly inside (B, L n_substeps - 1, nq)."""
+        state = self._rollout(self.full_state(x), self._controls(u))
+        return state[:, -1, self.state_index], state[:, :-1, self._qpos]
+
+    def linearize(self, x: np.ndarray, u: np.ndarray):
+        """:meth:`run` and the Jacobians of its outputs with respect to (x, u): ``d_end`` (B, nx,
+        nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles).
+
+        ``mjd_transitionFD`` (central; one-sided at control limits) at every physics step of the
+        nominal segments, chained: D_{t+1} = A_t D_t + B_t E_t, D_0 = [I 0], where E_t puts the
+        muscle columns of B_t on the interval that holds at step t.
+        """
+        if self.nq != self.nv:
+            raise ValueError("transition derivatives need nq == nv (hinge and slide joints only)")
+        nm, batch = self.task.n_muscles, x.shape[0]
+        start, ctrl = self.full_state(x), self._controls(u)
+        state = self._rollout(start, ctrl)
+        before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
+        m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
+        A = np.empty((batch, self.n_steps, self.nx, self.nx))
+        B = np.empty((batch, self.n_steps, self.nx, m.nu))
+        for b in range(batch):
+            for t in range(self.n_steps):
+                mujoco.mj_setState(m, d, before[b, t], spec)
+                d.ctrl[:] = ctrl[b, t]
+                mujoco.mjd_transitionFD(m, d, TRANSITION_EPS, 1, A[b, t], B[b, t], None, None)
+        self.steps_run += batch * self.n_steps * 2 * (self.nx + m.nu)
+        D = np.zeros((batch, self.nx, self.nx + self.block * nm))
+        D[:, :, : self.nx] = np.eye(self.nx)
+        inner = np.empty((batch, self.n_steps - 1, self.nq, D.shape[2]))
+        for t in range(self.n_steps):
+            D = np.einsum("bij,bjk->bik", A[:, t], D)
+            col = self.nx + (t // self.task.n_substeps) * nm
+            D[:, :, col: col + nm] += B[:, t, :, :nm]
+            if t < self.n_steps - 1:
+                inner[:, t] = D[:, : self.nq]
+        return state[:, -1, self.state_index], state[:, :-1, self._qpos], D, inner
+
+    def close(self):
+        self._pool.close()
+
+
+class Endpoint:
+    """Objective-point x position (m) and vertical velocity (m/s) at T from y = (qpos, qvel), by
+    ``mj_forward`` (the sensors the engine reads at T), with central-difference derivatives."""
+
+    def __init__(self, task: CompiledTask):
+        m = task.model
+        self.model, self.data = m, mujoco.MjData(m)
+        point = "hand" if task.task.objective_point == "hand" else "wrist"
+        self._pos = m.sensor(f"{point}_pos").adr[0]
+        self._vel = m.sensor(f"{point}_vel").adr[0] + 1  # y: vertical
+        self.n = m.nq + m.nv
+
+    def value(self, y: np.ndarray) -> np.ndarray:
+        m, d = self.model, self.data
+        d.qpos[:], d.qvel[:] = y[: m.nq], y[m.nq:]
+        mujoco.mj_forward(m, d)
+        return np.array([d.sensordata[self._pos], d.sensordata[self._vel]])
+
+    def jacobian(self, y: np.ndarray, step: float = np.finfo(float).eps ** (1 / 3)) -> np.ndarray:
+        """(2, nq + nv)."""
+        cols = []
+        for j in range(self.n):
+            e = np.zeros(self.n)
+            e[j] = step * max(1.0, abs(y[j]))
+            cols.append((self.value(y + e) - self.value(y - e)) / (2 * e[j]))
+        return np.stack(cols, axis=1)
+
+    def hessian(self, y: np.ndarray, weights: np.ndarray, step: float = 1e-4) -> np.ndarray:
+        """(nq + nv)^2 Hessian of weights . value, by central differences of :meth:`jacobian`."""
+        cols = []
+        for j in range(self.n):
+            e = np.zeros(self.n)
+            e[j] = step
+            cols.append(weights @ (self.jacobian(y + e) - self.jacobian(y - e)) / (2 * step))
+        h = np.stack(cols, axis=1)
+        return 0.5 * (h + h.T)
+
+
+# ---- the NLP ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ShootingScales:
+    """Typical magnitudes: the optimizer sees x / scale; defects are divided by the state scales."""
+
+    qpos: float = 1.0  # rad
+    qvel: float = 10.0  # rad/s
+    act: float = 1.0
+    control: float = 1.0
+    knot: float = 1.0
+    objective: float = 0.1  # per m/s
+
+
+class MultipleShooting:
+    """The multiple-shooting NLP of one task (module docstring), with cyipopt's callback names.
+
+    Free vector (scaled): z = [s_1 .. s_N (row-major), C] / scale, where C is the excitations U
+    (n_controls x n_muscles, row-major) or, with a spline, its free knots K (its layout). Segment
+    k's local variables are [s_k, U_k (its L intervals)] or [s_k, K]: with a spline every segment
+    shares K, so each iteration's 200 block updates all refine the curvature in K.
+    Constraints: [defects (N nx), inner angles (N (L n_substeps - 1) nq), hand x at T].
+    """
+
+    def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
+                 hessian: str = "block-bfgs", margin: float = 1e-6, scales: ShootingScales = ShootingScales(),
+                 nthread: int | None = None):
+        if hessian not in HESSIANS:
+            raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
+        if spline is not None and spline.task is not task:
+            raise ValueError("the spline parameterization belongs to another compiled task")
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.task, self.spline, self.hessian_mode, self.margin = task, spline, hessian, float(margin)
+        self.seg, self.end = Segments(task, block, nthread), Endpoint(task)
+        seg, nm, L = self.seg, task.n_muscles, self.seg.block
+        self.L, self.nm, self.nx, self.nq, self.nv = L, nm, seg.nx, seg.nq, seg.nv
+        self.N = N = task.n_controls // L
+        self.n_sub = seg.n_steps - 1
+        if spline is None:
+            self.nc, self.nc_seg, c_scale = task.n_controls * nm, L * nm, scales.control
+        else:
+            self.nc = self.nc_seg = spline.n_params
+            c_scale = scales.knot
+            n_free = spline.n_knots - 1
+            # dU_k / dK (N, L nm, n_params): U[j, m] = sum_i W[j, 1 + i] K[m n_free + i] + W[j, 0] a0[m].
+            G = np.zeros((N, L, nm, nm, n_free))
+            G[:, :, np.arange(nm), np.arange(nm), :] = spline.basis[:, None, 1:].reshape(N, L, 1, n_free)
+            self._G = G.reshape(N, L * nm, nm * n_free)
+            self._u_fixed = (spline.basis[:, :1] * task.initial_activation[None, :]).reshape(N, L * nm)
+        self.nz_seg = self.nx + self.nc_seg
+        self.off_c = N * self.nx
+        self.n = self.off_c + self.nc
+        self.x_scale = np.concatenate([np.full(seg.nq, scales.qpos), np.full(seg.nv, scales.qvel),
+                                       np.full(seg.na, scales.act)])
+        self.local_scale = np.concatenate([self.x_scale, np.full(self.nc_seg, c_scale)])
+        self.scale = np.concatenate([np.tile(self.x_scale, N), np.full(self.nc, c_scale)])
+        self.objective_scale = scales.objective
+        self.x0 = task.initial_state[seg.state_index]
+        self.n_def, self.n_path = N * self.nx, N * self.n_sub * self.nq
+        self.row_end = self.n_def + self.n_path
+        self.m = self.row_end + 1
+        self._end_cols = (N - 1) * self.nx + np.arange(self.nq + self.nv)
+        self._cache: dict[bytes, dict] = {}
+        self._bfgs: dict | None = None
+        self._build_structure()
+        self._cl, self._cu = self.bounds()[2:]
+        self.pocket: tuple[np.ndarray, float, float] | None = None
+        """(z, objective m/s, violation) of the best evaluated point within POCKET_TOL."""
+
+    # ---- layout -------------------------------------------------------------------------------
+    def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        """Physical nodes S (N, nx) (s_1 .. s_N) and controls U (n_controls, nm) or knots K -> z."""
+        controls = np.ravel(U) if self.spline is None else np.ravel(K)
+        return np.concatenate([np.ravel(S), controls]) / self.scale
+
+    def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled z -> physical (S (N, nx), C: U (n_controls, nm) or K (n_params,))."""
+        p = z * self.scale
+        S, C = p[: self.off_c].reshape(self.N, self.nx), p[self.off_c:]
+        return S, (C.reshape(-1, self.nm) if self.spline is None else C)
+
+    def unclipped(self, C: np.ndarray) -> np.ndarray:
+        """(n_controls, nm) excitations before the clip to [0, 1]: U itself, or W K + W_0 a_0."""
+        if self.spline is None:
+            return C
+        return self.spline.basis @ self.spline.knots(C)[0]
+
+    def _local(self, S: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """(N, nz_seg) physical [start state, controls] of every segment."""
+        starts = np.vstack([self.x0[None], S[:-1]])
+        controls = (C.reshape(self.N, self.nc_seg) if self.spline is None
+                    else np.broadcast_to(C, (self.N, self.nc)))
+        return np.hstack([starts, controls])
+
+    def _inputs(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local variables (N, P, nz_seg) -> segment starts (N P, nx) and excitations (N P, L, nm)."""
+        x, c = local[..., : self.nx], local[..., self.nx:]
+        u = c if self.spline is None else np.einsum("nuk,npk->npu", self._G, c) + self._u_fixed[:, None]
+        return x.reshape(-1, self.nx), u.reshape(-1, self.L, self.nm)
+
+    def bounds(self):
+        """(lb, ub) of z and (cl, cu) of the constraints."""
+        t, seg, mg = self.task, self.seg, self.margin
+        qadr = np.array([t.model.joint(c).qposadr[0] for c in t.coordinates])
+        q_lo, q_hi = np.full(seg.nq, -np.inf), np.full(seg.nq, np.inf)
+        q_lo[qadr] = [t.ranges[c][0] + mg for c in t.coordinates]
+        q_hi[qadr] = [t.ranges[c][1] - mg for c in t.coordinates]
+        elbow = qadr[t.coordinates.index("r_elbow_flex")]
+        q_lo[elbow] = max(q_lo[elbow], t.task.hyperextension_limit + mg)
+        x_lo = np.concatenate([q_lo, np.full(seg.nv, -np.inf), np.zeros(seg.na)])
+        x_hi = np.concatenate([q_hi, np.full(seg.nv, np.inf), np.ones(seg.na)])
+        c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
+        lb = np.concatenate([np.tile(x_lo, self.N), c_lo])
+        ub = np.concatenate([np.tile(x_hi, self.N), c_hi])
+        cl = np.concatenate([np.zeros(self.n_def), np.tile(q_lo, self.N * self.n_sub), [t.task.anterior_limit + mg]])
+        cu = np.concatenate([np.zeros(self.n_def), np.tile(q_hi, self.N * self.n_sub), [np.inf]])
+        return lb / self.scale, ub / self.scale, cl, cu
+
+    # ---- evaluation ---------------------------------------------------------------------------
+    def _evaluate(self, z: np.ndarray, jacobian: bool = False) -> dict:
+        """Segment outputs at z (cached per z: IPOPT asks several callbacks at the same point)."""
+        key = z.tobytes()
+        entry = self._cache.get(key)
+        if entry is None:
+            if len(self._cache) >= 4:
+                self._cache.pop(next(iter(self._cache)))
+            S, C = self.unpack(z)
+            entry = {"S": S, "C": C, "local": self._local(S, C), "y": S[-1, : self.nq + self.nv]}
+            entry["end"] = self.end.value(entry["y"])
+            self._cache[key] = entry
+        x, u = self._inputs(entry["local"][:, None])
+        if jacobian and "J" not in entry:
+            entry["end_state"], entry["q_inner"], D, inner = self.seg.linearize(x, u)
+            # Outputs: end state / state scale, inner angles; columns: [start, U_k] -> [start, K].
+            J = np.concatenate([D / self.x_scale[:, None], inner.reshape(self.N, -1, D.shape[2])], axis=1)
+            if self.spline is not None:
+                J = np.concatenate([J[:, :, : self.nx], J[:, :, self.nx:] @ self._G], axis=2)
+            entry["J"] = J * self.local_scale
+            entry["end_jac"] = self.end.jacobian(entry["y"])
+        elif "end_state" not in entry:
+            entry["end_state"], entry["q_inner"] = self.seg.run(x, u)
+        return entry
+
+    def objective(self, z: np.ndarray) -> float:
+        return -self.objective_scale * float(self._evaluate(z)["end"][1])
+
+    def gradient(self, z: np.ndarray) -> np.ndarray:
+        e = self._evaluate(z, jacobian=True)
+        grad = np.zeros(self.n)
+        grad[self._end_cols] = -self.objective_scale * e["end_jac"][1] * self.scale[self._end_cols]
+        return grad
+
+    def constraints(self, z: np.ndarray) -> np.ndarray:
+        e = self._evaluate(z)
+        g = np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["q_inner"].ravel(), [e["end"][0]]])
+        self._keep_if_best(z, g, float(e["end"][1]))
+        return g
+
+    def _keep_if_best(self, z: np.ndarray, g: np.ndarray, objective_mps: float) -> None:
+        """Pocket the best point IPOPT evaluated whose constraints hold to POCKET_TOL: on the kinks
+        of the clip and the activation clamp the iterates chatter (defects 1e-14, then 1e-4),
+        and the last one need not be the best trajectory found."""
+        violation = float(np.max(np.maximum(self._cl - g, 0.0) + np.maximum(g - self._cu, 0.0)))
+        if violation <= POCKET_TOL and (self.pocket is None or objective_mps > self.pocket[1]):
+            self.pocket = (z.copy(), objective_mps, violation)
+
+    def _local_columns(self) -> np.ndarray:
+        """(N, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
+        k = np.arange(self.N)[:, None]
+        state = (k - 1) * self.nx + np.arange(self.nx)
+        state[0] = -1
+        stride = self.nc_seg if self.spline is None else 0
+        return np.hstack([state, self.off_c + k * stride + np.arange(self.nc_seg)])
+
+    def _build_structure(self) -> None:
+        N, nx, nz, nq = self.N, self.nx, self.nz_seg, self.nq
+        cols = self._local_columns()
+        n_out = nx + self.n_sub * nq
+        k = np.arange(N)[:, None]
+        seg_rows = np.hstack([k * nx + np.arange(nx), self.n_def + k * self.n_sub * nq + np.arange(self.n_sub * nq)])
+        self._jac_keep = np.broadcast_to(cols[:, None, :] >= 0, (N, n_out, nz))
+        rows = [np.broadcast_to(seg_rows[:, :, None], self._jac_keep.shape)[self._jac_keep],
+                np.arange(self.n_def), np.full(nq, self.row_end)]
+        columns = [np.broadcast_to(cols[:, None, :], self._jac_keep.shape)[self._jac_keep],
+                   np.arange(self.n_def), self._end_cols[:nq]]  # -s_{k+1}; hand x(qpos of s_N)
+        self._jac_rows = np.concatenate(rows).astype(np.int32)
+        self._jac_cols = np.concatenate(columns).astype(np.int32)
+        # Hessian: each segment's lower triangle over its local columns (increasing globally; shared
+        # knots are summed), and the endpoint block.
+        a, b = np.tril_indices(nz)
+        hr, hc = cols[:, a], cols[:, b]
+        self._tril, self._hess_keep = (a, b), (hr >= 0) & (hc >= 0)
+        ea, eb = np.tril_indices(self._end_cols.size)
+        self._end_tril = (ea, eb)
+        self._hess_rows, self._hess_cols, self._hess_index = coo_sum_index(
+            np.concatenate([hr[self._hess_keep], self._end_cols[ea]]),
+            np.concatenate([hc[self._hess_keep], self._end_cols[eb]]), self.n)
+
+    def jacobianstructure(self):
+        return self._jac_rows, self._jac_cols
+
+    def jacobian(self, z: np.ndarray) -> np.ndarray:
+        e = self._evaluate(z, jacobian=True)
+        hand_x = e["end_jac"][0, : self.nq] * self.scale[self._end_cols[: self.nq]]
+        return np.concatenate([e["J"][self._jac_keep], -np.ones(self.n_def), hand_x])
+
+    # ---- Hessian of the Lagrangian --------------------------------------------------------------
+    def hessianstructure(self):
+        return self._hess_rows, self._hess_cols
+
+    def hessian(self, z: np.ndarray, lagrange: np.ndarray, obj_factor: float) -> np.ndarray:
+        e = self._evaluate(z, jacobian=True)
+        lam = np.hstack([lagrange[: self.n_def].reshape(self.N, self.nx),
+                         lagrange[self.n_def: self.row_end].reshape(self.N, -1)])
+        blocks = self._fd_blocks(e, lam) if self.hessian_mode == "finite-difference" else self._bfgs_blocks(e, lam)
+        weights = np.array([lagrange[self.row_end], -obj_factor * self.objective_scale])
+        s = self.scale[self._end_cols]
+        end_block = self.end.hessian(e["y"], weights) * np.outer(s, s)
+        a, b = self._tril
+        ea, eb = self._end_tril
+        values = np.concatenate([blocks[:, a, b][self._hess_keep], end_block[ea, eb]])
+        return np.bincount(self._hess_index, values, minlength=self._hess_rows.size)
+
+    def _fd_blocks(self, e: dict, lam: np.ndarray) -> np.ndarray:
+        """(N, nz, nz) second differences of phi_k = lam_k . out_k in scaled local variables:
+        H_ab = (phi(z + h_a + h_b) - phi(z + h_a) - phi(z + h_b) + phi(z)) / (h_a h_b)."""
+        local, N, nz = e["local"], self.N, self.nz_seg
+        step = SECOND_STEP * np.maximum(np.abs(local) / self.local_scale, 1.0) * self.local_scale
+        # Step backwards where two steps would pass the upper limit 1 of an activation, excitation
+        # or knot (MuJoCo clamps activations and excitations there, which flattens the differences).
+        limit = np.concatenate([np.full(self.nq + self.nv, np.inf), np.ones(nz - self.nq - self.nv)])
+        step = np.where(local + 2 * step > limit, -step, step)
+        a, b = np.triu_indices(nz)
+        batch = np.repeat(local[:, None], 1 + nz + a.size, axis=1)
+        batch[:, 1 + np.arange(nz), np.arange(nz)] += step
+        pairs = 1 + nz + np.arange(a.size)
+        batch[:, pairs, a] += step[:, a]
+        batch[:, pairs, b] += step[:, b]  # a == b: 2 h_a
+        end_state, q_inner = self.seg.run(*self._inputs(batch))
+        out = np.hstack([end_state / self.x_scale, q_inner.reshape(end_state.shape[0], -1)])
+        phi = np.einsum("nbo,no->nb", out.reshape(N, batch.shape[1], -1), lam)
+        h = step / self.local_scale
+        f0, fi, fij = phi[:, :1], phi[:, 1: 1 + nz], phi[:, 1 + nz:]
+        H = np.zeros((N, nz, nz))
+        H[:, a, b] = (fij - fi[:, a] - fi[:, b] + f0) / (h[:, a] * h[:, b])
+        H[:, b, a] = H[:, a, b]
+        return H
+
+    def _bfgs_blocks(self, e: dict, lam: np.ndarray) -> np.ndarray:
+        """(N, nz, nz) damped BFGS (Powell's damping keeps every block positive definite): with
+        s = z_k - z_k,prev and y = (J_k - J_k,prev)^T lam_k, r = theta y + (1 - theta) B s,
+        B+ = B - B s s^T B / s^T B s + r r^T / s^T r; theta = 1 unless s^T y < 0.2 s^T B s.
+        B_0 = I, its shared-knot part I / N (the N blocks sum there)."""
+        local = e["local"] / self.local_scale
+        if self._bfgs is None:
+            diag = np.ones(self.nz_seg)
+            if self.spline is not None:
+                diag[self.nx:] = 1.0 / self.N
+            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"]}
+            return self._bfgs["B"]
+        state = self._bfgs
+        s = local - state["local"]
+        y = np.einsum("no,noj->nj", lam, e["J"] - state["J"])
+        B = state["B"]
+        Bs = np.einsum("nij,nj->ni", B, s)
+        sBs, sy = np.einsum("ni,ni->n", s, Bs), np.einsum("ni,ni->n", s, y)
+        gap = sBs - sy
+        theta = np.where(sy >= 0.2 * sBs, 1.0, 0.8 * sBs / np.where(gap == 0, 1.0, gap))
+        r = theta[:, None] * y + (1 - theta[:, None]) * Bs
+        sr = np.einsum("ni,ni->n", s, r)
+        ok = (sBs > 1e-16) & (sr > 1e-16)  # blocks that did not move keep their matrix
+        update = (B - np.einsum("ni,nj->nij", Bs, Bs) / np.where(ok, sBs, 1.0)[:, None, None]
+                  + np.einsum("ni,nj->nij", r, r) / np.where(ok, sr, 1.0)[:, None, None])
+        state["B"] = np.where(ok[:, None, None], update, B)
+        state["local"], state["J"] = local, e["J"]
+        return state["B"]
+
+    def close(self):
+        self.seg.close()
+
+
+# ---- settings, guesses, one solve ------------------------------------------------------------
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """How a reference is computed; all of it is part of the cache key."""
+
+    spline: bool = False
+    """False: reference (a), free excitations; True: reference (b), the spline's knots."""
+    n_knots: int = 5
+    block: int = 1
+    """Control intervals per shooting segment (nodes every ``block`` x 10 ms)."""
+    hessian: str = "block-bfgs"
+    n_guesses: int = 5
+    seed: int = 0
+    guess_amplitude: float = 0.3
+    """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
+    warm_from_spline: bool = True
+    """(a): the best (b) is one more guess, so that (a) >= (b)."""
+    max_iter: int = 500
+    tol: float = 1e-6
+    margin: float = 1e-6
+    mu_init: float | None = None
+    """IPOPT's initial barrier parameter; None: 1e-5 for (b), 1e-3 for (a) (see :meth:`ipopt_options`)."""
+
+    def validate(self) -> None:
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"unknown hessian {self.hessian!r}; choose from {', '.join(HESSIANS)}")
+        for name in ("n_knots", "block", "n_guesses", "max_iter", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value:
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+        if self.n_knots < 2 or self.block < 1 or self.n_guesses < 1 or self.max_iter < 1:
+            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1 and max_iter >= 1")
+        for name in ("guess_amplitude", "tol", "margin", "mu_init"):
+            value = getattr(self, name)
+            if name == "mu_init" and value is None:
+                continue
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.tol <= 0 or self.mu_init == 0:
+            raise ValueError("tol and mu_init must be positive")
+
+    def ipopt_options(self) -> dict:
+        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each):
+
+        - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
+        - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
+          barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04);
+        - tight defects (the unstable arm amplifies them in the replay);
+        - 'acceptable' once the objective has stalled (relative 1e-6) for 10 iterations with the
+          defects below 1e-8 and the complementarity below 1e-4: the dual infeasibility stalls
+          near 1e-3 to 1e-1 (difference noise times the large multipliers of the unstable
+          dynamics; the kinks of the clipped spline and of the activation clamp), which keeps
+          the barrier parameter near 1e-5 to 3e-5 and IPOPT's own test from passing.
+        """
+        mu_init = self.mu_init if self.mu_init is not None else (1e-5 if self.spline else 1e-3)
+        options = {"tol": self.tol, "max_iter": int(self.max_iter), "mu_init": mu_init,
+                   "constr_viol_tol": 1e-8, "acceptable_constr_viol_tol": 1e-8, "acceptable_tol": 1e10,
+                   "acceptable_compl_inf_tol": 1e-4, "acceptable_obj_change_tol": 1e-6, "acceptable_iter": 10}
+        if self.hessian == "limited-memory":
+            options["hessian_approximation"] = "limited-memory"
+        return options
+
+
+@dataclass
+class Guess:
+    """An initial guess: excitations (n_controls x n_muscles) and, for the spline, its knots."""
+
+    name: str
+    excitations: np.ndarray
+    params: np.ndarray | None = None
+
+
+def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
+    """Static excitations, then random spline perturbations kept within the joint ranges."""
+    spline = SplineParameterization(task, settings.n_knots)
+    static = spline.static_params()
+    guesses = [Guess("static", spline.excitations(static)[0], static)]
+    rng = np.random.default_rng(settings.seed)
+    shrink = 0.5 ** np.arange(6)
+    lo, hi = spline.bounds
+    for i in range(1, settings.n_guesses):
+        delta = rng.uniform(-settings.guess_amplitude, settings.guess_amplitude, static.size)
+        candidates = np.clip(static + shrink[:, None] * delta, lo, hi)
+        feasible = engine.simulate(spline.excitations(candidates)).metrics.feasible
+        k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
+        guesses.append(Guess(f"random-{i} (x{shrink[k]:g})", spline.excitations(candidates[k])[0], candidates[k]))
+    return guesses
+
+
+def _node_states(problem: MultipleShooting, engine: RolloutEngine, excitations: np.ndarray) -> np.ndarray:
+    """(N, nx) states at the shooting nodes of the guess's simulation."""
+    _, state, _ = engine.raw(excitations[None])
+    rows = np.arange(1, problem.N + 1) * problem.seg.n_steps - 1
+    return state[0, rows][:, problem.seg.state_index]
+
+
+def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
+    """One multiple-shooting solve from ``guess``; returns the excitations and the numbers."""
+    spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
+    problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread)
+    engine = RolloutEngine(task, nthread=nthread)
+    try:
+        lb, ub, cl, cu = problem.bounds()
+        params = guess.params if spline is not None else None
+        if spline is not None and params is None:
+            params = spline.fit(guess.excitations)
+        excitations = spline.excitations(params)[0] if spline is not None else guess.excitations
+        S = _node_states(problem, engine, excitations)
+        z0 = np.clip(problem.pack(S, excitations, params), lb, ub)
+        result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
+        g = result.constraints
+        final_violation = float(np.max(np.maximum(cl - g, 0.0) + np.maximum(g - cu, 0.0)))
+        final_mps = -result.objective / problem.objective_scale
+        candidates = [(result.x, final_mps, False)]
+        if problem.pocket is not None:
+            candidates.append((problem.pocket[0], problem.pocket[1], True))
+        replays = []
+        for z, method_mps, pocketed in candidates:  # judged by their replays, like the guesses
+            _, C = problem.unpack(z)
+            unclipped = problem.unclipped(C)
+            excitations = np.clip(unclipped, 0.0, 1.0) if spline is None else spline.excitations(C)[0]
+            record = engine.simulate(excitations[None]).metrics.record(0)
+            replays.append({"z": z, "C": C, "unclipped": unclipped, "excitations": excitations,
+                            "method_objective_mps": method_mps, "pocketed": pocketed, "record": record})
+        chosen = max(replays, key=_rank)
+        max_defect = float(np.max(np.abs(problem.constraints(chosen["z"])[: problem.n_def])))
+    finally:
+        problem.close()
+        engine.close()
+    unclipped, C = chosen["unclipped"], chosen["C"]
+    return {
+        "guess": guess.name, "excitations": chosen["excitations"], "params": None if spline is None else C,
+        "method_objective_mps": chosen["method_objective_mps"], "pocketed": chosen["pocketed"],
+        "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
+        "record": chosen["record"], "iterations": result.n_iter, "ipopt_status": result.status,
+        "ipopt_status_name": result.status_name, "success": result.success, "wall_s": result.wall_s,
+        "max_defect": max_defect,
+        "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
+        "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))),
+        "steps": problem.seg.steps_run, "calls": result.calls,
+    }
+
+
+def _solve_guess_worker(task_dict: dict, settings: ReferenceSettings, guess: Guess) -> dict:
+    """Process-pool entry: one core per solve, the task rebuilt from its dict."""
+    return solve_guess(TossTask.from_dict(task_dict).compile(), settings, guess, nthread=1)
+
+
+# ---- references --------------------------------------------------------------------------------
+@dataclass
+class Reference:
+    """A reference: the record, its replay through the engine, the excitations, where it lives."""
+
+    result: RunResult
+    rollouts: Rollouts
+    excitations: np.ndarray
+    path: Path | None = None
+    from_cache: bool = False
+
+    @property
+    def params(self) -> np.ndarray | None:
+        return None if self.result.params is None else np.asarray(self.result.params)
+
+
+def model_digest(model: mujoco.MjModel) -> str:
+    """sha256 of the compiled model (MJB bytes): a change to the model generator changes the key."""
+    buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest()
+
+
+def cache_key(task: TossTask, settings: ReferenceSettings) -> str:
+    """``<model>-<free|spline>-<12 hex of sha256(task dict, compiled model, settings, VERSION)>``."""
+    blob = json.dumps({"task": task.to_dict(), "model_digest": model_digest(task.compile().model),
+                       "settings": asdict(settings), "version": VERSION}, sort_keys=True, default=str)
+    digest = hashlib.sha256(blob.encode()).hexdigest()[:12]
+    return f"{task.model}-{'spline' if settings.spline else 'free'}-{digest}"
+
+
+def _check_inputs(task, settings) -> ReferenceSettings:
+    if not isinstance(task, TossTask):
+        raise ValueError(f"task must be an envs.task.TossTask, got {type(task).__name__}")
+    settings = ReferenceSettings() if settings is None else settings
+    if not isinstance(settings, ReferenceSettings):
+        raise ValueError(f"settings must be a ReferenceSettings, got {type(settings).__name__}")
+    settings.validate()
+    return settings
+
+
+def _spread(objectives: list[float | None]) -> dict:
+    values = np.array([np.nan if v is None else v for v in objectives], float)
+    ok = values[np.isfinite(values)]
+    if not ok.size:
+        return {"n": int(values.size), "n_feasible": 0}
+    return {"n": int(values.size), "n_feasible": int(ok.size), "best_mps": float(ok.max()),
+            "worst_mps": float(ok.min()), "median_mps": float(np.median(ok)), "std_mps": float(ok.std()),
+            "range_mps": float(ok.max() - ok.min())}
+
+
+def compute_reference(task: TossTask, settings: ReferenceSettings | None = None, workers: int | None = None,
+                      cache_dir: Path | str | None = None) -> Reference:
+    """Solve from every guess and keep the best feasible replay (no caching of this result).
+
+    ``workers``: parallel solves (one core each; default min(cores, guesses)); results do not depend
+    on it. ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
+    """
+    settings = _check_inputs(task, settings)
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    start = time.perf_counter()
+    compiled = task.compile()
+    if compiled.n_controls % settings.block:
+        raise ValueError(f"block {settings.block} does not divide the {compiled.n_controls} control intervals")
+    engine = RolloutEngine(compiled)
+    try:
+        guesses = initial_guesses(compiled, settings, engine)
+    finally:
+        engine.close()
+    warm = None
+    if not settings.spline and settings.warm_from_spline:
+        spline_settings = replace(settings, spline=True)
+        warm_start = time.perf_counter()
+        warm = (reference(task, spline_settings, cache_dir) if cache_dir is not None
+                else compute_reference(task, spline_settings, workers))
+        start += time.perf_counter() - warm_start  # (a)'s own time excludes (b)'s
+        guesses.append(Guess("best spline reference (b)", warm.excitations))
+    workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
+    if workers == 1:
+        runs = [solve_guess(compiled, settings, g) for g in guesses]
+    else:
+        # fork: the children build their own MuJoCo objects and never touch the parent's idle
+        # thread pools; spawn would re-run an unguarded calling script in every child.
+        methods = multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            runs = list(pool.map(_solve_guess_worker, [task.to_dict()] * len(guesses),
+                                 [settings] * len(guesses), guesses))
+    wall = time.perf_counter() - start
+
+    best = max(runs, key=_rank)
+    engine = RolloutEngine(compiled)
+    try:
+        rollouts = engine.simulate(best["excitations"][None])
+    finally:
+        engine.close()
+    steps_per_rollout = compiled.n_controls * compiled.n_substeps
+    replayed = rollouts.metrics.record(0)["objective_mps"]
+    extra = {
+        "reference": "b: spline knots" if settings.spline else "a: free excitations",
+        "transcription": f"multiple shooting: {compiled.n_controls // settings.block} segments of "
+                         f"{settings.block} control interval(s) of MuJoCo steps",
+        "settings": asdict(settings), "version": VERSION,
+        "cost": -best["method_objective_mps"],
+        "iterations": best["iterations"], "ipopt_status": best["ipopt_status"],
+        "ipopt_status_name": best["ipopt_status_name"], "best_guess": best["guess"],
+        "pocketed": best["pocketed"],
+        "replay": {"objective_method_mps": best["method_objective_mps"], "objective_replayed_mps": replayed,
+                   "relative_error": _replay_error(best), "within_tolerance": _replay_error(best) <= REPLAY_TOL,
+                   "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
+        "max_defect": best["max_defect"],
+        "spread": _spread([r["record"]["objective_mps"] if r["record"]["feasible"] else None for r in runs]),
+        "guesses": [{k: r[k] for k in ("guess", "method_objective_mps", "iterations", "ipopt_status_name",
+                                       "wall_s", "max_defect", "pocketed", "final_iterate_mps",
+                                       "final_iterate_violation")}
+                    | {"objective_mps": r["record"]["objective_mps"], "feasible": r["record"]["feasible"],
+                       "violation": r["record"]["violation"]} for r in runs],
+        "workers": workers, "peak_control": float(np.max(best["excitations"])),
+    }
+    if settings.spline:
+        lo, hi = best["unclipped_range"]
+        extra["spline_clip"] = {"unclipped_min": lo, "unclipped_max": hi, "active": bool(lo < 0.0 or hi > 1.0),
+                                "clipped_fraction": best["clipped_fraction"]}
+    if warm is not None:
+        extra["warm_start"] = {"objective_mps": warm.result.objective_mps, "path": str(warm.path) if warm.path else None,
+                               "wall_s": warm.result.wall_s, "from_cache": warm.from_cache}
+    result = RunResult.from_rollout(
+        "multiple-shooting/" + ("spline" if settings.spline else "free"), compiled, rollouts,
+        seed=settings.seed, n_rollouts=int(round(sum(r["steps"] for r in runs) / steps_per_rollout)),
+        wall_s=wall, status=best["ipopt_status_name"],
+        params=None if best["params"] is None else best["params"].tolist(), extra=extra)
+    return Reference(result, rollouts, best["excitations"])
+
+
+def _rank(run: dict) -> tuple[bool, float]:
+    """Feasible replays that reproduce their method's objective first, then the replayed objective."""
+    rec = run["record"]
+    ok = rec["feasible"] and _replay_error(run) <= REPLAY_TOL
+    return ok, -np.inf if rec["objective_mps"] is None else rec["objective_mps"]
+
+
+def _replay_error(run: dict) -> float:
+    replayed = run["record"]["objective_mps"]
+    if replayed is None:
+        return np.inf
+    return abs(replayed - run["method_objective_mps"]) / max(abs(run["method_objective_mps"]), 1e-12)
+
+
+def reference(task: TossTask | None = None, settings: ReferenceSettings | None = None,
+              cache_dir: Path | str | None = DEFAULT_CACHE, recompute: bool = False,
+              workers: int | None = None) -> Reference:
+    """The cached reference of ``task`` (default: Arm28's toss) with ``settings`` (default: (a)).
+
+    Looks in ``cache_dir/<cache_key>``; computes and stores it if missing, stale (its replay no
+    longer gives the stored objective, e.g. after a model change) or ``recompute``.
+    ``cache_dir=None`` computes without caching.
+    """
+    task = TossTask() if task is None else task
+    settings = _check_inputs(task, settings)
+    if cache_dir is None:
+        return compute_reference(task, settings, workers)
+    folder = Path(cache_dir) / cache_key(task, settings)
+    if not recompute:
+        cached = load_reference(folder, task)
+        if cached is not None:
+            return cached
+    ref = compute_reference(task, settings, workers, cache_dir)
+    ref.path = _store(folder, ref, task, overwrite=recompute)
+    return ref
+
+
+def load_reference(folder: Path | str, task: TossTask) -> Reference | None:
+    """The reference stored in ``folder``, replayed; None if absent or if the replay disagrees."""
+    folder = Path(folder)
+    try:
+        record = json.loads((folder / "result.json").read_text())
+        excitations = np.load(folder / "excitations.npy")
+    except (FileNotFoundError, json.JSONDecodeError, ValueError):
+        return None
+    compiled = task.compile()
+    engine = RolloutEngine(compiled)
+    try:
+        rollouts = engine.simulate(excitations[None])
+    finally:
+        engine.close()
+    replayed = rollouts.metrics.record(0)["objective_mps"]
+    stored = record.get("objective_mps")
+    if replayed is None or stored is None or abs(replayed - stored) > 1e-9 * max(1.0, abs(stored)):
+        return None
+    fields = set(RunResult.__dataclass_fields__)
+    return Reference(RunResult(**{k: v for k, v in record.items() if k in fields}), rollouts, excitations,
+                     folder, from_cache=True)
+
+
+def _store(folder: Path, ref: Reference, task: TossTask, overwrite: bool = False) -> Path:
+    """Write into a temporary sibling, then rename: concurrent writers never mix files.
+    An existing folder is replaced only if ``overwrite`` (else the first writer's copy stays)."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    ref.result.extra["task"] = task.to_dict()
+    np.save(tmp / "excitations.npy", ref.excitations)
+    write_run(tmp, ref.result, task.compile(), ref.rollouts)
+    if overwrite and folder.exists():
+        shutil.rmtree(folder)
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process stored it first: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not (folder / "result.json").exists():
+            raise
+    return folder
+
+
+# ---- benchmark -------------------------------------------------------------------------------
+def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = None,
+                    workers: int | None = None) -> dict:
+    """Wall times (s) of references (a) and (b) computed from scratch (no cache): (b), then (a)
+    with that (b) as its warm start (its time excludes (b)'s, see ``RunResult.wall_s``)."""
+    settings = ReferenceSettings() if settings is None else settings
+    task = TossTask(model=model)
+    spline = compute_reference(task, replace(settings, spline=True), workers)
+    with tempfile.TemporaryDirectory() as cache:
+        folder = Path(cache) / cache_key(task, replace(settings, spline=True))
+        _store(folder, spline, task)
+        free = compute_reference(task, replace(settings, spline=False), workers, cache)
+
+    def summary(ref: Reference) -> dict:
+        e = ref.result.extra
+        return {"wall_s": ref.result.wall_s, "objective_mps": ref.result.objective_mps,
+                "feasible": ref.result.feasible, "replay_relative_error": e["replay"]["relative_error"],
+                "iterations_best": e["iterations"], "guesses": len(e["guesses"]),
+                "per_guess_wall_s": [g["wall_s"] for g in e["guesses"]], "spread": e["spread"]}
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"model": model, "cores": os.cpu_count(), "load_average": load, "workers": workers,
+            "spline_b": summary(spline), "free_a": summary(free), "goal_spline_b_s": 30.0,
+            "spline_b_meets_goal": spline.result.wall_s <= 30.0}

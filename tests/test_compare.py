@@ -1,0 +1,111 @@
+"""``predkin compare`` (``agents.compare``): the table, the plots and the video on a short toss,
+references against shooting methods, resume, and bad input.
+
+A 0.2-s toss with 150-rollout budgets and a two-guess reference keeps it to seconds; the
+learned methods are covered by test_rl (they train on the default toss only).
+"""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from agents.cli import main as predkin
+from agents.compare import Budget, CompareOptions, compare
+from envs.task import TossTask
+
+SHORT = TossTask(duration=0.2)
+TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference={"n_guesses": 2})
+METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory, reference_cache):
+    out, cache = tmp_path_factory.mktemp("compare"), reference_cache
+    options = CompareOptions(out=str(out), methods=METHODS, task=SHORT, cache=str(cache), budget_override=TINY)
+    return out, cache, compare(options)
+
+
+def test_table_has_every_method_and_its_seeds(compared):
+    out, _, summary = compared
+    with open(out / "table.csv") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert list(rows) == list(METHODS)
+    assert [int(rows[m]["runs"]) for m in METHODS] == [1, 2, 2, 1]  # seeds for the stochastic ones only
+    reference = summary["reference_spline_mps"]
+    assert float(rows["reference-spline"]["fraction_of_spline_reference"]) == 1.0
+    for method in METHODS[1:]:
+        row = rows[method]
+        assert float(row["objective_min_mps"]) <= float(row["objective_median_mps"]) <= float(row["objective_max_mps"])
+        assert np.isclose(float(row["fraction_of_spline_reference"]), float(row["objective_median_mps"]) / reference)
+    table = (out / "table.md").read_text()
+    assert all(f"| {m} |" in table for m in METHODS) and "T = 0.2 s" in table
+
+
+def test_no_method_beats_the_spline_reference_in_its_own_space(compared):
+    """Reference (b) optimizes the same 32 knots: a shooting method above it by more than the
+    reference's tolerances would mean the reference is not an optimum (or the metrics differ)."""
+    _, _, summary = compared
+    reference = summary["reference_spline_mps"]
+    for run in summary["runs"]:
+        assert run["objective_mps"] is not None
+        if run["feasible"]:
+            assert run["objective_mps"] <= reference * 1.001, run["method"]
+
+
+def test_every_run_replays_to_its_record(compared):
+    """The table's numbers are the engine's: each run folder's controller replays to its result."""
+    from agents.compare import load_run
+
+    out, _, summary = compared
+    for run in summary["runs"]:
+        if run["method"].startswith("reference"):
+            continue
+        again = load_run(run["method"], out / run["method"] / f"seed{run['seed'] or 0}")
+        assert again.result.objective_mps == run["objective_mps"]
+
+
+def test_plots_and_video_are_written(compared):
+    out, _, summary = compared
+    for name in ("convergence.png", "joints.png", "excitations.png"):
+        assert (out / name).stat().st_size > 10_000
+    with Image.open(out / "toss.gif") as gif:
+        # Three columns of 240-px tiles, two rows for four methods; one frame per 5 control steps.
+        assert gif.size == (3 * 240, 2 * 240)
+        assert gif.n_frames == len(range(0, 21, 5))
+    assert json.loads((out / "result.json").read_text())["files"]["video"].endswith("toss.gif")
+
+
+def test_resume_reuses_finished_runs(compared, capsys):
+    out, cache, summary = compared
+    again = compare(CompareOptions(out=str(out), methods=METHODS, task=SHORT, cache=str(cache),
+                                   budget_override=TINY, resume=True, render=False))
+    assert all(r["reused"] for r in again["runs"])
+    assert [r["objective_mps"] for r in again["runs"]] == [r["objective_mps"] for r in summary["runs"]]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", "cmaes,gradient-descent"], "unknown or no methods"),
+    (["--seeds", "0"], "seeds must be a positive integer"),
+    (["--ppo", "no/such/run"], "not a finished `predkin train` folder"),
+])
+def test_bad_input_is_a_clear_error(argv, message, tmp_path, capsys):
+    assert predkin(["compare", "--out", str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_learned_methods_need_the_default_toss(tmp_path):
+    with pytest.raises(ValueError, match="learned methods train on the default toss"):
+        CompareOptions(out=str(tmp_path), methods=("cmaes", "ppo"), task=SHORT)
+
+
+def test_a_learned_run_of_another_algorithm_is_refused(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.json").write_text(json.dumps({"algo": "sac", "env_id": "Arm28Toss-v0"}))
+    (run / "result.json").write_text("{}")
+    assert predkin(["compare", "--out", str(tmp_path / "out"), "--ppo", str(run)]) == 2
+    assert "a sac run on Arm28Toss-v0, not ppo" in capsys.readouterr().err

@@ -1,0 +1,245 @@
+"""Toss references by multiple shooting (``optim.reference``): open-loop replay and feasibility,
+the spline reference's parameters, the cache, derivatives, the command and bad input.
+
+The default checks use a 0.2-s toss (20 control intervals, two guesses), which has the full
+problem's structure at a tenth of its cost; the full Arm28 references are marked slow.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import optim.reference as ref_module
+from agents.cli import main as predkin
+from envs.rollout import RolloutEngine
+from envs.task import TossTask
+from optim.reference import (REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
+                             load_reference, reference)
+from optim.spline import SplineParameterization
+from test_collocation import _dense_jacobian, _sparse_to_dense
+
+SHORT = TossTask(duration=0.2)
+FAST = ReferenceSettings(n_guesses=2)
+
+
+@pytest.fixture(scope="module")
+def short(reference_cache):
+    """(cache folder, reference (b), reference (a)) of the short toss; (a) starts from (b) too."""
+    cache = reference_cache
+    spline = reference(SHORT, replace(FAST, spline=True), cache, workers=1)
+    free = reference(SHORT, FAST, cache, workers=1)
+    return cache, spline, free
+
+
+def _check_replay(ref):
+    result, replay = ref.result, ref.result.extra["replay"]
+    assert result.feasible and result.violation == 0.0
+    assert replay["feasible"] and replay["within_tolerance"]
+    assert replay["relative_error"] < REPLAY_TOL
+    method, replayed = replay["objective_method_mps"], replay["objective_replayed_mps"]
+    assert abs(replayed - method) <= REPLAY_TOL * abs(method)
+    assert result.objective_mps == replayed == ref.rollouts.metrics.objective[0]
+
+
+def test_short_references_replay_their_objective_and_are_feasible(short):
+    _, spline, free = short
+    for ref in (spline, free):
+        _check_replay(ref)
+        assert ref.result.objective_mps > 5.0  # a toss, not the resting arm
+        assert ref.result.extra["max_defect"] < 1e-8
+    # The free reference is the upper one: it had the spline optimum among its guesses.
+    assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
+    assert free.result.extra["warm_start"]["objective_mps"] == spline.result.objective_mps
+
+
+def test_spline_reference_params_are_a_valid_knot_vector(short):
+    _, spline, _ = short
+    task = SHORT.compile()
+    sp = SplineParameterization(task)
+    params = spline.params
+    assert params.shape == (32,) and np.all(np.isfinite(params))
+    lo, hi = sp.bounds
+    assert np.all(params >= lo - 1e-9) and np.all(params <= hi + 1e-9)
+    np.testing.assert_array_equal(spline.excitations, sp.excitations(params)[0])
+    clip = spline.result.extra["spline_clip"]
+    unclipped = sp.basis @ sp.knots(params)[0]
+    assert clip["unclipped_min"] == pytest.approx(unclipped.min())
+    assert clip["unclipped_max"] == pytest.approx(unclipped.max())
+    assert clip["active"] == bool(unclipped.min() < 0 or unclipped.max() > 1)
+    assert spline.result.params == params.tolist()
+    assert short[2].result.params is None
+
+
+def test_result_json_records_the_solve_the_replay_and_the_spread(short):
+    cache, spline, free = short
+    for ref, n_guesses in ((spline, FAST.n_guesses), (free, FAST.n_guesses + 1)):
+        record = json.loads((ref.path / "result.json").read_text())
+        extra = record["extra"]
+        for key in ("cost", "iterations", "ipopt_status", "ipopt_status_name", "replay", "spread", "guesses"):
+            assert key in extra
+        assert extra["cost"] == pytest.approx(-extra["replay"]["objective_method_mps"])
+        assert extra["spread"]["n"] == len(extra["guesses"]) == n_guesses
+        assert extra["spread"]["best_mps"] == pytest.approx(record["objective_mps"])
+        assert record["n_rollouts"] > 0 and record["wall_s"] > 0
+        assert (ref.path / "excitations.npy").exists() and (ref.path / "trajectory.csv").exists()
+        assert ref.path.parent == cache
+
+
+def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch):
+    cache, spline, free = short
+
+    def fail(*args, **kwargs):
+        raise AssertionError("recomputed a cached reference")
+
+    monkeypatch.setattr(ref_module, "compute_reference", fail)
+    for ref, settings in ((spline, replace(FAST, spline=True)), (free, FAST)):
+        again = reference(SHORT, settings, cache)
+        assert again.from_cache and again.path == ref.path
+        np.testing.assert_array_equal(again.excitations, ref.excitations)
+        assert again.result.objective_mps == ref.result.objective_mps
+        assert again.result.params == ref.result.params
+        np.testing.assert_array_equal(again.rollouts.q, ref.rollouts.q)
+
+
+def test_cache_key_follows_task_and_settings():
+    key = cache_key(SHORT, FAST)
+    assert key == cache_key(TossTask(duration=0.2), ReferenceSettings(n_guesses=2))
+    assert key.startswith("arm28-free-")
+    assert cache_key(SHORT, replace(FAST, spline=True)).startswith("arm28-spline-")
+    others = {cache_key(SHORT, replace(FAST, spline=True)), cache_key(SHORT, replace(FAST, seed=1)),
+              cache_key(TossTask(duration=0.2, gravity=(0.0, -1.62, 0.0)), FAST),
+              cache_key(TossTask(duration=0.2, model="arm26"), FAST)}
+    assert key not in others and len(others) == 4
+
+
+def test_cache_key_follows_the_compiled_model(monkeypatch):
+    """The same task dict over a changed model generator is another reference."""
+    key = cache_key(SHORT, FAST)
+    monkeypatch.setattr(ref_module, "model_digest", lambda model: "a changed model")
+    assert cache_key(SHORT, FAST) != key
+
+
+def test_stale_cache_entry_is_not_returned(short, tmp_path):
+    _, spline, _ = short
+    folder = tmp_path / spline.path.name
+    folder.mkdir()
+    (folder / "result.json").write_text((spline.path / "result.json").read_text())
+    assert load_reference(folder, SHORT) is None  # no excitations
+    np.save(folder / "excitations.npy", spline.excitations)
+    assert load_reference(folder, SHORT).result.objective_mps == spline.result.objective_mps
+    np.save(folder / "excitations.npy", np.clip(spline.excitations + 0.05, 0, 1))
+    assert load_reference(folder, SHORT) is None  # its replay no longer gives the stored objective
+
+
+def test_command_writes_the_cached_reference(short, tmp_path, capsys):
+    cache, spline, _ = short
+    out = tmp_path / "b"
+    code = predkin(["collocate", "arm28", "--spline", "--duration", "0.2", "--guesses", "2",
+                    "--cache", str(cache), "--out", str(out)])
+    assert code == 0
+    assert "(cached)" in capsys.readouterr().out
+    record = json.loads((out / "result.json").read_text())
+    assert record["from_cache"] and record["success"]
+    assert record["objective"] == record["objective_mps"] == spline.result.objective_mps
+    assert record["params"] == spline.result.params
+    for name in record["plots"]:
+        assert (out / name).exists()
+
+
+def test_command_rejects_bad_arm_options(tmp_path, capsys):
+    for extra in (["--scheme", "trapezoid"], ["--derivatives", "analytic"], ["--nodes", "7"],
+                  ["--guesses", "0"]):
+        assert predkin(["collocate", "arm28", *extra, "--out", str(tmp_path)]) == 2
+        assert "error" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", [
+    {"hessian": "newton"}, {"n_guesses": 0}, {"block": 7}, {"n_knots": 1}, {"max_iter": 0},
+    {"tol": 0.0}, {"margin": -1.0}, {"guess_amplitude": float("nan")}, {"n_guesses": 2.5},
+])
+def test_bad_settings_raise(bad, tmp_path):
+    with pytest.raises(ValueError):
+        reference(SHORT, ReferenceSettings(**bad), tmp_path)
+
+
+def test_bad_task_and_workers_raise(tmp_path):
+    with pytest.raises(ValueError, match="TossTask"):
+        reference(SHORT.compile(), FAST, tmp_path)
+    with pytest.raises(ValueError, match="ReferenceSettings"):
+        reference(SHORT, {"spline": True}, tmp_path)
+    with pytest.raises(ValueError, match="workers"):
+        reference(SHORT, replace(FAST, n_guesses=1, warm_from_spline=False), tmp_path, workers=0)
+
+
+# ---- the transcription ----------------------------------------------------------------------
+@pytest.mark.parametrize("spline", [False, True])
+def test_jacobian_gradient_and_fd_hessian_match_differences(spline):
+    """On a 50-ms toss away from the joint stops and the activation clamp (kinks)."""
+    task = TossTask(duration=0.05).compile()
+    sp = SplineParameterization(task) if spline else None
+    problem = MultipleShooting(task, spline=sp, hessian="finite-difference")
+    engine = RolloutEngine(task)
+    rng = np.random.default_rng(3)
+    knots = np.clip(sp.static_params() + rng.uniform(0.1, 0.3, sp.n_params), 0, 1) if spline else None
+    exc = sp.excitations(knots)[0] if spline else rng.uniform(0.1, 0.4, (task.n_controls, task.n_muscles))
+    _, state, _ = engine.raw(exc[None])
+    S = state[0, np.arange(1, problem.N + 1) * problem.seg.n_steps - 1][:, problem.seg.state_index]
+    kinematic = problem.nq + problem.nv  # nodes off the trajectory (non-zero defects), activations
+    S[:, :kinematic] += rng.normal(0.0, 1e-3, (problem.N, kinematic))  # kept off their clamp at 0.01
+    z = problem.pack(S, exc, knots)
+    structure = problem.jacobianstructure()
+
+    def jacobian(zz):
+        return _sparse_to_dense(structure, problem.jacobian(zz), (problem.m, problem.n))
+
+    J = jacobian(z)
+    assert np.abs(J - _dense_jacobian(problem.constraints, z)).max() < 1e-6 * max(1.0, np.abs(J).max())
+    np.testing.assert_allclose(problem.gradient(z), _dense_jacobian(problem.objective, z), atol=1e-9)
+    lam, sigma = rng.normal(size=problem.m), 0.7
+    H = _sparse_to_dense(problem.hessianstructure(), problem.hessian(z, lam, sigma), (problem.n, problem.n))
+    H = H + np.tril(H, -1).T
+    numeric = _dense_jacobian(lambda zz: sigma * problem.gradient(zz) + jacobian(zz).T @ lam, z, 1e-4)
+    numeric = 0.5 * (numeric + numeric.T)
+    assert np.abs(H - numeric).max() < 2e-3 * np.abs(numeric).max()
+    problem.close()
+    engine.close()
+
+
+def test_segments_reproduce_the_engine(arm28, engine28):
+    """Segments started from the engine's own states land on its states (to rounding)."""
+    rng = np.random.default_rng(0)
+    exc = np.clip(arm28.static_excitations() + rng.uniform(0, 0.2, (arm28.n_controls, arm28.n_muscles)), 0, 1)
+    state0, state, _ = engine28.raw(exc[None])
+    seg = Segments(arm28, block=4)
+    rows = np.arange(0, arm28.n_controls + 1, 4) * arm28.n_substeps - 1
+    nodes = np.vstack([state0[:, seg.state_index], state[0, rows[1:]][:, seg.state_index]])
+    end, q = seg.run(nodes[:-1], exc.reshape(-1, 4, arm28.n_muscles))
+    np.testing.assert_allclose(end, nodes[1:], rtol=0, atol=1e-9)
+    inner = state[0, : rows[1]][:, seg._qpos]
+    np.testing.assert_allclose(q[0], inner, rtol=0, atol=1e-12)
+    seg.close()
+
+
+# ---- the full references --------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("spline", [True, False])
+def test_full_arm28_references(spline, tmp_path_factory):
+    cache = tmp_path_factory.getbasetemp() / "full-reference"
+    ref = reference(TossTask(), ReferenceSettings(spline=spline), cache)
+    _check_replay(ref)
+    assert ref.result.extra["spread"]["n"] >= 5
+    if spline:
+        assert ref.params.shape == (32,)
+
+
+@pytest.mark.slow
+def test_bench_reference_reports_both_times():
+    from optim.reference import bench_reference
+
+    out = bench_reference("arm28", ReferenceSettings(n_guesses=2))
+    for key in ("spline_b", "free_a"):
+        assert out[key]["wall_s"] > 0 and out[key]["feasible"]
+        assert out[key]["replay_relative_error"] < REPLAY_TOL
