@@ -78,3 +78,61 @@ def finite_difference(fun: Callable[[np.ndarray], np.ndarray], x, lb=-np.inf, ub
     st = stencil(x, lb, ub, scheme, step)
     values = np.asarray(fun(st.points), dtype=float)
     return values[0], st.jacobian(values)
+
+
+@dataclass(frozen=True)
+class PathLinearization:
+    """One rollout of the whole horizon and its derivatives with respect to the spline's knots."""
+
+    q_path: np.ndarray
+    """(steps + 1, nq) joint angles at every physics step, t = 0 .. T."""
+    q_path_jacobian: np.ndarray
+    """(steps + 1, nq, n_params); the row at t = 0 is zero (the start is fixed)."""
+    endpoint: np.ndarray
+    """(2,) objective point's x position (m) and vertical velocity (m/s) at T."""
+    endpoint_jacobian: np.ndarray
+    """(2, n_params)."""
+
+
+class TransitionDerivatives:
+    """Derivatives of a whole toss with respect to the knots from MuJoCo's one-step transition
+    derivatives (``optim.reference.Segments.linearize``: ``mjd_transitionFD`` at every physics step,
+    central, chained over ONE segment of the whole horizon from the static start), times the
+    spline's basis. Accurate to ~1e-9 where finite differences of whole rollouts reach ~1e-5.
+
+    The excitations are ``clip(W K, 0, 1)``: where the spline is clipped, its derivative is 0.
+    Cost: the nominal rollout plus 2 (nx + nu) perturbed steps per physics step, i.e. 41 rollouts of
+    Arm28 (:attr:`rollouts_per_call`), on one thread (the binding holds the GIL).
+    """
+
+    def __init__(self, spline):
+        from optim.reference import Endpoint, Segments  # lazily: reference imports the IPOPT stack
+
+        task = spline.task
+        self.spline = spline
+        self.segments = Segments(task, block=task.n_controls, nthread=1)
+        self.endpoint = Endpoint(task)
+        nm, n_free = task.n_muscles, spline.n_knots - 1
+        # dU[t, m] / dK[m' n_free + i] = W[t, 1 + i] if m == m' (the unclipped spline), rows (t, m) row-major
+        basis = np.zeros((task.n_controls, nm, nm, n_free))
+        basis[:, np.arange(nm), np.arange(nm), :] = spline.basis[:, None, 1:]
+        self._knot_basis = basis.reshape(task.n_controls * nm, nm * n_free)
+        self._x0 = task.initial_state[self.segments.state_index]
+        self.rollouts_per_call = 1 + 2 * (self.segments.nx + task.model.nu)
+
+    def linearize(self, params) -> PathLinearization:
+        spline, seg = self.spline, self.segments
+        unclipped = spline.basis @ spline.knots(params)[0]  # (n_controls, nm)
+        passes = ((unclipped >= 0.0) & (unclipped <= 1.0)).ravel()
+        end, inner, d_end, d_inner = seg.linearize(self._x0[None], np.clip(unclipped, 0.0, 1.0)[None])
+        du_dk = self._knot_basis * passes[:, None]
+        d_state = d_end[0, :, seg.nx:] @ du_dk  # (nx, n_params); state order qpos, qvel, act
+        nq, n = seg.nq, du_dk.shape[1]
+        q_jac = np.concatenate([np.zeros((1, nq, n)), d_inner[0, :, :, seg.nx:] @ du_dk, d_state[None, :nq]])
+        q_path = np.concatenate([self._x0[None, :nq], inner[0], end[:, :nq]])
+        y = end[0, : seg.nq + seg.nv]
+        endpoint_jacobian = self.endpoint.jacobian(y) @ d_state[: seg.nq + seg.nv]
+        return PathLinearization(q_path, q_jac, self.endpoint.value(y), endpoint_jacobian)
+
+    def close(self):
+        self.segments.close()

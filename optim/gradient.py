@@ -14,6 +14,11 @@ let a step drop the forearm onto its joint stop (5 deg beyond the hyperextension
 the stiff stop holds the angle, so the violated rows have almost zero derivative: IPOPT's dual
 infeasibility climbs to 1e3 to 1e5 and SLSQP's linearised constraints become incompatible. Started
 inside a good basin (e.g. from CMA-ES, ``polish_rollouts``) IPOPT adds 1 to 2 m/s in ~1000 rollouts.
+Exact slopes do not cure it (``difference='transition'``, ~1e-9 accurate, from the static pose):
+IPOPT 0.40 m/s in 6000 rollouts (sampled rows; 0.02 smooth; 0.84 with margin 0.05 in 3000), SLSQP
+0.0 (incompatible constraints after 43 iterations), trust-constr 1.06 in 3000; the same trap by
+iteration 6. As a polish after CMA-ES (seed 0, 1000 of 3000 rollouts) 6.98 m/s against 6.97 with
+forward differences.
 
 A diverged rollout raises ``RolloutFailed``: IPOPT cuts its step back (objective, constraints)
 or stops with an error status (derivatives); SciPy's solvers cannot step back, so the run ends

@@ -23,7 +23,8 @@ CMA-ES constraint handling (``constraint_handling``):
   duration instead of saturating at the stop.
 
 Measured on the Arm28 toss, 3000 rollouts from the static pose, sigma0 0.1, population 14 (best
-feasible m/s): penalty 1000 x V: 5.34, 5.63, 5.62 (seeds 0-2); ``al``: 4.54, 2.62, 1.21; a
+feasible m/s): penalty 1000 x V: 5.34, 5.63, 5.62 (seeds 0-2); 300 x V: 5.75, 5.79, 1.63; 100 x V:
+2.20 (seed 0); population 28: 2.00 (seed 0); ``al``: 4.54, 2.62, 1.21; a
 penalty on the task's own min-over-time violation (``--constraints minmax``): 50 x: 2.00,
 5000 x: 2.93 (seed 0). pycma's AL on the task's min-over-time rows kept its multipliers too small
 (the stop-leaning tosses were ~0.09 rad infeasible at 7.2 m/s while the best feasible stayed 3.7).
@@ -94,8 +95,10 @@ class CMAESOptions:
 
     popsize: int | None = None
     """Population size; None: pycma's 4 + 3 ln(n) (14 for Arm28)."""
-    sigma0: float = 0.1
-    """Initial step size in knot units (the box is [0, 1])."""
+    sigma0: float = 0.05
+    """Initial step size in knot units (the box is [0, 1]). Arm28, 3000 rollouts, seeds 0-2, best
+    feasible m/s: 0.05: 6.27, 5.76, 6.20; 0.1: 5.34, 5.63, 5.62; 0.03: 5.98 (seed 0); 0.2: 0.14
+    (seed 0: wide first generations drop the elbow onto its stop and the search never returns)."""
     constraint_handling: str = "penalty"
     """'al' (pycma's ConstrainedFitnessAL) or 'penalty' (see the module docstring)."""
     penalty_weight: float = 1000.0

@@ -41,6 +41,17 @@ Jacobian come together from one batched finite-difference call (``optim.derivati
 rollouts for Arm28, the base point usually from the cache). :meth:`evaluate` takes a whole
 population in ONE engine call (uncached rows only).
 
+Transition derivatives (``difference='transition'``): MuJoCo's one-step derivatives chained over
+the whole toss (``optim.derivatives.TransitionDerivatives``), counted as 41 rollouts each (their
+physics steps). A min or max over time takes the slope of the angle at its arg-min or arg-max step
+(the sampled and minmax rows are kinked where that step switches); the smooth rows the softmax
+average. Against central differences with h = 1e-6 they agree to ~1e-8 on a smooth 0.5-s toss. On
+the 2-s toss they are no cure: at the reference (b) a knot change of 1e-4 sends the elbow from 2.4
+deg onto its -5 deg stop (v 7.35 -> 6.32 m/s, infeasible), so no local slope describes the
+neighbourhood, and at the static start the triceps rest on the 0.01 activation clamp, where
+per-step central differences average the two one-sided slopes (the chained gradient there is not
+the forward one; forward differences of whole rollouts step upwards, away from the clamp).
+
 A diverged rollout (``envs.rollout`` marks it failed) is cached as failed, never as numbers:
 :meth:`evaluate` reports it in ``failed`` (the black-box methods turn that into a finite
 penalty); the cyipopt-style methods raise :class:`RolloutFailed`, a ``CyIpoptEvaluationError``, so
@@ -56,10 +67,12 @@ import numpy as np
 
 from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask
-from optim.derivatives import DIFFERENCES, stencil
+from optim.derivatives import DIFFERENCES, PathLinearization, TransitionDerivatives, stencil
 from optim.spline import SplineParameterization
 
 CONSTRAINT_FORMS = ("minmax", "sampled", "smooth")
+DERIVATIVES = DIFFERENCES + ("transition",)
+"""Finite differences of whole rollouts, or chained one-step transition derivatives (``optim.derivatives``)."""
 
 
 class RolloutFailed(cyipopt.CyIpoptEvaluationError):
@@ -109,7 +122,9 @@ class ProblemOptions:
     position_scale: float = 0.1
     """Metres per unit of the hand_anterior row."""
     difference: str = "forward"
-    """Finite differences: 'forward' (1 + n rollouts) or 'central' (1 + 2n)."""
+    """Derivatives: finite differences 'forward' (1 + n rollouts) or 'central' (1 + 2n), or
+    'transition' (MuJoCo's one-step derivatives chained over the toss: 41 rollouts' worth of
+    physics steps for Arm28, ~1e-9 accurate; ``step`` is then unused)."""
     step: float = 1e-6
     """Finite-difference step h in knot units (activation). ``predkin fd-study`` at a polished
     6.8 m/s toss: no rounding noise down to h = 1e-10, but curvature up to ~1e5 m/s per unit^2, so
@@ -121,8 +136,8 @@ class ProblemOptions:
     def __post_init__(self):
         if self.constraints not in CONSTRAINT_FORMS:
             raise ValueError(f"unknown constraint form {self.constraints!r}; choose one of {CONSTRAINT_FORMS}")
-        if self.difference not in DIFFERENCES:
-            raise ValueError(f"unknown difference scheme {self.difference!r}; choose one of {DIFFERENCES}")
+        if self.difference not in DERIVATIVES:
+            raise ValueError(f"unknown difference scheme {self.difference!r}; choose one of {DERIVATIVES}")
         require_positive(self, "smooth_width", "objective_scale", "position_scale", "step")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise ValueError(f"margin must be >= 0 and finite, got {self.margin}")
@@ -175,6 +190,7 @@ class ShootingProblem:
         self.m = len(self.constraint_names)
         self.constraint_lower = np.full(self.m, o.margin)
         self.constraint_upper = np.full(self.m, np.inf)
+        self._transition = TransitionDerivatives(self.spline) if o.difference == "transition" else None
         self.reset()
 
     # -- bookkeeping ----------------------------------------------------------------------------
@@ -226,6 +242,8 @@ class ShootingProblem:
     def close(self):
         if self._own_engine:
             self.engine.close()
+        if self._transition is not None:
+            self._transition.close()
 
     # -- batch evaluation -----------------------------------------------------------------------
     def evaluate(self, X) -> Evaluation:
@@ -274,6 +292,9 @@ class ShootingProblem:
                 best = getattr(self, name)
                 if best is None or v[i] > best[0]:
                     setattr(self, name, (float(v[i]), X[i].copy()))
+        self._log_history()
+
+    def _log_history(self):
         self.history.append((self.n_rollouts, self.best_feasible[0] if self.best_feasible else np.nan,
                              self.best_any[0] if self.best_any else np.nan))
 
@@ -292,7 +313,7 @@ class ShootingProblem:
     def _rows(self, q_path: np.ndarray, hand_x: np.ndarray) -> np.ndarray:
         """(B, m) constraint rows from the path (B, steps + 1, nq) and the hand's x at T."""
         o, batch = self.options, q_path.shape[0]
-        hand = ((hand_x - self.task.task.anterior_limit) / o.position_scale)[:, None]
+        hand = (hand_x - self.task.task.anterior_limit) / o.position_scale
         if o.constraints == "sampled":
             per_interval = q_path[:, 1:].reshape(batch, self.task.n_controls, self.task.n_substeps, -1)
             low = per_interval.min(axis=2) - self._lower  # (B, N, nq)
@@ -303,11 +324,35 @@ class ShootingProblem:
         else:
             low = q_path.min(axis=1) - self._lower
             high = self._upper - q_path.max(axis=1)
-        # Row order: per coordinate, its lower rows then its upper rows.
-        sides = np.stack([low, high], axis=-1)  # (B, [N,] nq, 2)
-        if sides.ndim == 4:
-            sides = sides.transpose(0, 2, 3, 1)  # (B, nq, 2, N)
-        return np.hstack([hand, sides.reshape(batch, -1)])
+        return self._layout(hand, low, high)
+
+    def _row_jacobian(self, lin: PathLinearization) -> np.ndarray:
+        """(m, n) derivatives of :meth:`_rows` from a linearised path: a min or max over time moves
+        with the angle at its arg-min or arg-max step; the log-sum-exp with its softmax weights."""
+        o, q, dq = self.options, lin.q_path, lin.q_path_jacobian
+        hand = lin.endpoint_jacobian[0] / o.position_scale
+        coords = np.arange(q.shape[1])
+        if o.constraints == "sampled":
+            shape = (self.task.n_controls, self.task.n_substeps)
+            per_interval, d_interval = q[1:].reshape(*shape, -1), dq[1:].reshape(*shape, *dq.shape[1:])
+            intervals = np.arange(shape[0])[:, None]
+            low = d_interval[intervals, per_interval.argmin(axis=1), coords]  # (N, nq, n)
+            high = -d_interval[intervals, per_interval.argmax(axis=1), coords]
+        elif o.constraints == "smooth":
+            low = np.einsum("tj,tjn->jn", softmax(-q, o.smooth_width), dq)
+            high = -np.einsum("tj,tjn->jn", softmax(q, o.smooth_width), dq)
+        else:
+            low, high = dq[q.argmin(axis=0), coords], -dq[q.argmax(axis=0), coords]
+        return self._layout(hand[None], low[None], high[None])[0]
+
+    def _layout(self, hand: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+        """Stack rows: the hand row, then per coordinate its lower rows then its upper rows. ``low`` and
+        ``high`` are (B, [N,] nq, ...) with trailing axes (e.g. parameters) kept; ``hand`` (B, ...)."""
+        batch, trailing = hand.shape[0], hand.shape[1:]
+        sides = np.stack([low, high], axis=low.ndim - len(trailing))  # (B, [N,] nq, 2, ...)
+        if sides.ndim == 4 + len(trailing):
+            sides = np.moveaxis(sides, 1, 3)  # (B, nq, 2, N, ...)
+        return np.concatenate([hand[:, None], sides.reshape(batch, -1, *trailing)], axis=1)
 
     # -- the cyipopt-style interface --------------------------------------------------------------
     def _point(self, x, callback: str) -> tuple[np.ndarray, bytes]:
@@ -348,22 +393,41 @@ class ShootingProblem:
         if k in self._cache and self._cache[k][4] is not None:  # known to fail: no stencil rollouts
             raise RolloutFailed(self._cache[k][4])
         if k not in self._derivative_cache:
-            st = stencil(x, self.lb, self.ub, self.options.difference, self.options.step)
-            ev = self._values(st.points)
-            if ev.failed[0]:
-                raise RolloutFailed(ev.failure[0])
-            if ev.failed.any():
-                raise RolloutFailed(f"a finite-difference point diverged: {next(f for f in ev.failure if f)}")
-            jac = st.jacobian(np.hstack([ev.objective[:, None], ev.constraints]))
-            self._derivative_cache[k] = (jac[0], jac[1:])
+            self._derivative_cache[k] = (self._transition_derivatives(x) if self._transition is not None
+                                         else self._difference_derivatives(x))
             while len(self._derivative_cache) > 8:
                 self._derivative_cache.popitem(last=False)
         return self._derivative_cache[k]
+
+    def _difference_derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        st = stencil(x, self.lb, self.ub, self.options.difference, self.options.step)
+        ev = self._values(st.points)
+        if ev.failed[0]:
+            raise RolloutFailed(ev.failure[0])
+        if ev.failed.any():
+            raise RolloutFailed(f"a finite-difference point diverged: {next(f for f in ev.failure if f)}")
+        jac = st.jacobian(np.hstack([ev.objective[:, None], ev.constraints]))
+        return jac[0], jac[1:]
+
+    def _transition_derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ev = self._values(x[None])  # the values stay the engine's; the linearisation gives slopes only
+        if ev.failed[0]:
+            raise RolloutFailed(ev.failure[0])
+        lin = self._transition.linearize(x)
+        self.n_rollouts += self._transition.rollouts_per_call
+        self._log_history()
+        return lin.endpoint_jacobian[1], self._row_jacobian(lin)
 
     # -- results --------------------------------------------------------------------------------
     def rollout(self, x) -> Rollouts:
         """The full rollout record of one parameter vector (for run folders; not counted)."""
         return self.engine.simulate(self.spline.excitations(self.spline.check(x)))
+
+
+def softmax(values: np.ndarray, width: float) -> np.ndarray:
+    """exp(values / w) normalised over axis 0: the derivative of w log sum exp(values / w)."""
+    weights = np.exp((values - values.max(axis=0)) / width)
+    return weights / weights.sum(axis=0)
 
 
 def smooth_max(values: np.ndarray, width: float) -> np.ndarray:

@@ -76,14 +76,33 @@ class SplineParameterization:
         return np.repeat(self.task.initial_activation, self.n_knots - 1)
 
     def fit(self, excitations) -> np.ndarray:
-        """Least-squares knots (within the bounds) for an excitation series (n_controls x n_muscles)."""
-        from scipy.optimize import lsq_linear
+        """Knots (within the bounds) whose CLIPPED spline best fits an excitation series (n_controls x
+        n_muscles) in least squares. Per muscle: the linear least-squares knots of the unclipped spline,
+        then a bounded nonlinear least squares of ``clip(W k, 0, 1)`` from there, so that a series resting
+        on 0 or 1 lets the spline pass beyond it instead of bending the spline towards it."""
+        from scipy.optimize import least_squares, lsq_linear
 
         exc = np.asarray(excitations, dtype=float)
         if exc.shape != (self.task.n_controls, self.task.n_muscles):
-            raise ValueError(f"excitations must have shape ({self.task.n_controls}, {self.task.n_muscles}), got {exc.shape}")
+            raise ValueError(f"excitations must have shape ({self.task.n_controls}, {self.task.n_muscles}), "
+                             f"got {exc.shape}")
         fixed = self.basis[:, :1] * self.task.initial_activation[None, :]
+        free_basis = self.basis[:, 1:]
         free = np.empty((self.task.n_muscles, self.n_knots - 1))
         for m in range(self.task.n_muscles):
-            free[m] = lsq_linear(self.basis[:, 1:], exc[:, m] - fixed[:, m], bounds=(self.lower, self.upper)).x
+            target = exc[:, m] - fixed[:, m]
+            linear = lsq_linear(free_basis, target, bounds=(self.lower, self.upper)).x
+
+            def residual(k, m=m):
+                return np.clip(free_basis @ k + fixed[:, m], 0.0, 1.0) - exc[:, m]
+
+            def jacobian(k, m=m):  # the clip's slope is 0 outside [0, 1]
+                inside = np.abs(free_basis @ k + fixed[:, m] - 0.5) <= 0.5
+                return free_basis * inside[:, None]
+
+            # dogbox: an active-set method, it lands on knots at their bounds (trf creeps up to them)
+            clipped = least_squares(residual, linear, jac=jacobian, bounds=(self.lower, self.upper),
+                                    method="dogbox", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+            # the nonlinear fit starts from the linear one, so keep whichever fits the clipped series better
+            free[m] = min((clipped.x, linear), key=lambda k: np.sum(residual(k) ** 2))
         return free.ravel()

@@ -86,6 +86,25 @@ def test_rollout_gradient_matches_central_with_tiny_step(short_task):
     coarse.close(), fine.close()
 
 
+@pytest.mark.parametrize("form", ["sampled", "smooth", "minmax"])
+def test_transition_derivatives_match_central_differences(form, short_task):
+    """Chained one-step derivatives against central differences of whole rollouts with a tiny step, at a
+    point where one muscle's spline dips below 0 and is clipped (its slope there must be 0)."""
+    exact = ShootingProblem(short_task, ProblemOptions(constraints=form, difference="transition"))
+    fine = ShootingProblem(short_task, ProblemOptions(constraints=form, difference="central", step=1e-6))
+    x = np.clip(exact.spline.static_params() + np.random.default_rng(3).uniform(0.0, 0.3, exact.n), 0, 1)
+    x[:4] = [0.6, 0.0, 0.0, 0.5]  # muscle 0 undershoots between its zero knots
+    assert (exact.spline.basis @ exact.spline.knots(x)[0])[:, 0].min() < -0.01
+    g, ref = exact.gradient(x), fine.gradient(x)
+    assert np.linalg.norm(g - ref) <= 1e-5 * np.linalg.norm(ref)
+    J, Jref = exact.jacobian(x), fine.jacobian(x)
+    assert np.linalg.norm(J - Jref) <= 1e-5 * np.linalg.norm(Jref)
+    # the values are the engine's; the derivatives cost 1 + 2 (nx + nu) rollouts' worth of steps, counted
+    assert exact.objective(x) == fine.objective(x)
+    assert exact.n_rollouts == 1 + exact._transition.rollouts_per_call == 42 and exact.n_engine_calls == 1
+    exact.close(), fine.close()
+
+
 def test_values_match_the_engine_and_are_cached(problem, short_task):
     x = problem.spline.static_params() + 0.1
     f = problem.objective(x)
@@ -185,17 +204,21 @@ def test_diverged_rollout_is_reported_not_cached_as_numbers(short_task, monkeypa
 METHOD_BUDGETS = {"ipopt": 300, "slsqp": 300, "trust-constr": 300, "cmaes": 140, "pso": 100}
 
 
-@pytest.mark.parametrize("method", list(METHOD_BUDGETS))
-def test_each_method_improves_on_the_static_start(method, short_task, tmp_path):
+@pytest.mark.parametrize("method, difference", [(m, None) for m in METHOD_BUDGETS] + [("ipopt", "transition")])
+def test_each_method_improves_on_the_static_start(method, difference, short_task, tmp_path):
     from optim.optimize_cli import run_method
 
     static = ShootingProblem(short_task)
     v0 = static.evaluate(static.spline.static_params()[None]).objective[0]
     static.close()
-    result, best, history = run_method(method, short_task, {"max_rollouts": METHOD_BUDGETS[method], "seed": 1},
-                                       tmp_path / method)
+    options = {"max_rollouts": METHOD_BUDGETS[method], "seed": 1}
+    if difference is not None:
+        options["difference"] = difference
+    result, best, history = run_method(method, short_task, options, tmp_path / method)
     assert result.feasible and result.objective_mps > v0 + 0.05, result
     assert result.n_rollouts <= METHOD_BUDGETS[method] + 2 * 32 + 1  # gradient methods: one iteration past
+    if difference == "transition":
+        assert result.extra["calls"]["gradient"] > 0 and result.n_rollouts > result.n_unique
     assert np.all(np.asarray(result.params) >= 0) and np.all(np.asarray(result.params) <= 1)
     assert best.metrics.objective[0] == result.objective_mps and history[-1, 0] == result.n_rollouts
     for name in ("config.json", "result.json", "history.csv", "convergence.png"):

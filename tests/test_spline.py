@@ -63,6 +63,21 @@ def test_fit_recovers_knots(arm28):
     np.testing.assert_allclose(sp.fit(exc), x, atol=1e-9)
 
 
+def test_fit_respects_the_clip(arm28, engine28):
+    """Knots whose spline passes below 0 and above 1: the fit of the clipped series recovers them, which
+    the linear least squares of the unclipped spline does not (it bends the spline towards the clip)."""
+    sp = SplineParameterization(arm28)
+    x = np.tile([0.9, 0.0, 0.0, 0.6], 8)
+    x[4:8] = [1.0, 1.0, 0.2, 1.0]
+    unclipped = sp.basis @ sp.knots(x)[0]
+    assert unclipped.min() < -0.05 and unclipped.max() > 1.05
+    exc = sp.excitations(x)[0]
+    fitted = sp.fit(exc)
+    np.testing.assert_allclose(sp.excitations(fitted)[0], exc, atol=1e-8)
+    np.testing.assert_allclose(fitted, x, atol=1e-6)
+    assert np.all((fitted >= sp.lower) & (fitted <= sp.upper))
+
+
 def test_run_folder(tmp_path, arm28, engine28):
     sp = SplineParameterization(arm28)
     r = engine28.simulate(sp.excitations(sp.static_params()))
