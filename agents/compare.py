@@ -309,6 +309,19 @@ def write_table_csv(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+def learned_budgets(options: CompareOptions) -> list[str]:
+    """What each learned method in the table was trained with: the budget, or the given run."""
+    parts = []
+    for method in (m for m in LEARNED if m in options.methods):
+        folder = options.learned_runs.get(method)
+        if folder is None:
+            parts.append(f"{method} {options.budget.timesteps[method]:,} decision steps")
+        else:
+            steps = json.loads((Path(folder) / "model.json").read_text()).get("num_timesteps")
+            parts.append(f"{method} from {folder} ({steps:,} decision steps)" if steps else f"{method} from {folder}")
+    return parts
+
+
 def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float) -> Path:
     budget = options.budget
     lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
@@ -316,8 +329,9 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              f"through the same engine. "
              f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "
              f"Shooting: {budget.max_rollouts} rollouts per run, cold from the static pose; learned: "
-             + ", ".join(f"{k} {v:,} decision steps" for k, v in budget.timesteps.items() if k in options.methods)
+             + ", ".join(learned_budgets(options))
              + f" (rollouts = training episodes); stochastic methods over {budget.seeds} seed(s). "
+             f"Reused: taken from the reference cache or an earlier run, with the wall time it took then. "
              f"Whole comparison: {wall_s:.0f} s.", "",
              "| method | runs | objective median (min - max) | fraction of (b) | feasible | rollouts | wall s |",
              "|---|---:|---|---:|---:|---:|---:|"]
@@ -325,7 +339,7 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
         spread = (f"{_fmt(r['objective_median_mps'])} ({_fmt(r['objective_min_mps'])} - "
                   f"{_fmt(r['objective_max_mps'])})" if r["runs"] > 1 else _fmt(r["objective_median_mps"]))
         fraction = "-" if r["fraction_of_spline_reference"] is None else f"{100 * r['fraction_of_spline_reference']:.1f}%"
-        note = " (cached)" if r["reused"] else ""
+        note = " (reused)" if r["reused"] else ""
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |")
     path.write_text("\n".join(lines) + "\n")
