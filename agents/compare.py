@@ -1,8 +1,8 @@
 """``predkin compare``: every method on one toss, against the two references; one table, one set of plots.
 
-Methods (``--methods``, default all): the multiple-shooting references (a) ``reference-free``
-(excitations free every 10 ms) and (b) ``reference-spline`` (the 32-knot spline space; the
-fractions in the table are of (b)), the shooting methods ``ipopt``, ``slsqp``, ``cmaes``,
+Methods (``--methods``, default all): the multiple-shooting references (b) ``reference-spline``
+(the 32-knot spline space; the fractions in the table are of (b)) and (a) ``reference-free``
+(excitations free every 10 ms, also started from (b)), the shooting methods ``ipopt``, ``slsqp``, ``cmaes``,
 ``pso-20`` and ``pso-95`` (``optim.optimize_cli.run_method``, cold from the static-pose knots)
 and the learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin
 train`` folder given by ``--ppo`` / ``--sac``). Every result is replayed through the same engine
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-REFERENCES = ("reference-free", "reference-spline")
+REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
 SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
 LEARNED = ("ppo", "sac")
 METHODS = REFERENCES + SHOOTING + LEARNED
@@ -86,10 +86,10 @@ def _rank(run: MethodRun) -> tuple:
 def reference_settings(budget: Budget, spline: bool):
     from optim.reference import ReferenceSettings
 
-    # (a) also starts from (b), one more guess; its own guesses can be fewer.
+    # (a) also starts from the (b) of the same budget, one more guess; its own guesses can be fewer.
     settings = replace(ReferenceSettings(spline=spline), **budget.reference)
     if not spline and budget.reference.get("n_guesses"):
-        settings = replace(settings, n_guesses=max(1, settings.n_guesses - 1))
+        settings = replace(settings, n_guesses=max(1, settings.n_guesses - 1), warm_guesses=settings.n_guesses)
     return settings
 
 
@@ -99,7 +99,7 @@ def run_reference(task, budget: Budget, spline: bool, cache: Path | None, out: P
     from optim.reference import reference
 
     ref = reference(task, reference_settings(budget, spline), cache)
-    method = REFERENCES[int(spline)]
+    method = "reference-spline" if spline else "reference-free"
     write_run(out / method, ref.result, task.compile(), ref.rollouts)
     return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
 

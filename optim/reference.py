@@ -502,6 +502,8 @@ class ReferenceSettings:
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
     warm_from_spline: bool = True
     """(a): the best (b) is one more guess, so that (a) >= (b)."""
+    warm_guesses: int | None = None
+    """(a): the guesses of that (b) (None: ``n_guesses``), so that (a) can use fewer of its own."""
     max_iter: int = 500
     tol: float = 1e-6
     margin: float = 1e-6
@@ -511,6 +513,9 @@ class ReferenceSettings:
     def validate(self) -> None:
         if self.hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {self.hessian!r}; choose from {', '.join(HESSIANS)}")
+        if self.warm_guesses is not None and (isinstance(self.warm_guesses, bool)
+                                              or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
+            raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
         for name in ("n_knots", "block", "n_guesses", "max_iter", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
@@ -525,6 +530,10 @@ class ReferenceSettings:
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if self.tol <= 0 or self.mu_init == 0:
             raise ValueError("tol and mu_init must be positive")
+
+    def warm_settings(self) -> "ReferenceSettings":
+        """The settings of the (b) that warm-starts this (a)."""
+        return replace(self, spline=True, n_guesses=self.warm_guesses or self.n_guesses, warm_guesses=None)
 
     def ipopt_options(self) -> dict:
         """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each):
@@ -705,7 +714,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         engine.close()
     warm = None
     if not settings.spline and settings.warm_from_spline:
-        spline_settings = replace(settings, spline=True)
+        spline_settings = settings.warm_settings()
         warm_start = time.perf_counter()
         warm = (reference(task, spline_settings, cache_dir) if cache_dir is not None
                 else compute_reference(task, spline_settings, workers))

@@ -109,3 +109,15 @@ def test_a_learned_run_of_another_algorithm_is_refused(tmp_path, capsys):
     (run / "result.json").write_text("{}")
     assert predkin(["compare", "--out", str(tmp_path / "out"), "--ppo", str(run)]) == 2
     assert "a sac run on Arm28Toss-v0, not ppo" in capsys.readouterr().err
+
+
+def test_the_free_reference_starts_from_the_spline_reference_of_the_same_budget():
+    """(a) may take fewer guesses of its own, but its warm start is the (b) the table shows (one cache entry)."""
+    from agents.compare import BUDGETS, reference_settings
+    from optim.reference import cache_key
+
+    for budget in BUDGETS.values():
+        free, spline = reference_settings(budget, spline=False), reference_settings(budget, spline=True)
+        assert free.warm_settings() == spline
+        assert cache_key(SHORT, free.warm_settings()) == cache_key(SHORT, spline)
+    assert reference_settings(BUDGETS["quick"], spline=False).n_guesses == 1
