@@ -22,6 +22,7 @@ COMMANDS = (
     "optim.fd_study",
     "agents.render_cli",
     "agents.compare",
+    "optim.sweep",
 )
 
 

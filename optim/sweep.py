@@ -1,0 +1,493 @@
+"""``predkin sweep``: the report's question, how the predicted toss changes with gravity and the hand's load.
+
+    predkin sweep [--gravity 9.81,3.71,1.62,0] [--load none,ball,free_weight,constant_force,inertial,damper]
+                  [--product] [--quick] [--model arm28|arm26] [--duration T] [--cmaes-rollouts N] [--seed S]
+                  [--cache DIR] --out DIR
+
+Conditions. ``--gravity`` lists downward gravity magnitudes (m/s^2; Earth 9.81, Mars 3.71, Moon
+1.62, weightless 0); ``--load`` lists hand loads as ``KIND`` or ``KIND:MAGNITUDE``. By default one
+factor changes at a time: every gravity with no load, then every other load at the first gravity
+listed (so ``--gravity 9.81 --load none,ball`` is Earth bare-handed and Earth with a ball).
+``--product`` solves every gravity with every load instead.
+
+Loads (``envs.mjcf.HandLoad``; the report names the device profiles free weight, constant,
+inertial and resistive but gives no magnitudes, so the defaults are one 1-kg dumbbell seen four
+ways, the ball a baseball): see :data:`DEFAULT_LOADS`. ``KIND:MAGNITUDE`` sets the kind's main
+field (:data:`MAGNITUDE_FIELDS`: kg, N, N s/m or N/m).
+
+Per condition, in ``DIR/<condition>/``:
+
+- ``reference/``: the spline-constrained toss reference (b) (``optim.reference``: multiple shooting
+  on the simulator with IPOPT, cached under ``--cache``), written as a run folder (result.json,
+  trajectory CSV/.mot/.sto, plots);
+- ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.optimize_cli``),
+  its own run folder (checkpoint, history, convergence plot).
+
+Budgets: the reference with ``optim.reference``'s defaults (5 guesses of up to 500 IPOPT iterations,
+one core each; about 5 to 8 min a condition on 2 cores) and CMA-ES 3,000 rollouts; ``--quick``: 2
+guesses of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500 rollouts. Measured
+with 2 guesses on this 2-core machine: 150 iterations left both guesses without a feasible toss that
+replays (the static start, 0 m/s, was returned; Earth); 300 iterations gave 7.35, 7.59 and 7.67 m/s on
+Earth, Mars and the Moon (3 to 4 min each, loaded machine) but again only the static start
+weightless; 500 iterations gave 7.79 m/s weightless (7 min). The defaults gave 7.353 m/s on Earth.
+
+``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
+times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
+the hand starts to rise and peaks in vertical velocity, mean excitation), ``result.json`` (the
+settings, the loads and every row) and plots with one line per condition, the reference solid and
+CMA-ES dashed: ``sweep_joints.png``, ``sweep_hand_velocity.png``, ``sweep_excitations.png`` (the
+reference only) and ``sweep_objectives.png``. A condition whose solve fails or is infeasible is
+still a row (``feasible`` false, ``error``); a reference below CMA-ES gets a ``warning`` (:func:`judge`);
+bad input raises ValueError.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from envs.mjcf import LOAD_KINDS, HandLoad
+from envs.models import MODELS
+
+EARTH = 9.80665
+DEFAULT_GRAVITIES = "9.81,3.71,1.62,0"
+PLACES = ((EARTH, "Earth"), (3.71, "Mars"), (1.62, "Moon"), (0.0, "weightless"))
+"""Gravity magnitudes (m/s^2) that get a name in labels (within 0.01)."""
+
+DEFAULT_LOADS = {
+    "none": HandLoad(),
+    "mass": HandLoad("mass", mass=1.0),
+    "ball": HandLoad("ball", mass=0.145, radius=0.0366),  # a baseball
+    "free_weight": HandLoad("free_weight", mass=1.0),  # a 1-kg dumbbell: its weight and its inertia
+    "constant_force": HandLoad("constant_force", force=EARTH),  # the dumbbell's Earth weight, whatever g
+    "inertial": HandLoad("inertial", mass=1.0),  # the dumbbell's inertia without its weight
+    "damper": HandLoad("damper", damping=2.0),  # resistive: the dumbbell's weight at 4.9 m/s
+    "spring": HandLoad("spring", stiffness=20.0),  # elastic: the dumbbell's weight 0.49 m from the start
+}
+MAGNITUDE_FIELDS = {"mass": ("mass", "kg"), "ball": ("mass", "kg"), "free_weight": ("mass", "kg"),
+                    "inertial": ("mass", "kg"), "constant_force": ("force", "N"),
+                    "damper": ("damping", "N s/m"), "spring": ("stiffness", "N/m")}
+
+QUICK_CMAES_ROLLOUTS = 1500
+FULL_CMAES_ROLLOUTS = 3000
+ONSET_FRACTION = 0.1
+"""The hand 'starts to rise' when its vertical velocity first exceeds this fraction of its peak."""
+
+
+def quick_reference_settings():
+    """--quick's reference (b): 2 guesses, 500 IPOPT iterations (``optim.reference`` is imported lazily: the
+    parser is built without it)."""
+    from optim.reference import ReferenceSettings
+
+    return ReferenceSettings(spline=True, n_guesses=2, max_iter=500)
+
+
+# ---- input ------------------------------------------------------------------------------------
+def _items(text: str, what: str) -> list[str]:
+    items = [item.strip() for item in str(text).split(",")]
+    if not text or not text.strip() or any(not item for item in items):
+        raise ValueError(f"--{what} needs a comma-separated list without empty entries, got {text!r}")
+    if len(set(items)) < len(items):
+        raise ValueError(f"--{what} lists an entry twice: {text!r}")
+    return items
+
+
+def _number(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{what} is not a number") from None
+
+
+def parse_gravities(text: str) -> list[float]:
+    """'9.81,3.71,1.62,0' -> magnitudes (m/s^2, downward); each finite and >= 0."""
+    gravities = []
+    for item in _items(text, "gravity"):
+        g = _number(item, f"--gravity: {item!r}")
+        if not math.isfinite(g) or g < 0:
+            raise ValueError(f"--gravity: magnitudes must be finite and >= 0 (downward), got {item}")
+        gravities.append(g)
+    if len(set(gravities)) < len(gravities):
+        raise ValueError(f"--gravity lists a magnitude twice: {text!r}")
+    return gravities
+
+
+def parse_loads(text: str) -> list[HandLoad]:
+    """'none,ball,free_weight:2' -> hand loads: each kind's default, or its main field set."""
+    loads = []
+    for item in _items(text, "load"):
+        kind, sep, magnitude = item.partition(":")
+        if kind not in DEFAULT_LOADS:
+            raise ValueError(f"--load: unknown load kind {kind!r}; choose from {', '.join(LOAD_KINDS)}")
+        load = DEFAULT_LOADS[kind]
+        if sep:
+            if kind == "none":
+                raise ValueError("--load: 'none' takes no magnitude")
+            value = _number(magnitude, f"--load: {item!r}: the magnitude {magnitude!r}")
+            name, unit = MAGNITUDE_FIELDS[kind]
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"--load: {item!r}: the {name} must be finite and > 0 ({unit})")
+            load = replace(load, **{name: value})
+        loads.append(load)
+    if len(set(loads)) < len(loads):
+        raise ValueError(f"--load lists a load twice: {text!r}")
+    return loads
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One environment of the sweep: a gravity magnitude (m/s^2, downward) and a hand load."""
+
+    gravity: float
+    load: HandLoad = field(default_factory=HandLoad)
+
+    @property
+    def magnitude(self) -> str:
+        """The load's main field with its unit, e.g. '1 kg'; '' for no load."""
+        if self.load.kind == "none":
+            return ""
+        name, unit = MAGNITUDE_FIELDS[self.load.kind]
+        return f"{getattr(self.load, name):g} {unit}"
+
+    @property
+    def name(self) -> str:
+        """Folder-safe and unique within a sweep, e.g. 'g9.81_free_weight_1'."""
+        load = self.load.kind if self.load.kind == "none" else f"{self.load.kind}_{self.magnitude.split()[0]}"
+        return f"g{self.gravity:g}_{load}"
+
+    @property
+    def label(self) -> str:
+        place = next((name for g, name in PLACES if abs(self.gravity - g) < 0.01), None)
+        gravity = f"{place} ({self.gravity:g})" if place else f"g = {self.gravity:g}"
+        return gravity if self.load.kind == "none" else f"{gravity}, {self.load.kind} {self.magnitude}"
+
+    def task(self, model: str = "arm28", duration: float = 2.0):
+        from envs.task import TossTask
+
+        return TossTask(model=model, duration=duration, gravity=(0.0, -self.gravity if self.gravity else 0.0, 0.0),
+                        hand_load=self.load)
+
+
+def conditions(gravities: list[float], loads: list[HandLoad], product: bool = False) -> list[Condition]:
+    """One factor at a time (every gravity bare-handed, every other load at the first gravity) or the product."""
+    if not gravities or not loads:
+        raise ValueError("a sweep needs at least one gravity and one load")
+    if product:
+        return [Condition(g, load) for g in gravities for load in loads]
+    return ([Condition(g) for g in gravities]
+            + [Condition(gravities[0], load) for load in loads if load.kind != "none"])
+
+
+# ---- solving ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepSettings:
+    """What every condition is solved with."""
+
+    model: str = "arm28"
+    duration: float = 2.0
+    reference: object = None
+    """``optim.reference.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
+    cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
+    seed: int = 0
+    cache_dir: Path | None = Path("runs") / "reference"
+    workers: int | None = None
+    """Parallel reference guesses (None: one per core, up to the guesses)."""
+
+    def resolved_reference(self):
+        from optim.reference import ReferenceSettings
+
+        settings = ReferenceSettings(spline=True) if self.reference is None else self.reference
+        if not isinstance(settings, ReferenceSettings) or not settings.spline:
+            raise ValueError("the sweep's reference must be a ReferenceSettings with spline=True (reference (b))")
+        settings.validate()
+        return settings
+
+    def validate(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown model {self.model!r}; choose from {', '.join(sorted(MODELS))}")
+        if isinstance(self.cmaes_rollouts, bool) or int(self.cmaes_rollouts) != self.cmaes_rollouts \
+                or self.cmaes_rollouts < 1:
+            raise ValueError(f"cmaes_rollouts must be a positive integer, got {self.cmaes_rollouts!r}")
+        self.resolved_reference()
+        from envs.task import TossTask
+
+        TossTask(model=self.model, duration=self.duration).compile()  # the task's own checks of the duration
+
+
+@dataclass
+class Solved:
+    """One condition's row and the trajectories it plots (None where a solve failed)."""
+
+    row: dict
+    reference: object = None
+    cmaes: object = None
+    muscles: tuple = ()
+    coordinates: tuple = ()
+
+
+def _kinematics(rollouts) -> dict:
+    """How the reference moves: peak and final angles, hand rise and drop, timing, effort."""
+    t, q, hand = rollouts.times, np.degrees(rollouts.q[0]), rollouts.hand_pos[0]
+    vy = rollouts.hand_vel[0, :, 1]
+    rising = np.flatnonzero(vy > ONSET_FRACTION * vy.max()) if vy.max() > 0 else np.array([], int)
+    return {"shoulder_peak_deg": float(q[:, 0].max()), "shoulder_T_deg": float(q[-1, 0]),
+            "elbow_min_deg": float(q[:, 1].min()), "elbow_peak_deg": float(q[:, 1].max()),
+            "elbow_T_deg": float(q[-1, 1]), "hand_rise_m": float(hand[-1, 1] - hand[0, 1]),
+            "hand_drop_m": float(hand[0, 1] - hand[:, 1].min()),
+            "onset_s": float(t[rising[0]]) if rising.size else None,
+            "peak_velocity_s": float(t[int(np.argmax(vy))]), "mean_excitation": float(rollouts.excitation[0].mean())}
+
+
+def _error(err: Exception) -> str:
+    return f"{type(err).__name__}: {err}"
+
+
+def solve_condition(condition: Condition, settings: SweepSettings, folder: Path) -> Solved:
+    """Reference (b) and CMA-ES for one condition, into ``folder``; a failure becomes the row's ``error``."""
+    from optim.optimize_cli import run_method
+    from optim.record import write_run
+    from optim.reference import reference
+
+    folder.mkdir(parents=True, exist_ok=True)
+    row = {"condition": condition.name, "label": condition.label, "gravity_mps2": condition.gravity,
+           "load": condition.load.kind, "load_magnitude": condition.magnitude, "feasible": False}
+    solved, errors = Solved(row), []
+    task = condition.task(settings.model, settings.duration)
+    try:
+        compiled = task.compile()  # e.g. a load too heavy for the muscles to hold the start pose
+    except ValueError as err:
+        row["error"] = _error(err)
+        return solved
+    solved.muscles, solved.coordinates = compiled.muscles, compiled.coordinates
+    # Any failure of one solver is a finding about this condition, not the end of the sweep.
+    try:
+        ref = reference(task, settings.resolved_reference(), settings.cache_dir, workers=settings.workers)
+        write_run(folder / "reference", ref.result, compiled, ref.rollouts)
+        solved.reference = ref.rollouts
+        row.update(reference_mps=ref.result.objective_mps, reference_feasible=ref.result.feasible,
+                   reference_status=ref.result.status, reference_wall_s=ref.result.wall_s,
+                   reference_from_cache=ref.from_cache, **_kinematics(ref.rollouts))
+    except Exception as err:  # noqa: BLE001
+        errors.append(f"reference: {_error(err)}")
+    try:
+        start = time.perf_counter()
+        result, best, _ = run_method("cmaes", task, {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed},
+                                     folder / "cmaes")
+        solved.cmaes = best
+        row.update(cmaes_mps=result.objective_mps, cmaes_feasible=result.feasible, cmaes_rollouts=result.n_rollouts,
+                   cmaes_wall_s=time.perf_counter() - start)
+    except Exception as err:  # noqa: BLE001
+        errors.append(f"cmaes: {_error(err)}")
+    if errors:
+        row["error"] = "; ".join(errors)
+    judge(row)
+    return solved
+
+
+def judge(row: dict) -> dict:
+    """The row's verdict: ``feasible`` (the reference's), CMA-ES's fraction of it, and a ``warning`` when the
+    reference lies below CMA-ES: both search the same spline space, so the reference did not converge."""
+    row["feasible"] = bool(row.get("reference_feasible"))
+    if row["feasible"] and row.get("cmaes_feasible"):
+        if row["reference_mps"] > 0:
+            row["cmaes_fraction"] = row["cmaes_mps"] / row["reference_mps"]
+        if row["cmaes_mps"] > row["reference_mps"]:
+            row["warning"] = "reference (b) below CMA-ES in the same spline space: not converged"
+    return row
+
+
+# ---- outputs ------------------------------------------------------------------------------------
+COLUMNS = ("condition", "label", "gravity_mps2", "load", "load_magnitude", "feasible", "reference_mps",
+           "reference_feasible", "reference_status", "reference_wall_s", "reference_from_cache", "cmaes_mps",
+           "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
+           "shoulder_T_deg", "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m",
+           "onset_s", "peak_velocity_s", "mean_excitation", "wall_s", "warning", "error")
+"""table.csv's columns; ``reference_wall_s`` is the solve's own time (also when it came from the cache),
+``wall_s`` the condition's time in this sweep."""
+MARKDOWN_COLUMNS = (("condition", "label", "{}"), ("reference (m/s)", "reference_mps", "{:.3f}"),
+                    ("feasible", "reference_feasible", "{}"), ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"),
+                    ("CMA-ES feasible", "cmaes_feasible", "{}"), ("CMA-ES / ref", "cmaes_fraction", "{:.2f}"),
+                    ("shoulder peak (deg)", "shoulder_peak_deg", "{:.1f}"),
+                    ("elbow min / max / T (deg)", ("elbow_min_deg", "elbow_peak_deg", "elbow_T_deg"), "{:.1f}"),
+                    ("hand rise / drop (m)", ("hand_rise_m", "hand_drop_m"), "{:.3f}"),
+                    ("hand rises at (s)", "onset_s", "{:.2f}"), ("mean excitation", "mean_excitation", "{:.3f}"),
+                    ("ref wall (s)", "reference_wall_s", "{:.0f}"), ("CMA-ES wall (s)", "cmaes_wall_s", "{:.0f}"),
+                    ("condition wall (s)", "wall_s", "{:.0f}"))
+
+
+def _cell(row: dict, key, fmt: str) -> str:
+    if isinstance(key, tuple):
+        return " / ".join(_cell(row, k, fmt) for k in key)
+    value = row.get(key)
+    if value is None:
+        return "-"
+    return fmt.format(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+
+
+def write_tables(out: Path, rows: list[dict]) -> None:
+    with open(out / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows({k: row.get(k) for k in COLUMNS} for row in rows)
+    lines = ["| " + " | ".join(h for h, _, _ in MARKDOWN_COLUMNS) + " |",
+             "|" + "---|" * len(MARKDOWN_COLUMNS)]
+    lines += ["| " + " | ".join(_cell(row, key, fmt) for _, key, fmt in MARKDOWN_COLUMNS) + " |" for row in rows]
+    notes = [f"- {row['condition']}: {row[key]}" for row in rows for key in ("warning", "error") if row.get(key)]
+    text = "\n".join(lines) + "\n" + ("\nNotes:\n\n" + "\n".join(notes) + "\n" if notes else "")
+    (out / "table.md").write_text(text)
+
+
+def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
+    """The per-condition trajectories overlaid (reference solid, CMA-ES dashed); returns the file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def lines(ax, series):
+        """series(rollouts) -> (t, y) drawn for every condition's reference and CMA-ES."""
+        for k, s in enumerate(solved):
+            for rollouts, style, method in ((s.reference, "-", ""), (s.cmaes, "--", "CMA-ES")):
+                if rollouts is not None:
+                    notes = [method] if method else []
+                    if not rollouts.metrics.feasible[0]:
+                        notes.append("infeasible")
+                    ax.plot(*series(rollouts), style, color=f"C{k}", lw=1.6 if style == "-" else 1.0,
+                            label=s.row["label"] + (f" ({', '.join(notes)})" if notes else ""))
+
+    coordinates = next((s.coordinates for s in solved if s.coordinates), ("r_shoulder_elev", "r_elbow_flex"))
+    fig, axes = plt.subplots(1, len(coordinates), figsize=(6 * len(coordinates), 4.5), sharex=True)
+    for j, (ax, name) in enumerate(zip(np.atleast_1d(axes), coordinates)):
+        lines(ax, lambda r, j=j: (r.times, np.degrees(r.q[0, :, j])))
+        ax.set(title=name, xlabel="time (s)", ylabel="joint angle (deg)")
+        ax.grid(True, alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.suptitle("predicted joint angles per condition (reference (b) solid, CMA-ES dashed)")
+    fig.tight_layout()
+    fig.savefig(out / "sweep_joints.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    lines(ax, lambda r: (r.times, r.hand_vel[0, :, 1]))
+    ax.set(title="hand (forearm-hand mass centre) vertical velocity", xlabel="time (s)", ylabel="m/s")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "sweep_hand_velocity.png", dpi=110)
+    plt.close(fig)
+
+    muscles = next((s.muscles for s in solved if s.muscles), ())
+    rows = max(1, (len(muscles) + 1) // 2)
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 1.9 * rows + 1), sharex=True, sharey=True, squeeze=False)
+    for m, (ax, name) in enumerate(zip(axes.flat, muscles)):
+        for k, s in enumerate(solved):
+            if s.reference is not None:
+                exc = s.reference.excitation[0, :, m]
+                ax.step(s.reference.times, np.append(exc, exc[-1]), where="post", color=f"C{k}", lw=1.2,
+                        label=s.row["label"])
+        ax.set_title(name, fontsize=9)
+        ax.set_ylim(-0.02, 1.02)
+    axes.flat[0].legend(fontsize=6)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle("excitations of reference (b) per condition")
+    fig.tight_layout()
+    fig.savefig(out / "sweep_excitations.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(solved)), 4.5))
+    x = np.arange(len(solved))
+    for offset, key, name in ((-0.2, "reference_mps", "reference (b)"), (0.2, "cmaes_mps", "CMA-ES")):
+        values = [s.row.get(key) if s.row.get(key.replace("_mps", "_feasible")) else np.nan for s in solved]
+        ax.bar(x + offset, np.array(values, dtype=float), width=0.4, label=name)
+    ax.set_xticks(x, [s.row["label"] for s in solved], rotation=30, ha="right", fontsize=8)
+    ax.set(ylabel="hand vertical velocity at T (m/s)", title="feasible objective per condition")
+    ax.margins(y=0.25)  # room for the legend above the bars
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "sweep_objectives.png", dpi=110)
+    plt.close(fig)
+    return ["sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png"]
+
+
+def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSettings = SweepSettings(),
+          log=print) -> list[dict]:
+    """Solve every condition into ``out/<condition>/``; write the tables, plots and result.json; return the rows."""
+    if not condition_list:
+        raise ValueError("a sweep needs at least one condition")
+    names = [c.name for c in condition_list]
+    if len(set(names)) < len(names):
+        raise ValueError(f"conditions repeat: {names}")
+    settings.validate()
+    from envs.records import machine_info, write_json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start, solved = time.perf_counter(), []
+    for k, condition in enumerate(condition_list, 1):
+        log(f"[{k}/{len(condition_list)}] {condition.label}: solving ...", flush=True)
+        begin = time.perf_counter()
+        s = solve_condition(condition, settings, out / condition.name)
+        s.row["wall_s"] = time.perf_counter() - begin
+        solved.append(s)
+        r = s.row
+        log(f"[{k}/{len(condition_list)}] {condition.label}: reference {_cell(r, 'reference_mps', '{:.3f}')} m/s "
+            f"(feasible {r.get('reference_feasible')}, {_cell(r, 'reference_wall_s', '{:.0f}')} s"
+            f"{', cached' if r.get('reference_from_cache') else ''}), CMA-ES {_cell(r, 'cmaes_mps', '{:.3f}')} m/s "
+            f"(feasible {r.get('cmaes_feasible')}, {_cell(r, 'cmaes_wall_s', '{:.0f}')} s)"
+            + "".join(f"; {key}: {r[key]}" for key in ("warning", "error") if r.get(key)), flush=True)
+    rows = [s.row for s in solved]
+    write_tables(out, rows)
+    plots = plot_sweep(out, solved)
+    write_json(out / "result.json", {
+        "command": "sweep", "model": settings.model, "duration_s": settings.duration,
+        "reference_settings": asdict(settings.resolved_reference()), "cmaes": {
+            "max_rollouts": settings.cmaes_rollouts, "seed": settings.seed, "start": "static-pose knots"},
+        "cache": None if settings.cache_dir is None else str(settings.cache_dir),
+        "loads": {c.name: asdict(c.load) for c in condition_list}, "conditions": rows,
+        "tables": ["table.md", "table.csv"], "plots": plots, "wall_s": time.perf_counter() - start,
+        "machine": machine_info()})
+    log(f"wrote {out}/table.md, table.csv, result.json, {', '.join(plots)}", flush=True)
+    return rows
+
+
+# ---- command ------------------------------------------------------------------------------------
+def register(subparsers) -> None:
+    p = subparsers.add_parser("sweep", help="the report's question: the toss under other gravities and hand loads",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--gravity", default=DEFAULT_GRAVITIES,
+                   help=f"downward gravity magnitudes in m/s^2, comma-separated (default {DEFAULT_GRAVITIES})")
+    p.add_argument("--load", default="none",
+                   help=f"hand loads KIND[:MAGNITUDE], comma-separated; kinds {', '.join(LOAD_KINDS)} (default none)")
+    p.add_argument("--product", action="store_true",
+                   help="every gravity with every load (default: loads at the first gravity only)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"reference with 2 guesses (500 iterations), CMA-ES {QUICK_CMAES_ROLLOUTS} rollouts")
+    p.add_argument("--model", choices=sorted(MODELS), default="arm28", help="arm model (default arm28)")
+    p.add_argument("--duration", type=float, default=2.0, help="movement time T in s (default 2)")
+    p.add_argument("--cmaes-rollouts", type=int, default=None,
+                   help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
+    p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
+    p.add_argument("--cache", type=Path, default=Path("runs") / "reference",
+                   help="reference cache folder (default runs/reference)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from optim.reference import ReferenceSettings
+
+    condition_list = conditions(parse_gravities(args.gravity), parse_loads(args.load), args.product)
+    budget = args.cmaes_rollouts
+    if budget is None:
+        budget = QUICK_CMAES_ROLLOUTS if args.quick else FULL_CMAES_ROLLOUTS
+    reference = quick_reference_settings() if args.quick else ReferenceSettings(spline=True)
+    settings = SweepSettings(model=args.model, duration=args.duration, reference=replace(reference, seed=args.seed),
+                             cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
+    rows = sweep(condition_list, args.out, settings)
+    return 0 if all(row["feasible"] for row in rows) else 1

@@ -1,0 +1,177 @@
+"""``predkin sweep`` (``optim.sweep``): conditions from the options, a short two-gravity sweep end to end,
+failed conditions reported as rows, and bad input.
+
+The sweep runs on a 0.2-s toss (reference (b) from two guesses of 100 iterations, one worker; CMA-ES
+a few hundred rollouts), the structure of the full sweep at a small fraction of its cost.
+"""
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+import agents.cli as cli
+import optim.sweep as sweep_module
+from envs.mjcf import LOAD_KINDS, HandLoad
+from optim.reference import ReferenceSettings
+from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, SweepSettings, conditions, judge,
+                         parse_gravities, parse_loads, sweep)
+
+SHORT_DURATION = 0.2
+SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, max_iter=100)
+PLOTS = ("sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png")
+
+
+def _short_settings(cache, **changes) -> SweepSettings:
+    values = dict(duration=SHORT_DURATION, reference=SHORT_REFERENCE, cmaes_rollouts=300,
+                  cache_dir=cache, workers=1)
+    return SweepSettings(**{**values, **changes})
+
+
+@pytest.fixture
+def predkin(monkeypatch):
+    """``predkin`` with the sweep registered (until agents.cli lists it, the test adds it)."""
+    if "optim.sweep" not in cli.COMMANDS:
+        monkeypatch.setattr(cli, "COMMANDS", cli.COMMANDS + ("optim.sweep",))
+    return cli.main
+
+
+@pytest.fixture(scope="module")
+def earth_and_weightless(tmp_path_factory):
+    """(output folder, cache, rows) of the short sweep over Earth's gravity and none."""
+    out, cache = tmp_path_factory.mktemp("sweep"), tmp_path_factory.mktemp("reference")
+    rows = sweep([Condition(EARTH), Condition(0.0)], out, _short_settings(cache), log=lambda *a, **k: None)
+    return out, cache, rows
+
+
+def test_every_load_kind_has_a_default_and_a_magnitude():
+    assert set(DEFAULT_LOADS) == set(LOAD_KINDS) == set(MAGNITUDE_FIELDS) | {"none"}
+    assert all(DEFAULT_LOADS[kind].kind == kind for kind in LOAD_KINDS)
+
+
+def test_parse_gravities_and_loads():
+    assert parse_gravities("9.81, 3.71,1.62,0") == [9.81, 3.71, 1.62, 0.0]
+    loads = parse_loads("none,ball,free_weight:2.5,damper")
+    assert loads == [HandLoad(), DEFAULT_LOADS["ball"], HandLoad("free_weight", mass=2.5), DEFAULT_LOADS["damper"]]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "empty"), ("9.81,,1.62", "empty"), ("-1", ">= 0"), ("earth", "not a number"), ("nan", "finite"),
+    ("inf", "finite"), ("1.62,1.62", "twice"), ("1.62,1.620", "twice"),
+])
+def test_bad_gravities_raise(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_gravities(text)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "empty"), ("rocket", "unknown load kind 'rocket'"), ("none:2", "no magnitude"), ("ball:-1", "> 0"),
+    ("damper:x", "not a number"), ("inertial:0", "> 0"), ("ball,ball", "twice"),
+])
+def test_bad_loads_raise(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_loads(text)
+
+
+def test_conditions_change_one_factor_at_a_time_or_all():
+    loads = parse_loads("none,ball,inertial")
+    names = [c.name for c in conditions([9.81, 1.62], loads)]
+    assert names == ["g9.81_none", "g1.62_none", "g9.81_ball_0.145", "g9.81_inertial_1"]
+    product = conditions([9.81, 1.62], loads, product=True)
+    assert len(product) == 6 and len({c.name for c in product}) == 6
+    assert Condition(1.62, DEFAULT_LOADS["free_weight"]).label == "Moon (1.62), free_weight 1 kg"
+    with pytest.raises(ValueError, match="at least one"):
+        conditions([], loads)
+
+
+def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
+    out, _, rows = earth_and_weightless
+    with open(out / "table.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [r["condition"] for r in table] == ["g9.80665_none", "g0_none"]
+    table_md = (out / "table.md").read_text()
+    assert all(f"| {row['label']} |" in table_md for row in rows)
+    record = json.loads((out / "result.json").read_text())
+    assert [c["condition"] for c in record["conditions"]] == ["g9.80665_none", "g0_none"]
+    assert record["cmaes"]["max_rollouts"] == 300 and record["reference_settings"]["max_iter"] == 100
+    for name in PLOTS:
+        assert (out / name).stat().st_size > 10_000, name
+    for row in rows:
+        assert row["feasible"] and row["reference_feasible"] and not row.get("error")
+        assert row["cmaes_rollouts"] <= 300 and row["cmaes_mps"] is not None
+        for run in ("reference", "cmaes"):
+            assert json.loads((out / row["condition"] / run / "result.json").read_text())["model"] == "arm28"
+            assert (out / row["condition"] / run / "trajectory.csv").exists()
+
+
+def test_without_gravity_the_same_muscles_toss_faster(earth_and_weightless):
+    """Over 0.2 s Earth's gravity costs a free body 2 m/s; the optimal toss loses 0.27 m/s of it
+    (measured, after 100 and after 300 iterations alike), so 0.1 m/s is a safe margin."""
+    _, _, (earth, weightless) = earth_and_weightless
+    assert weightless["reference_mps"] > earth["reference_mps"] + 0.1
+    assert earth["reference_mps"] > 5.0  # a toss, not the resting arm
+    for row in (earth, weightless):
+        assert row["onset_s"] is not None and 0.0 <= row["onset_s"] <= row["peak_velocity_s"] <= SHORT_DURATION
+        assert row["hand_rise_m"] > 0
+
+
+def test_a_condition_that_cannot_be_solved_is_a_row_not_a_crash(earth_and_weightless, tmp_path, monkeypatch):
+    _, cache, _ = earth_and_weightless
+    too_heavy = Condition(EARTH, HandLoad("free_weight", mass=500.0))  # the start pose cannot be held
+
+    def broken_cmaes(*args, **kwargs):
+        raise RuntimeError("simulated optimizer crash")
+
+    monkeypatch.setattr("optim.optimize_cli.run_method", broken_cmaes)
+    rows = sweep([too_heavy, Condition(0.0)], tmp_path, _short_settings(cache), log=lambda *a, **k: None)
+    assert not rows[0]["feasible"] and "start pose" in rows[0]["error"]
+    assert rows[1]["feasible"] and "simulated optimizer crash" in rows[1]["error"]
+    assert rows[1]["reference_from_cache"]  # the fixture's reference, reused
+    assert "Notes:" in (tmp_path / "table.md").read_text()
+    assert all((tmp_path / name).exists() for name in PLOTS)
+
+
+def test_a_reference_below_cmaes_is_flagged():
+    """Both search the same spline space: a reference below CMA-ES has not converged."""
+    stuck = judge({"reference_feasible": True, "reference_mps": 0.0, "cmaes_feasible": True, "cmaes_mps": 2.9})
+    assert stuck["feasible"] and "not converged" in stuck["warning"] and "cmaes_fraction" not in stuck
+    fine = judge({"reference_feasible": True, "reference_mps": 7.3, "cmaes_feasible": True, "cmaes_mps": 5.1})
+    assert "warning" not in fine and fine["cmaes_fraction"] == pytest.approx(5.1 / 7.3)
+    infeasible = judge({"reference_feasible": False, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 5.0})
+    assert not infeasible["feasible"] and "warning" not in infeasible and "cmaes_fraction" not in infeasible
+
+
+def test_command_runs_quick_from_the_cache(earth_and_weightless, tmp_path, predkin, capsys, monkeypatch):
+    _, cache, rows = earth_and_weightless
+    monkeypatch.setattr(sweep_module, "QUICK_CMAES_ROLLOUTS", 100)
+    monkeypatch.setattr(sweep_module, "quick_reference_settings", lambda: SHORT_REFERENCE)  # the fixture's cache
+    code = predkin(["sweep", "--gravity", "0", "--quick", "--duration", str(SHORT_DURATION), "--cache", str(cache),
+                    "--out", str(tmp_path)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "[1/1] weightless (0)" in printed and "cached" in printed
+    record = json.loads((tmp_path / "result.json").read_text())
+    assert record["conditions"][0]["reference_mps"] == rows[1]["reference_mps"]
+    assert record["cmaes"]["max_rollouts"] == 100
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--gravity", "9.81,-3"], "gravity"), (["--gravity", "moon"], "not a number"), (["--gravity", ""], "gravity"),
+    (["--load", "rocket"], "rocket"), (["--cmaes-rollouts", "0"], "cmaes_rollouts"),
+    (["--duration", "0.123"], "duration"),
+])
+def test_command_rejects_bad_input(argv, message, tmp_path, predkin, capsys):
+    assert predkin(["sweep", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and message in err
+    assert not (tmp_path / "table.csv").exists()
+
+
+def test_bad_settings_raise(tmp_path):
+    with pytest.raises(ValueError, match="spline=True"):
+        sweep([Condition(EARTH)], tmp_path, SweepSettings(reference=ReferenceSettings()))
+    with pytest.raises(ValueError, match="repeat"):
+        sweep([Condition(EARTH), Condition(EARTH)], tmp_path)
+    with pytest.raises(ValueError, match="at least one"):
+        sweep([], tmp_path)
