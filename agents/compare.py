@@ -95,12 +95,11 @@ def reference_settings(budget: Budget, spline: bool):
 
 # ---- running the methods ---------------------------------------------------------------------
 def run_reference(task, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
-    from optim.record import write_run
-    from optim.reference import reference
+    from optim.reference import reference, write_reference_run
 
     ref = reference(task, reference_settings(budget, spline), cache)
     method = "reference-spline" if spline else "reference-free"
-    write_run(out / method, ref.result, task.compile(), ref.rollouts)
+    write_reference_run(out / method, ref, task.compile())
     return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
 
 

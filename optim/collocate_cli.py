@@ -115,8 +115,7 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
         from dataclasses import replace
 
         from envs.task import TossTask
-        from optim.record import write_run
-        from optim.reference import ReferenceSettings, reference
+        from optim.reference import ReferenceSettings, reference, write_reference_run
 
         if args.scheme not in (None, "multiple-shooting"):
             raise ValueError(f"{model}: --scheme {args.scheme} is not offered: a collocation solution of the arm "
@@ -136,7 +135,7 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
             settings = replace(settings, n_guesses=args.guesses)
         ref = reference(task, settings, args.cache, recompute=args.recompute)
         result, extra = ref.result, ref.result.extra
-        write_run(out, result, compiled, ref.rollouts)
+        write_reference_run(out, ref, compiled)
         spread = extra["spread"]
         print(f"{result.method} on {model}: {result.objective_mps:.4f} m/s replayed "
               f"({extra['replay']['objective_method_mps']:.4f} by the method, relative error "

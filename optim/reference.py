@@ -68,7 +68,7 @@ from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask, TossTask
 from optim.collocation import coo_sum_index
 from optim.ipopt import solve_ipopt
-from optim.record import RunResult, write_run
+from optim.record import RunResult, write_config, write_run
 from optim.spline import SplineParameterization
 
 VERSION = 1
@@ -837,6 +837,13 @@ def load_reference(folder: Path | str, task: TossTask) -> Reference | None:
                      folder, from_cache=True)
 
 
+def write_reference_run(folder: Path | str, ref: Reference, task: CompiledTask) -> dict[str, Path]:
+    """A run folder of the reference: config.json (task, settings), result.json, trajectory, plots;
+    ``predkin evaluate`` and ``predkin render`` take it like any run folder."""
+    write_config(folder, ref.result.method, task, ref.result.extra["settings"])
+    return write_run(folder, ref.result, task, ref.rollouts)
+
+
 def _store(folder: Path, ref: Reference, task: TossTask, overwrite: bool = False) -> Path:
     """Write into a temporary sibling, then rename: concurrent writers never mix files.
     An existing folder is replaced only if ``overwrite`` (else the first writer's copy stays)."""
@@ -844,7 +851,7 @@ def _store(folder: Path, ref: Reference, task: TossTask, overwrite: bool = False
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
     ref.result.extra["task"] = task.to_dict()
     np.save(tmp / "excitations.npy", ref.excitations)
-    write_run(tmp, ref.result, task.compile(), ref.rollouts)
+    write_reference_run(tmp, ref, task.compile())
     if overwrite and folder.exists():
         shutil.rmtree(folder)
     try:

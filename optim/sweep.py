@@ -250,8 +250,7 @@ def _error(err: Exception) -> str:
 def solve_condition(condition: Condition, settings: SweepSettings, folder: Path) -> Solved:
     """Reference (b) and CMA-ES for one condition, into ``folder``; a failure becomes the row's ``error``."""
     from optim.optimize_cli import run_method
-    from optim.record import write_run
-    from optim.reference import reference
+    from optim.reference import reference, write_reference_run
 
     folder.mkdir(parents=True, exist_ok=True)
     row = {"condition": condition.name, "label": condition.label, "gravity_mps2": condition.gravity,
@@ -267,7 +266,7 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     # Any failure of one solver is a finding about this condition, not the end of the sweep.
     try:
         ref = reference(task, settings.resolved_reference(), settings.cache_dir, workers=settings.workers)
-        write_run(folder / "reference", ref.result, compiled, ref.rollouts)
+        write_reference_run(folder / "reference", ref, compiled)
         solved.reference = ref.rollouts
         row.update(reference_mps=ref.result.objective_mps, reference_feasible=ref.result.feasible,
                    reference_status=ref.result.status, reference_wall_s=ref.result.wall_s,

@@ -243,3 +243,18 @@ def test_bench_reference_reports_both_times():
     for key in ("spline_b", "free_a"):
         assert out[key]["wall_s"] > 0 and out[key]["feasible"]
         assert out[key]["replay_relative_error"] < REPLAY_TOL
+
+
+def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
+    """Written with its config, a reference replays through ``predkin evaluate`` to its objective
+    (to the CSV's 10 significant digits for (a), whose excitations come from trajectory.csv)."""
+    from agents.evaluate import evaluate
+    from optim.reference import write_reference_run
+
+    for ref in short[1:]:
+        folder = tmp_path / ref.path.name
+        write_reference_run(folder, ref, SHORT.compile())
+        for source in (folder, ref.path):
+            replayed = evaluate(source, out=tmp_path / f"{source.name}-{source.parent.name}-evaluated")
+            assert replayed.feasible
+            assert replayed.objective_mps == pytest.approx(ref.result.objective_mps, rel=1e-9)
