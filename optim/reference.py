@@ -318,8 +318,14 @@ class MultipleShooting:
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
         lb = np.concatenate([np.tile(x_lo, self.N), c_lo])
         ub = np.concatenate([np.tile(x_hi, self.N), c_hi])
-        cl = np.concatenate([np.zeros(self.n_def), np.tile(q_lo, self.N * self.n_sub), [t.task.anterior_limit + mg]])
-        cu = np.concatenate([np.zeros(self.n_def), np.tile(q_hi, self.N * self.n_sub), [np.inf]])
+        inner_lo, inner_hi = np.tile(q_lo, (self.N * self.n_sub, 1)), np.tile(q_hi, (self.N * self.n_sub, 1))
+        # A start on a bound (Arm26's elbow rests at 0, its hyperextension limit) cannot leave it by the
+        # margin in the first physics steps, whatever the controls: there the bound itself applies.
+        q0 = self.x0[: seg.nq]
+        inner_lo[: self.n_sub] = np.where(q0 < q_lo, q_lo - mg, q_lo)
+        inner_hi[: self.n_sub] = np.where(q0 > q_hi, q_hi + mg, q_hi)
+        cl = np.concatenate([np.zeros(self.n_def), inner_lo.ravel(), [t.task.anterior_limit + mg]])
+        cu = np.concatenate([np.zeros(self.n_def), inner_hi.ravel(), [np.inf]])
         return lb / self.scale, ub / self.scale, cl, cu
 
     # ---- evaluation ---------------------------------------------------------------------------

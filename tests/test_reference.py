@@ -258,3 +258,18 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
             replayed = evaluate(source, out=tmp_path / f"{source.name}-{source.parent.name}-evaluated")
             assert replayed.feasible
             assert replayed.objective_mps == pytest.approx(ref.result.objective_mps, rel=1e-9)
+
+
+def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_in_the_first_segment():
+    """Arm26 rests with its elbow at 0, the hyperextension limit: in the first physics steps the arm
+    cannot leave it by the margin whatever the controls, so only there the bound itself applies."""
+    for model, relaxed in (("arm26", True), ("arm28", False)):
+        task = TossTask(model=model, duration=0.2).compile()
+        problem = MultipleShooting(task, margin=1e-6)
+        _, _, cl, _ = problem.bounds()
+        elbow = task.model.joint("r_elbow_flex").qposadr[0]
+        inner = cl[problem.n_def: problem.row_end].reshape(-1, problem.nq)[:, elbow]
+        first, later = inner[: problem.n_sub], inner[problem.n_sub:]
+        assert np.all(later == 1e-6)
+        assert np.all(first == (0.0 if relaxed else 1e-6))
+        problem.close()
