@@ -242,9 +242,13 @@ def compare(options: CompareOptions) -> dict:
     wall = time.perf_counter() - start
 
     reference_mps = next((r.result.objective_mps for r in runs if r.method == "reference-spline"), None)
+    warning = reference_warning(runs, reference_mps)
+    if warning:
+        print(f"[compare] warning: {warning}", flush=True)
+        reference_mps = None  # no fractions of a reference that is not the optimum of its space
     rows = table_rows(runs, reference_mps)
     compiled = task.compile()
-    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall),
+    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning),
              "table_csv": write_table_csv(out / "table.csv", rows),
              "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
              "joints": plot_joints(out / "joints.png", best_runs(runs), compiled),
@@ -253,13 +257,31 @@ def compare(options: CompareOptions) -> dict:
         paths["video"] = render_comparison(out / "toss.gif", best_runs(runs), compiled)
     summary = {"model": options.model, "task": task.to_dict(), "budget": budget_name(options),
                "budgets": asdict(budget),
-               "wall_s": wall, "reference_spline_mps": reference_mps, "table": rows,
+               "wall_s": wall, "reference_spline_mps": reference_mps, "warning": warning, "table": rows,
                "runs": [{**r.result.to_dict(), "label": r.result.method, "method": r.method, "seed": r.seed,
                          "path": str(r.path), "reused": r.reused} for r in runs],
                "files": {k: str(v) for k, v in paths.items()}, "machine": machine_info(),
                "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     write_json(out / "result.json", summary)
     return summary
+
+
+def reference_warning(runs: list[MethodRun], reference_mps: float | None) -> str | None:
+    """Why reference (b) cannot be the yardstick, if it cannot: it is infeasible, or a shooting
+    method found a better feasible toss in the same spline space (the reference solve failed)."""
+    spline_ref = next((r for r in runs if r.method == "reference-spline"), None)
+    if spline_ref is None:
+        return None
+    if not spline_ref.result.feasible or reference_mps is None:
+        return "reference (b) is infeasible; no fractions"
+    better = [r for r in runs if r.method in SHOOTING and r.result.feasible
+              and r.result.objective_mps > reference_mps + 1e-3 * max(1.0, abs(reference_mps))]
+    if better:
+        best = max(better, key=_rank)
+        return (f"reference (b) ({reference_mps:.3f} m/s) is below {best.method}'s {best.result.objective_mps:.3f} "
+                f"m/s in the same spline space: its solve did not find the optimum (see "
+                f"{spline_ref.path}/result.json); no fractions")
+    return None
 
 
 def budget_name(options: CompareOptions) -> str:
@@ -321,9 +343,11 @@ def learned_budgets(options: CompareOptions) -> list[str]:
     return parts
 
 
-def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float) -> Path:
+def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float,
+                   warning: str | None = None) -> Path:
     budget = options.budget
     lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
+             *([f"**Warning: {warning}.**", ""] if warning else []),
              f"Hand vertical velocity at T = {options.task.duration:g} s (m/s), every result replayed open loop "
              f"through the same engine. "
              f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "

@@ -121,3 +121,22 @@ def test_the_free_reference_starts_from_the_spline_reference_of_the_same_budget(
         assert free.warm_settings() == spline
         assert cache_key(SHORT, free.warm_settings()) == cache_key(SHORT, spline)
     assert reference_settings(BUDGETS["quick"], spline=False).n_guesses == 1
+
+
+def test_a_reference_below_a_shooting_method_is_flagged_and_gives_no_fractions(tmp_path):
+    """In the same spline space a shooting method above reference (b) means the reference solve failed."""
+    from pathlib import Path
+
+    from agents.compare import MethodRun, reference_warning, table_rows
+    from optim.record import RunResult
+
+    def run(method, mps, feasible=True):
+        result = RunResult(method, "arm26", 0, mps, {}, 0.0 if feasible else 1.0, feasible, 100, 1.0, "done")
+        return MethodRun(method, 0, result, None, None, Path("ref"))
+
+    good = [run("reference-spline", 7.0), run("cmaes", 6.5), run("ppo", 7.5)]  # a policy may beat (b)
+    assert reference_warning(good, 7.0) is None
+    bad = [run("reference-spline", 0.28), run("cmaes", 1.7)]
+    assert "below cmaes's 1.700 m/s" in reference_warning(bad, 0.28)
+    assert "infeasible" in reference_warning([run("reference-spline", 1.0, feasible=False)], 1.0)
+    assert all(r["fraction_of_spline_reference"] is None for r in table_rows(bad, None))
