@@ -71,7 +71,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 2
+VERSION = 3
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -79,6 +79,8 @@ TRANSITION_EPS = 1e-6  # central differences: error ~ eps^2 f''' against roundin
 SECOND_STEP = np.finfo(float).eps ** (1 / 3)  # forward second differences: truncation h f''' against rounding eps f / h^2
 POCKET_TOL = 1e-9
 """Constraint violation (scaled defects, rad, m) below which an evaluated point is a trajectory."""
+START_WINDOW_S = 0.05
+"""A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 
@@ -316,14 +318,18 @@ class MultipleShooting:
         x_lo = np.concatenate([q_lo, np.full(seg.nv, -np.inf), np.zeros(seg.na)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv, np.inf), np.ones(seg.na)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
-        lb = np.concatenate([np.tile(x_lo, self.N), c_lo])
-        ub = np.concatenate([np.tile(x_hi, self.N), c_hi])
+        node_lo, node_hi = np.tile(x_lo, (self.N, 1)), np.tile(x_hi, (self.N, 1))
         inner_lo, inner_hi = np.tile(q_lo, (self.N * self.n_sub, 1)), np.tile(q_hi, (self.N * self.n_sub, 1))
         # A start on a bound (Arm26's elbow rests at 0, its hyperextension limit) cannot leave it by the
-        # margin in the first physics steps, whatever the controls: there the bound itself applies.
+        # margin while the activations build up, whatever the controls: there the bound itself applies.
         q0 = self.x0[: seg.nq]
-        inner_lo[: self.n_sub] = np.where(q0 < q_lo, q_lo - mg, q_lo)
-        inner_hi[: self.n_sub] = np.where(q0 > q_hi, q_hi + mg, q_hi)
+        nodes = int(np.ceil(START_WINDOW_S / (self.L * t.task.control_dt)))
+        node_lo[:nodes, : seg.nq] = np.where(q0 < q_lo, q_lo - mg, q_lo)
+        node_hi[:nodes, : seg.nq] = np.where(q0 > q_hi, q_hi + mg, q_hi)
+        inner_lo[: nodes * self.n_sub] = node_lo[0, : seg.nq]
+        inner_hi[: nodes * self.n_sub] = node_hi[0, : seg.nq]
+        lb = np.concatenate([node_lo.ravel(), c_lo])
+        ub = np.concatenate([node_hi.ravel(), c_hi])
         cl = np.concatenate([np.zeros(self.n_def), inner_lo.ravel(), [t.task.anterior_limit + mg]])
         cu = np.concatenate([np.zeros(self.n_def), inner_hi.ravel(), [np.inf]])
         return lb / self.scale, ub / self.scale, cl, cu

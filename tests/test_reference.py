@@ -260,16 +260,20 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
             assert replayed.objective_mps == pytest.approx(ref.result.objective_mps, rel=1e-9)
 
 
-def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_in_the_first_segment():
-    """Arm26 rests with its elbow at 0, the hyperextension limit: in the first physics steps the arm
-    cannot leave it by the margin whatever the controls, so only there the bound itself applies."""
+def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
+    """Arm26 rests with its elbow at 0, the hyperextension limit: while the activations build up the
+    arm cannot leave it by the margin whatever the controls, so for START_WINDOW_S the bound applies."""
+    from optim.reference import START_WINDOW_S
+
     for model, relaxed in (("arm26", True), ("arm28", False)):
         task = TossTask(model=model, duration=0.2).compile()
         problem = MultipleShooting(task, margin=1e-6)
-        _, _, cl, _ = problem.bounds()
+        lb, _, cl, _ = problem.bounds()
         elbow = task.model.joint("r_elbow_flex").qposadr[0]
+        nodes = round(START_WINDOW_S / task.task.control_dt)
         inner = cl[problem.n_def: problem.row_end].reshape(-1, problem.nq)[:, elbow]
-        first, later = inner[: problem.n_sub], inner[problem.n_sub:]
-        assert np.all(later == 1e-6)
-        assert np.all(first == (0.0 if relaxed else 1e-6))
+        node = (lb[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, -1)[:, elbow]
+        assert np.all(inner[nodes * problem.n_sub:] == 1e-6) and np.all(node[nodes:] == 1e-6)
+        start = 0.0 if relaxed else 1e-6
+        assert np.all(inner[: nodes * problem.n_sub] == start) and np.all(node[:nodes] == start)
         problem.close()
