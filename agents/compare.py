@@ -94,16 +94,16 @@ def reference_settings(budget: Budget, spline: bool):
 
 
 # ---- running the methods ---------------------------------------------------------------------
-def run_reference(task, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
+def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
     from optim.reference import reference, write_reference_run
 
-    ref = reference(task, reference_settings(budget, spline), cache)
+    ref = reference(compiled.task, reference_settings(budget, spline), cache, compiled=compiled)
     method = "reference-spline" if spline else "reference-free"
-    write_reference_run(out / method, ref, task.compile())
+    write_reference_run(out / method, ref)
     return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
 
 
-def run_shooting(method: str, task, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
+def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
     from optim.optimize_cli import CHECKPOINT, run_method
 
     name, _, popsize = method.partition("-")
@@ -111,7 +111,7 @@ def run_shooting(method: str, task, budget: Budget, seed: int, folder: Path, res
     if popsize:
         options["popsize"] = int(popsize)
     continuing = resume and (folder / CHECKPOINT).exists()
-    result, rollouts, history = run_method(name, task, options, folder, resume=continuing)
+    result, rollouts, history = run_method(name, compiled, options, folder, resume=continuing)
     return MethodRun(method, seed if method in STOCHASTIC else None, result, rollouts, history, folder)
 
 
@@ -215,6 +215,7 @@ def compare(options: CompareOptions) -> dict:
     from envs.records import machine_info, write_json
 
     out, budget, task = Path(options.out), options.budget, options.task
+    compiled = task.compile()  # once, for every method and plot
     out.mkdir(parents=True, exist_ok=True)
     cache = None if options.cache is None else Path(options.cache)
     start = time.perf_counter()
@@ -226,13 +227,13 @@ def compare(options: CompareOptions) -> dict:
             t0 = time.perf_counter()
             print(f"[compare] {method}" + (f" seed {seed}" if method in STOCHASTIC else "") + " ...", flush=True)
             if method in REFERENCES:
-                run = run_reference(task, budget, method == "reference-spline", cache, out)
+                run = run_reference(compiled, budget, method == "reference-spline", cache, out)
             elif method in options.learned_runs:
                 run = load_run(method, options.learned_runs[method], reused=True)
             elif options.resume and (folder / "result.json").exists():
                 run = load_run(method, folder, reused=True)
             elif method in SHOOTING:
-                run = run_shooting(method, task, budget, seed, folder, options.resume)
+                run = run_shooting(method, compiled, budget, seed, folder, options.resume)
             else:
                 run = run_learned(method, task, budget, seed, folder, options.resume)
             runs.append(run)
@@ -247,7 +248,6 @@ def compare(options: CompareOptions) -> dict:
         print(f"[compare] warning: {warning}", flush=True)
         reference_mps = None  # no fractions of a reference that is not the optimum of its space
     rows = table_rows(runs, reference_mps)
-    compiled = task.compile()
     paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning),
              "table_csv": write_table_csv(out / "table.csv", rows),
              "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
@@ -361,7 +361,8 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
     for r in rows:
         spread = (f"{_fmt(r['objective_median_mps'])} ({_fmt(r['objective_min_mps'])} - "
                   f"{_fmt(r['objective_max_mps'])})" if r["runs"] > 1 else _fmt(r["objective_median_mps"]))
-        fraction = "-" if r["fraction_of_spline_reference"] is None else f"{100 * r['fraction_of_spline_reference']:.1f}%"
+        share = r["fraction_of_spline_reference"]
+        fraction = "-" if share is None else f"{100 * share:.1f}%"
         note = " (reused)" if r["reused"] else ""
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |")

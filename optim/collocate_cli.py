@@ -133,16 +133,17 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
             settings = replace(settings, block=compiled.n_controls // segments)
         if args.guesses is not None:
             settings = replace(settings, n_guesses=args.guesses)
-        ref = reference(task, settings, args.cache, recompute=args.recompute)
+        ref = reference(task, settings, args.cache, recompute=args.recompute, compiled=compiled)
         result, extra = ref.result, ref.result.extra
-        write_reference_run(out, ref, compiled)
+        write_reference_run(out, ref)
         spread = extra["spread"]
         print(f"{result.method} on {model}: {result.objective_mps:.4f} m/s replayed "
               f"({extra['replay']['objective_method_mps']:.4f} by the method, relative error "
               f"{extra['replay']['relative_error']:.1e}), feasible {result.feasible}, {result.status}, "
               f"{extra['iterations']} iterations, {result.wall_s:.1f} s"
               + (" (cached)" if ref.from_cache else ""))
-        print(f"guesses: {spread['n']}, feasible {spread['n_feasible']}, best {spread.get('best_mps', float('nan')):.4f}, "
+        print(f"guesses: {spread['n']}, feasible {spread['n_feasible']}, "
+              f"best {spread.get('best_mps', float('nan')):.4f}, "
               f"worst {spread.get('worst_mps', float('nan')):.4f} m/s; cache {ref.path}")
         record = result.to_dict()
         record.update(

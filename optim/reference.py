@@ -662,6 +662,8 @@ class Reference:
     result: RunResult
     rollouts: Rollouts
     excitations: np.ndarray
+    task: CompiledTask
+    """The compiled task the rollouts were simulated on."""
     path: Path | None = None
     from_cache: bool = False
 
@@ -677,9 +679,11 @@ def model_digest(model: mujoco.MjModel) -> str:
     return hashlib.sha256(buffer.tobytes()).hexdigest()
 
 
-def cache_key(task: TossTask, settings: ReferenceSettings) -> str:
-    """``<model>-<free|spline>-<12 hex of sha256(task dict, compiled model, settings, VERSION)>``."""
-    blob = json.dumps({"task": task.to_dict(), "model_digest": model_digest(task.compile().model),
+def cache_key(task: TossTask, settings: ReferenceSettings, compiled: CompiledTask | None = None) -> str:
+    """``<model>-<free|spline>-<12 hex of sha256(task dict, compiled model, settings, VERSION)>``;
+    ``compiled``: the caller's compilation of ``task``, if it has one."""
+    model = (task.compile() if compiled is None else compiled).model
+    blob = json.dumps({"task": task.to_dict(), "model_digest": model_digest(model),
                        "settings": asdict(settings), "version": VERSION}, sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()[:12]
     return f"{task.model}-{'spline' if settings.spline else 'free'}-{digest}"
@@ -706,17 +710,18 @@ def _spread(objectives: list[float | None]) -> dict:
 
 
 def compute_reference(task: TossTask, settings: ReferenceSettings | None = None, workers: int | None = None,
-                      cache_dir: Path | str | None = None) -> Reference:
+                      cache_dir: Path | str | None = None, compiled: CompiledTask | None = None) -> Reference:
     """Solve from every guess and keep the best feasible replay (no caching of this result).
 
     ``workers``: parallel solves (one core each; default min(cores, guesses)); results do not depend
     on it. ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
+    ``compiled``: the caller's compilation of ``task``, if it has one.
     """
     settings = _check_inputs(task, settings)
     if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     start = time.perf_counter()
-    compiled = task.compile()
+    compiled = task.compile() if compiled is None else compiled
     if compiled.n_controls % settings.block:
         raise ValueError(f"block {settings.block} does not divide the {compiled.n_controls} control intervals")
     engine = RolloutEngine(compiled)
@@ -728,8 +733,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     if not settings.spline and settings.warm_from_spline:
         spline_settings = settings.warm_settings()
         warm_start = time.perf_counter()
-        warm = (reference(task, spline_settings, cache_dir) if cache_dir is not None
-                else compute_reference(task, spline_settings, workers))
+        warm = (reference(task, spline_settings, cache_dir, compiled=compiled) if cache_dir is not None
+                else compute_reference(task, spline_settings, workers, compiled=compiled))
         start += time.perf_counter() - warm_start  # (a)'s own time excludes (b)'s
         guesses.append(Guess("best spline reference (b)", warm.excitations))
     workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
@@ -786,7 +791,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         seed=settings.seed, n_rollouts=int(round(sum(r["steps"] for r in runs) / steps_per_rollout)),
         wall_s=wall, status=best["ipopt_status_name"],
         params=None if best["params"] is None else best["params"].tolist(), extra=extra)
-    return Reference(result, rollouts, best["excitations"])
+    return Reference(result, rollouts, best["excitations"], compiled)
 
 
 def _rank(run: dict) -> tuple[bool, float]:
@@ -805,36 +810,38 @@ def _replay_error(run: dict) -> float:
 
 def reference(task: TossTask | None = None, settings: ReferenceSettings | None = None,
               cache_dir: Path | str | None = DEFAULT_CACHE, recompute: bool = False,
-              workers: int | None = None) -> Reference:
+              workers: int | None = None, compiled: CompiledTask | None = None) -> Reference:
     """The cached reference of ``task`` (default: Arm28's toss) with ``settings`` (default: (a)).
 
     Looks in ``cache_dir/<cache_key>``; computes and stores it if missing, stale (its replay no
     longer gives the stored objective, e.g. after a model change) or ``recompute``.
-    ``cache_dir=None`` computes without caching.
+    ``cache_dir=None`` computes without caching. ``compiled``: the caller's compilation of ``task``.
     """
     task = TossTask() if task is None else task
     settings = _check_inputs(task, settings)
+    compiled = task.compile() if compiled is None else compiled  # once: key, replay, solve and store share it
     if cache_dir is None:
-        return compute_reference(task, settings, workers)
-    folder = Path(cache_dir) / cache_key(task, settings)
+        return compute_reference(task, settings, workers, compiled=compiled)
+    folder = Path(cache_dir) / cache_key(task, settings, compiled)
     if not recompute:
-        cached = load_reference(folder, task)
+        cached = load_reference(folder, task, compiled)
         if cached is not None:
             return cached
-    ref = compute_reference(task, settings, workers, cache_dir)
-    ref.path = _store(folder, ref, task, overwrite=recompute)
+    ref = compute_reference(task, settings, workers, cache_dir, compiled=compiled)
+    ref.path = _store(folder, ref, overwrite=recompute)
     return ref
 
 
-def load_reference(folder: Path | str, task: TossTask) -> Reference | None:
-    """The reference stored in ``folder``, replayed; None if absent or if the replay disagrees."""
+def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | None = None) -> Reference | None:
+    """The reference stored in ``folder``, replayed; None if absent or if the replay disagrees.
+    ``compiled``: the caller's compilation of ``task``, if it has one."""
     folder = Path(folder)
     try:
         record = json.loads((folder / "result.json").read_text())
         excitations = np.load(folder / "excitations.npy")
     except (FileNotFoundError, json.JSONDecodeError, ValueError):
         return None
-    compiled = task.compile()
+    compiled = task.compile() if compiled is None else compiled
     engine = RolloutEngine(compiled)
     try:
         rollouts = engine.simulate(excitations[None])
@@ -846,24 +853,24 @@ def load_reference(folder: Path | str, task: TossTask) -> Reference | None:
         return None
     fields = set(RunResult.__dataclass_fields__)
     return Reference(RunResult(**{k: v for k, v in record.items() if k in fields}), rollouts, excitations,
-                     folder, from_cache=True)
+                     compiled, folder, from_cache=True)
 
 
-def write_reference_run(folder: Path | str, ref: Reference, task: CompiledTask) -> dict[str, Path]:
+def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
     """A run folder of the reference: config.json (task, settings), result.json, trajectory, plots;
     ``predkin evaluate`` and ``predkin render`` take it like any run folder."""
-    write_config(folder, ref.result.method, task, ref.result.extra["settings"])
-    return write_run(folder, ref.result, task, ref.rollouts)
+    write_config(folder, ref.result.method, ref.task, ref.result.extra["settings"])
+    return write_run(folder, ref.result, ref.task, ref.rollouts)
 
 
-def _store(folder: Path, ref: Reference, task: TossTask, overwrite: bool = False) -> Path:
+def _store(folder: Path, ref: Reference, overwrite: bool = False) -> Path:
     """Write into a temporary sibling, then rename: concurrent writers never mix files.
     An existing folder is replaced only if ``overwrite`` (else the first writer's copy stays)."""
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
-    ref.result.extra["task"] = task.to_dict()
+    ref.result.extra["task"] = ref.task.task.to_dict()
     np.save(tmp / "excitations.npy", ref.excitations)
-    write_reference_run(tmp, ref, task.compile())
+    write_reference_run(tmp, ref)
     if overwrite and folder.exists():
         shutil.rmtree(folder)
     try:
@@ -882,11 +889,12 @@ def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = N
     with that (b) as its warm start (its time excludes (b)'s, see ``RunResult.wall_s``)."""
     settings = ReferenceSettings() if settings is None else settings
     task = TossTask(model=model)
-    spline = compute_reference(task, replace(settings, spline=True), workers)
+    compiled = task.compile()
+    spline = compute_reference(task, replace(settings, spline=True), workers, compiled=compiled)
     with tempfile.TemporaryDirectory() as cache:
-        folder = Path(cache) / cache_key(task, replace(settings, spline=True))
-        _store(folder, spline, task)
-        free = compute_reference(task, replace(settings, spline=False), workers, cache)
+        folder = Path(cache) / cache_key(task, replace(settings, spline=True), compiled)
+        _store(folder, spline)
+        free = compute_reference(task, replace(settings, spline=False), workers, cache, compiled=compiled)
 
     def summary(ref: Reference) -> dict:
         e = ref.result.extra

@@ -265,8 +265,9 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     solved.muscles, solved.coordinates = compiled.muscles, compiled.coordinates
     # Any failure of one solver is a finding about this condition, not the end of the sweep.
     try:
-        ref = reference(task, settings.resolved_reference(), settings.cache_dir, workers=settings.workers)
-        write_reference_run(folder / "reference", ref, compiled)
+        ref = reference(task, settings.resolved_reference(), settings.cache_dir, workers=settings.workers,
+                        compiled=compiled)
+        write_reference_run(folder / "reference", ref)
         solved.reference = ref.rollouts
         row.update(reference_mps=ref.result.objective_mps, reference_feasible=ref.result.feasible,
                    reference_status=ref.result.status, reference_wall_s=ref.result.wall_s,
@@ -275,8 +276,8 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
         errors.append(f"reference: {_error(err)}")
     try:
         start = time.perf_counter()
-        result, best, _ = run_method("cmaes", task, {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed},
-                                     folder / "cmaes")
+        budget = {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed}
+        result, best, _ = run_method("cmaes", compiled, budget, folder / "cmaes")
         solved.cmaes = best
         row.update(cmaes_mps=result.objective_mps, cmaes_feasible=result.feasible, cmaes_rollouts=result.n_rollouts,
                    cmaes_wall_s=time.perf_counter() - start)

@@ -253,7 +253,7 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
 
     for ref in short[1:]:
         folder = tmp_path / ref.path.name
-        write_reference_run(folder, ref, SHORT.compile())
+        write_reference_run(folder, ref)
         for source in (folder, ref.path):
             replayed = evaluate(source, out=tmp_path / f"{source.name}-{source.parent.name}-evaluated")
             assert replayed.feasible
