@@ -131,15 +131,12 @@ def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resu
 def load_run(method: str, folder: Path, reused: bool = False) -> MethodRun:
     """A finished run folder (shooting or training), its controller replayed through the engine."""
     from agents.evaluate import evaluate_controller, load_controller
-    from optim.record import RunResult
+    from optim.record import RunResult, replays_to
 
-    record = json.loads((folder / "result.json").read_text())
-    fields_ = set(RunResult.__dataclass_fields__)
-    result = RunResult(**{k: v for k, v in record.items() if k in fields_})
+    result = RunResult.from_dict(json.loads((folder / "result.json").read_text()))
     evaluation = evaluate_controller(load_controller(folder), episodes=1, seed=result.seed or 0)
     replayed = evaluation.result.objective_mps
-    if replayed is None or result.objective_mps is None or abs(replayed - result.objective_mps) > 1e-9 * max(
-            1.0, abs(result.objective_mps)):
+    if not replays_to(result.objective_mps, replayed):
         raise ValueError(f"{folder}: its controller replays to {replayed} m/s, not the recorded "
                          f"{result.objective_mps} m/s (another model or task?)")
     history_path = folder / "history.csv"

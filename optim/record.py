@@ -48,6 +48,18 @@ class RunResult:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, record: dict) -> "RunResult":
+        """The record of a result.json; keys that are not fields (a command's own additions) are left out."""
+        return cls(**{k: v for k, v in record.items() if k in cls.__dataclass_fields__})
+
+
+def replays_to(recorded_mps: float | None, replayed_mps: float | None) -> bool:
+    """Whether a stored objective is what its controller replays to now, to round-off: a stored run
+    that no longer does was made with another model or task."""
+    return (recorded_mps is not None and replayed_mps is not None
+            and abs(replayed_mps - recorded_mps) <= 1e-9 * max(1.0, abs(recorded_mps)))
+
 
 def write_history(path, history) -> Path:
     """``history``: rows (n_rollouts, best feasible objective so far or NaN, best objective of any kind)."""

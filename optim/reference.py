@@ -68,7 +68,7 @@ from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask, TossTask
 from optim.collocation import coo_sum_index
 from optim.ipopt import solve_ipopt
-from optim.record import RunResult, write_config, write_run
+from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
 VERSION = 3
@@ -847,13 +847,9 @@ def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | 
         rollouts = engine.simulate(excitations[None])
     finally:
         engine.close()
-    replayed = rollouts.metrics.record(0)["objective_mps"]
-    stored = record.get("objective_mps")
-    if replayed is None or stored is None or abs(replayed - stored) > 1e-9 * max(1.0, abs(stored)):
+    if not replays_to(record.get("objective_mps"), rollouts.metrics.record(0)["objective_mps"]):
         return None
-    fields = set(RunResult.__dataclass_fields__)
-    return Reference(RunResult(**{k: v for k, v in record.items() if k in fields}), rollouts, excitations,
-                     compiled, folder, from_cache=True)
+    return Reference(RunResult.from_dict(record), rollouts, excitations, compiled, folder, from_cache=True)
 
 
 def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
