@@ -266,19 +266,15 @@ def compare(options: CompareOptions) -> dict:
 def reference_warning(runs: list[MethodRun], reference_mps: float | None) -> str | None:
     """Why reference (b) cannot be the yardstick, if it cannot: it is infeasible, or a shooting
     method found a better feasible toss in the same spline space (the reference solve failed)."""
+    from optim.reference import reference_doubt
+
     spline_ref = next((r for r in runs if r.method == "reference-spline"), None)
     if spline_ref is None:
         return None
-    if not spline_ref.result.feasible or reference_mps is None:
-        return "reference (b) is infeasible; no fractions"
-    better = [r for r in runs if r.method in SHOOTING and r.result.feasible
-              and r.result.objective_mps > reference_mps + 1e-3 * max(1.0, abs(reference_mps))]
-    if better:
-        best = max(better, key=_rank)
-        return (f"reference (b) ({reference_mps:.3f} m/s) is below {best.method}'s {best.result.objective_mps:.3f} "
-                f"m/s in the same spline space: its solve did not find the optimum (see "
-                f"{spline_ref.path}/result.json); no fractions")
-    return None
+    rivals = {r.method: r.result.objective_mps for r in best_runs(runs) if r.method in SHOOTING and r.result.feasible}
+    doubt = reference_doubt(reference_mps, spline_ref.result.feasible, rivals)
+    return doubt if doubt is None or not spline_ref.result.feasible else f"{doubt} (see {spline_ref.path}/result.json)"
+
 
 
 def budget_name(options: CompareOptions) -> str:

@@ -6,7 +6,8 @@ Static optimization, shooting, direct collocation and the HS051 check all go thr
 A problem is any object with cyipopt's method names: ``objective(x)``, ``gradient(x)``,
 ``constraints(x)``, ``jacobian(x)`` and optionally ``jacobianstructure()``, ``hessian(x, lagrange,
 obj_factor)`` and ``hessianstructure()``. Without ``hessian`` the limited-memory approximation is
-used.
+used. An optional ``on_iterate(iter_count, x)`` sees every accepted iterate (x in the problem's own
+variables); returning False stops IPOPT (status User_Requested_Stop).
 """
 from __future__ import annotations
 
@@ -73,6 +74,7 @@ class _Recorder:
         self.calls = {name: 0 for name in self.CALLBACKS}
         self.call_log: list[str] = []
         self.n_iter = 0
+        self.nlp = None
         for name in ("jacobianstructure", "hessianstructure"):
             if hasattr(problem, name):
                 setattr(self, name, getattr(problem, name))
@@ -91,10 +93,15 @@ class _Recorder:
 
     def intermediate(self, alg_mod, iter_count, *args):
         self.n_iter = int(iter_count)
+        keep_going = True
         user = getattr(self._problem, "intermediate", None)
         if user is not None:
-            return user(alg_mod, iter_count, *args)
-        return True
+            keep_going = user(alg_mod, iter_count, *args) is not False
+        on_iterate = getattr(self._problem, "on_iterate", None)
+        if on_iterate is not None and keep_going:
+            x = np.asarray(self.nlp.get_current_iterate(scaled=False)["x"])
+            keep_going = on_iterate(int(iter_count), x) is not False
+        return keep_going
 
 
 def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
@@ -112,6 +119,7 @@ def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
         raise ValueError(f"cl and cu differ in length: {cl.size} vs {cu.size}")
     recorder = _Recorder(problem, log_calls)
     nlp = cyipopt.Problem(n=x0.size, m=cl.size, problem_obj=recorder, lb=lb, ub=ub, cl=cl, cu=cu)
+    recorder.nlp = nlp
     merged = {"print_level": 0, "sb": "yes"}
     if not hasattr(problem, "hessian"):
         merged["hessian_approximation"] = "limited-memory"

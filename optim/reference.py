@@ -27,11 +27,11 @@ MUMPS kept enlarging its workspace and one guess ran for over 20 minutes. Every 
 so the per-segment curvature updates below all refine the 32-dimensional curvature in K.
 
 Derivatives. The segment Jacobians come from MuJoCo's one-step transition derivatives
-(``mjd_transitionFD``, central differences, skipping the position stage where it can) at every
-physics step, chained over the segment: 2 000 calls per iteration (one thread: the binding holds
-the GIL), at about the cost of one batched call of N (1 + nx + L n_muscles) forward-difference
-rollouts, but accurate to ~1e-9 instead of ~1e-5, which had left IPOPT's dual infeasibility
-stalled near 0.2. The Lagrangian is a sum of per-segment terms, so its Hessian
+(``mjd_transitionFD``, forward differences by default, skipping the position stage where it can)
+at every physics step, chained over the segment: 2 000 calls per iteration (one thread: the
+binding holds the GIL), 0.05 s forward, 0.09 s central, cheaper than one batched call of
+N (1 + nx + L n_muscles) forward-difference segment rollouts and more accurate (differences over a
+whole 10-step segment had left IPOPT's dual infeasibility stalled near 0.2). The Lagrangian is a sum of per-segment terms, so its Hessian
 is block diagonal: one (nx + L n_muscles)^2 block per segment plus the (nq + nv)^2 endpoint block
 (differences of ``mj_forward``). ``hessian='block-bfgs'`` (default) keeps one damped-BFGS
 matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T lambda_k (partitioned
@@ -40,8 +40,10 @@ map (one batched rollout call of N (1 + n + n (n + 1) / 2), n = nx + L n_muscles
 cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
 
 Several initial guesses (``n_guesses``): the static excitations and random spline perturbations
-of them, shrunk until the arm stays within its ranges; for (a) also the best (b). Each is solved
-to convergence; the best replayed feasible one is kept and the spread is recorded.
+of them, shrunk until the arm stays within its ranges; for (a) also the best (b). Every accepted
+iterate is replayed open loop (one rollout); a solve ends when neither that best replay nor the
+iterates' objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own
+tests). The best replayed feasible solve is kept and the spread is recorded.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -71,25 +73,31 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 3
+VERSION = 4
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
-TRANSITION_EPS = 1e-6  # central differences: error ~ eps^2 f''' against rounding ~ 1e-16 / eps
+DIFFERENCES = ("forward", "central")
+TRANSITION_EPS = {"forward": 1e-7, "central": 1e-6}
+"""Steps of the transition differences; measured against central differences of the segment map
+(50-ms toss): forward 1e-6: 2e-5 relative, 1e-7: 2e-6, 1e-8: 5e-7 (rounding takes over); central 1e-6: 3e-9."""
 SECOND_STEP = np.finfo(float).eps ** (1 / 3)  # forward second differences: truncation h f''' against rounding eps f / h^2
-POCKET_TOL = 1e-9
-"""Constraint violation (scaled defects, rad, m) below which an evaluated point is a trajectory."""
+ITERATE_TOL = 1e-6
+"""Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
+BEATEN_TOL = 1e-3
+"""Relative margin by which a feasible toss of the same spline space must beat reference (b) to
+show that the reference solve missed its optimum (below it: solver tolerances)."""
 
 
 # ---- the simulator over shooting segments ----------------------------------------------------
 class Segments:
     """Batched simulation of shooting segments: L control intervals from given (qpos, qvel, act)."""
 
-    def __init__(self, task: CompiledTask, block: int = 1, nthread: int | None = None):
+    def __init__(self, task: CompiledTask, block: int = 1, nthread: int | None = None, centered: bool = False):
         if int(block) != block or block < 1 or task.n_controls % block:
             raise ValueError(f"block must be a whole divisor of the {task.n_controls} control intervals, got {block}")
         self.task, self.model, self.block = task, task.model, int(block)
@@ -102,6 +110,8 @@ class Segments:
         self.nq, self.nv, self.na = self.model.nq, self.model.nv, self.model.na
         self.nx = self.state_index.size
         self.n_steps = self.block * task.n_substeps
+        self.centered = int(bool(centered))
+        self.eps = TRANSITION_EPS["central" if centered else "forward"]
         self.steps_run = 0
         """Physics steps simulated so far, perturbed steps of the transition derivatives included."""
 
@@ -134,7 +144,7 @@ class Segments:
         """:meth:`run` and the Jacobians of its outputs with respect to (x, u): ``d_end`` (B, nx,
         nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles).
 
-        ``mjd_transitionFD`` (central; one-sided at control limits) at every physics step of the
+        ``mjd_transitionFD`` (forward, or central if ``centered``) at every physics step of the
         nominal segments, chained: D_{t+1} = A_t D_t + B_t E_t, D_0 = [I 0], where E_t puts the
         muscle columns of B_t on the interval that holds at step t.
         """
@@ -151,8 +161,8 @@ class Segments:
             for t in range(self.n_steps):
                 mujoco.mj_setState(m, d, before[b, t], spec)
                 d.ctrl[:] = ctrl[b, t]
-                mujoco.mjd_transitionFD(m, d, TRANSITION_EPS, 1, A[b, t], B[b, t], None, None)
-        self.steps_run += batch * self.n_steps * 2 * (self.nx + m.nu)
+                mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], B[b, t], None, None)
+        self.steps_run += batch * self.n_steps * (1 + self.centered) * (self.nx + m.nu)
         D = np.zeros((batch, self.nx, self.nx + self.block * nm))
         D[:, :, : self.nx] = np.eye(self.nx)
         inner = np.empty((batch, self.n_steps - 1, self.nq, D.shape[2]))
@@ -231,15 +241,19 @@ class MultipleShooting:
 
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
                  hessian: str = "block-bfgs", margin: float = 1e-6, scales: ShootingScales = ShootingScales(),
-                 nthread: int | None = None):
+                 nthread: int | None = None, differences: str = "forward", stall_iterations: int = 30,
+                 stall_tol: float = 1e-4):
         if hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
+        if differences not in DIFFERENCES:
+            raise ValueError(f"unknown differences {differences!r}; choose from {', '.join(DIFFERENCES)}")
         if spline is not None and spline.task is not task:
             raise ValueError("the spline parameterization belongs to another compiled task")
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be >= 0, got {margin}")
         self.task, self.spline, self.hessian_mode, self.margin = task, spline, hessian, float(margin)
-        self.seg, self.end = Segments(task, block, nthread), Endpoint(task)
+        self.seg, self.end = Segments(task, block, nthread, differences == "central"), Endpoint(task)
+        self.engine = RolloutEngine(task, nthread=1)
         seg, nm, L = self.seg, task.n_muscles, self.seg.block
         self.L, self.nm, self.nx, self.nq, self.nv = L, nm, seg.nx, seg.nq, seg.nv
         self.N = N = task.n_controls // L
@@ -272,8 +286,14 @@ class MultipleShooting:
         self._bfgs: dict | None = None
         self._build_structure()
         self._cl, self._cu = self.bounds()[2:]
-        self.pocket: tuple[np.ndarray, float, float] | None = None
-        """(z, objective m/s, violation) of the best evaluated point within POCKET_TOL."""
+        self.stall_iterations, self.stall_tol = int(stall_iterations), float(stall_tol)
+        self.best: dict | None = None
+        """The accepted iterate whose open-loop replay is the best feasible one (see :meth:`on_iterate`)."""
+        self.history: list[tuple[float, float]] = []
+        """(iterate objective, best replayed objective so far) per accepted iterate, m/s."""
+        self.stalled = False
+        self.n_replays = 0
+        """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -370,17 +390,49 @@ class MultipleShooting:
 
     def constraints(self, z: np.ndarray) -> np.ndarray:
         e = self._evaluate(z)
-        g = np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["q_inner"].ravel(), [e["end"][0]]])
-        self._keep_if_best(z, g, float(e["end"][1]))
-        return g
+        return np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["q_inner"].ravel(), [e["end"][0]]])
 
-    def _keep_if_best(self, z: np.ndarray, g: np.ndarray, objective_mps: float) -> None:
-        """Pocket the best point IPOPT evaluated whose constraints hold to POCKET_TOL: on the kinks
-        of the clip and the activation clamp the iterates chatter (defects 1e-14, then 1e-4),
-        and the last one need not be the best trajectory found."""
-        violation = float(np.max(np.maximum(self._cl - g, 0.0) + np.maximum(g - self._cu, 0.0)))
-        if violation <= POCKET_TOL and (self.pocket is None or objective_mps > self.pocket[1]):
-            self.pocket = (z.copy(), objective_mps, violation)
+    def violation(self, z: np.ndarray) -> float:
+        """Largest constraint violation at z (scaled defects, rad, m)."""
+        g = self.constraints(z)
+        return float(np.max(np.maximum(self._cl - g, 0.0) + np.maximum(g - self._cu, 0.0)))
+
+    def excitations(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n_controls, nm) excitations of z as the engine plays them, and before the clip."""
+        _, C = self.unpack(z)
+        unclipped = self.unclipped(C)
+        played = np.clip(unclipped, 0.0, 1.0) if self.spline is None else self.spline.excitations(C)[0]
+        return played, unclipped
+
+    def replay(self, z: np.ndarray, method_mps: float) -> dict:
+        """z's excitations simulated open loop by the engine, beside the method's objective ``method_mps``."""
+        played, unclipped = self.excitations(z)
+        self.n_replays += 1
+        return {"z": z.copy(), "C": self.unpack(z)[1], "excitations": played, "unclipped": unclipped,
+                "method_objective_mps": method_mps, "record": self.engine.simulate(played[None]).metrics.record(0)}
+
+    def on_iterate(self, iteration: int, z: np.ndarray) -> bool:
+        """Replay every accepted iterate within ITERATE_TOL (one rollout) and keep the best feasible
+        replay that agrees with its iterate; stop once that best and the iterates' own objective have both stayed
+        within ``stall_tol`` (relative) of it for ``stall_iterations``. IPOPT's own tests seldom
+        pass here: on the kinks of the clip and of the activation clamp the iterates chatter
+        (defects 1e-14, then 1e-4) and the dual infeasibility stalls near 1e-2, for hundreds of
+        iterations that no longer change the trajectory (measured on Arm28: the best replay was
+        final to 1e-4 by iteration 200 to 330 of 500)."""
+        method = -self.objective(z) / self.objective_scale
+        if self.violation(z) <= ITERATE_TOL:
+            run = self.replay(z, method)
+            if _rank(run)[0] and (self.best is None
+                                  or run["record"]["objective_mps"] > self.best["record"]["objective_mps"]):
+                self.best = run | {"iteration": iteration}
+        best = -np.inf if self.best is None else self.best["record"]["objective_mps"]
+        self.history.append((method, best))
+        if self.best is None or len(self.history) <= self.stall_iterations:
+            return True
+        window = np.array(self.history[-self.stall_iterations - 1:])
+        tol = self.stall_tol * max(abs(best), 1e-12)
+        self.stalled = bool(best - window[0, 1] <= tol and np.max(window[:, 0]) - best <= tol)
+        return not self.stalled
 
     def _local_columns(self) -> np.ndarray:
         """(N, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
@@ -495,6 +547,7 @@ class MultipleShooting:
 
     def close(self):
         self.seg.close()
+        self.engine.close()
 
 
 # ---- settings, guesses, one solve ------------------------------------------------------------
@@ -508,7 +561,17 @@ class ReferenceSettings:
     block: int = 1
     """Control intervals per shooting segment (nodes every ``block`` x 10 ms)."""
     hessian: str = "block-bfgs"
+    differences: str = "forward"
+    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 from 5
+    guesses: 4 of 5 at 7.350-7.354 m/s, central 1 of 5, the others at 7.244)."""
+    stall_iterations: int = 30
+    stall_tol: float = 1e-4
+    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``)."""
     n_guesses: int = 5
+    cmaes_guesses: int = 2
+    """Of the guesses after the static one, this many start from a short CMA-ES search over the
+    spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
+    cmaes_rollouts: int = 1000
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
@@ -525,16 +588,21 @@ class ReferenceSettings:
     def validate(self) -> None:
         if self.hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {self.hessian!r}; choose from {', '.join(HESSIANS)}")
+        if self.differences not in DIFFERENCES:
+            raise ValueError(f"unknown differences {self.differences!r}; choose from {', '.join(DIFFERENCES)}")
         if self.warm_guesses is not None and (isinstance(self.warm_guesses, bool)
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
-        for name in ("n_knots", "block", "n_guesses", "max_iter", "seed"):
+        for name in ("n_knots", "block", "n_guesses", "max_iter", "seed", "stall_iterations", "cmaes_guesses",
+                     "cmaes_rollouts"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
                 raise ValueError(f"{name} must be an integer, got {value!r}")
-        if self.n_knots < 2 or self.block < 1 or self.n_guesses < 1 or self.max_iter < 1:
-            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1 and max_iter >= 1")
-        for name in ("guess_amplitude", "tol", "margin", "mu_init"):
+        if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations) < 1:
+            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1 and stall_iterations >= 1")
+        if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1:
+            raise ValueError("need cmaes_guesses >= 0 and cmaes_rollouts >= 1")
+        for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol"):
             value = getattr(self, name)
             if name == "mu_init" and value is None:
                 continue
@@ -548,7 +616,8 @@ class ReferenceSettings:
         return replace(self, spline=True, n_guesses=self.warm_guesses or self.n_guesses, warm_guesses=None)
 
     def ipopt_options(self) -> dict:
-        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each):
+        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each, central
+        transition differences):
 
         - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
         - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
@@ -571,22 +640,29 @@ class ReferenceSettings:
 
 @dataclass
 class Guess:
-    """An initial guess: excitations (n_controls x n_muscles) and, for the spline, its knots."""
+    """An initial guess: excitations (n_controls x n_muscles) and, for the spline, its knots; or
+    the seed of a CMA-ES search that makes them (:func:`cmaes_guess`, run by the solving worker)."""
 
     name: str
-    excitations: np.ndarray
+    excitations: np.ndarray | None = None
     params: np.ndarray | None = None
+    cmaes_seed: int | None = None
 
 
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
-    """Static excitations, then random spline perturbations kept within the joint ranges."""
+    """Static excitations, CMA-ES searches, then random spline perturbations kept within the
+    joint ranges. The searches matter where the optima are many: Arm26 (b), IPOPT from the static
+    guess and four near-static perturbations 1.91-2.31 m/s, from 1000-rollout CMA-ES tosses of
+    seeds 0-2 1.84, 3.09 and 1.85; Arm28 (b) 7.351 from both CMA-ES seeds tried."""
     spline = SplineParameterization(task, settings.n_knots)
     static = spline.static_params()
     guesses = [Guess("static", spline.excitations(static)[0], static)]
+    n_cmaes = min(settings.cmaes_guesses, settings.n_guesses - 1)
+    guesses += [Guess(f"cmaes-{settings.seed + i}", cmaes_seed=settings.seed + i) for i in range(n_cmaes)]
     rng = np.random.default_rng(settings.seed)
     shrink = 0.5 ** np.arange(6)
     lo, hi = spline.bounds
-    for i in range(1, settings.n_guesses):
+    for i in range(1, settings.n_guesses - n_cmaes):
         delta = rng.uniform(-settings.guess_amplitude, settings.guess_amplitude, static.size)
         candidates = np.clip(static + shrink[:, None] * delta, lo, hi)
         feasible = engine.simulate(spline.excitations(candidates)).metrics.feasible
@@ -595,57 +671,76 @@ def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: Rol
     return guesses
 
 
-def _node_states(problem: MultipleShooting, engine: RolloutEngine, excitations: np.ndarray) -> np.ndarray:
+def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
+    """The best toss of a ``cmaes_rollouts`` CMA-ES search over the spline knots (the shooting
+    methods' own, ``optim.population``): the best feasible one, else the search's final mean."""
+    from optim.population import CMAES, CMAESOptions, run_population
+    from optim.problem import ProblemOptions, ShootingProblem
+
+    problem = ShootingProblem(task, ProblemOptions(n_knots=settings.n_knots), RolloutEngine(task, nthread=nthread))
+    try:
+        optimizer = CMAES(problem.spline.static_params(), problem.lb, problem.ub, seed, CMAESOptions())
+        run = run_population(optimizer, problem, settings.cmaes_rollouts, progress=False)
+        best = problem.best_feasible
+        params = np.asarray(best[1] if best is not None else optimizer.final_point(), float)
+        stats = {"search_rollouts": problem.n_rollouts, "search_wall_s": run.wall_s,
+                 "search_feasible": problem.best_feasible is not None}
+    finally:
+        problem.engine.close()
+    spline = SplineParameterization(task, settings.n_knots)
+    return Guess(f"cmaes-{seed}", spline.excitations(params)[0], params), stats
+
+
+def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarray:
     """(N, nx) states at the shooting nodes of the guess's simulation."""
-    _, state, _ = engine.raw(excitations[None])
+    _, state, _ = problem.engine.raw(excitations[None])
     rows = np.arange(1, problem.N + 1) * problem.seg.n_steps - 1
     return state[0, rows][:, problem.seg.state_index]
 
 
 def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
     """One multiple-shooting solve from ``guess``; returns the excitations and the numbers."""
+    search = {"search_rollouts": 0, "search_wall_s": 0.0}
+    if guess.cmaes_seed is not None:
+        guess, search = cmaes_guess(task, settings, guess.cmaes_seed, nthread)
     spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
-    problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread)
-    engine = RolloutEngine(task, nthread=nthread)
+    problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
+                               differences=settings.differences, stall_iterations=settings.stall_iterations,
+                               stall_tol=settings.stall_tol)
     try:
         lb, ub, cl, cu = problem.bounds()
         params = guess.params if spline is not None else None
         if spline is not None and params is None:
             params = spline.fit(guess.excitations)
         excitations = spline.excitations(params)[0] if spline is not None else guess.excitations
-        S = _node_states(problem, engine, excitations)
+        start = problem.engine.simulate(excitations[None]).metrics.record(0)
+        S = _node_states(problem, excitations)
+        problem.n_replays += 2
         z0 = np.clip(problem.pack(S, excitations, params), lb, ub)
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
-        g = result.constraints
-        final_violation = float(np.max(np.maximum(cl - g, 0.0) + np.maximum(g - cu, 0.0)))
+        final_violation = problem.violation(result.x)
         final_mps = -result.objective / problem.objective_scale
-        candidates = [(result.x, final_mps, False)]
-        if problem.pocket is not None:
-            candidates.append((problem.pocket[0], problem.pocket[1], True))
-        replays = []
-        for z, method_mps, pocketed in candidates:  # judged by their replays, like the guesses
-            _, C = problem.unpack(z)
-            unclipped = problem.unclipped(C)
-            excitations = np.clip(unclipped, 0.0, 1.0) if spline is None else spline.excitations(C)[0]
-            record = engine.simulate(excitations[None]).metrics.record(0)
-            replays.append({"z": z, "C": C, "unclipped": unclipped, "excitations": excitations,
-                            "method_objective_mps": method_mps, "pocketed": pocketed, "record": record})
-        chosen = max(replays, key=_rank)
+        candidates = [] if problem.best is None else [problem.best]
+        if final_violation <= ITERATE_TOL or not candidates:
+            candidates.append(problem.replay(result.x, final_mps) | {"iteration": result.n_iter})
+        chosen = max(candidates, key=_rank)  # judged by their replays, like the guesses
         max_defect = float(np.max(np.abs(problem.constraints(chosen["z"])[: problem.n_def])))
     finally:
         problem.close()
-        engine.close()
     unclipped, C = chosen["unclipped"], chosen["C"]
     return {
         "guess": guess.name, "excitations": chosen["excitations"], "params": None if spline is None else C,
-        "method_objective_mps": chosen["method_objective_mps"], "pocketed": chosen["pocketed"],
+        "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
+        "stalled": problem.stalled,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
         "record": chosen["record"], "iterations": result.n_iter, "ipopt_status": result.status,
-        "ipopt_status_name": result.status_name, "success": result.success, "wall_s": result.wall_s,
-        "max_defect": max_defect,
+        "ipopt_status_name": result.status_name, "success": result.success,
+        "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s, **search,
+        "guess_mps": start["objective_mps"], "guess_feasible": start["feasible"], "max_defect": max_defect,
         "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
         "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))),
-        "steps": problem.seg.steps_run, "calls": result.calls,
+        "steps": problem.seg.steps_run + (problem.n_replays + search["search_rollouts"]) * task.n_controls * task.n_substeps,
+        "calls": result.calls,
     }
 
 
@@ -766,15 +861,15 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "cost": -best["method_objective_mps"],
         "iterations": best["iterations"], "ipopt_status": best["ipopt_status"],
         "ipopt_status_name": best["ipopt_status_name"], "best_guess": best["guess"],
-        "pocketed": best["pocketed"],
+        "best_iteration": best["best_iteration"], "stalled": best["stalled"],
         "replay": {"objective_method_mps": best["method_objective_mps"], "objective_replayed_mps": replayed,
                    "relative_error": _replay_error(best), "within_tolerance": _replay_error(best) <= REPLAY_TOL,
                    "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
         "max_defect": best["max_defect"],
         "spread": _spread([r["record"]["objective_mps"] if r["record"]["feasible"] else None for r in runs]),
-        "guesses": [{k: r[k] for k in ("guess", "method_objective_mps", "iterations", "ipopt_status_name",
-                                       "wall_s", "max_defect", "pocketed", "final_iterate_mps",
-                                       "final_iterate_violation")}
+        "guesses": [{k: r[k] for k in ("guess", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
+                                       "iterations", "ipopt_status_name", "wall_s", "search_wall_s", "max_defect",
+                                       "best_iteration", "stalled", "final_iterate_mps", "final_iterate_violation")}
                     | {"objective_mps": r["record"]["objective_mps"], "feasible": r["record"]["feasible"],
                        "violation": r["record"]["violation"]} for r in runs],
         "workers": workers, "peak_control": float(np.max(best["excitations"])),
@@ -876,6 +971,18 @@ def _store(folder: Path, ref: Reference, overwrite: bool = False) -> Path:
         if not (folder / "result.json").exists():
             raise
     return folder
+
+
+def reference_doubt(reference_mps: float | None, reference_feasible: bool, rivals: dict[str, float]) -> str | None:
+    """Why reference (b) cannot be the yardstick of fractions, or None: it is infeasible, or a
+    feasible toss of the same spline space (``rivals``: name -> m/s) beats it by more than BEATEN_TOL."""
+    if not reference_feasible or reference_mps is None:
+        return "reference (b) is infeasible; no fractions"
+    name, best = max(rivals.items(), key=lambda item: item[1], default=(None, -np.inf))
+    if name is not None and best > reference_mps + BEATEN_TOL * max(1.0, abs(reference_mps)):
+        return (f"reference (b) ({reference_mps:.3f} m/s) is below {name}'s {best:.3f} m/s in the same spline "
+                f"space: its solve did not find the optimum; no fractions")
+    return None
 
 
 # ---- benchmark -------------------------------------------------------------------------------

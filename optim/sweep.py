@@ -290,14 +290,17 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
 
 
 def judge(row: dict) -> dict:
-    """The row's verdict: ``feasible`` (the reference's), CMA-ES's fraction of it, and a ``warning`` when the
-    reference lies below CMA-ES: both search the same spline space, so the reference did not converge."""
+    """The row's verdict: ``feasible`` (the reference's), CMA-ES's fraction of it, or instead a ``warning``
+    when CMA-ES beats the reference in their common spline space (``optim.reference.reference_doubt``)."""
+    from optim.reference import reference_doubt
+
     row["feasible"] = bool(row.get("reference_feasible"))
     if row["feasible"] and row.get("cmaes_feasible"):
-        if row["reference_mps"] > 0:
+        warning = reference_doubt(row["reference_mps"], True, {"CMA-ES": row["cmaes_mps"]})
+        if warning:
+            row["warning"] = warning
+        elif row["reference_mps"] > 0:
             row["cmaes_fraction"] = row["cmaes_mps"] / row["reference_mps"]
-        if row["cmaes_mps"] > row["reference_mps"]:
-            row["warning"] = "reference (b) below CMA-ES in the same spline space: not converged"
     return row
 
 

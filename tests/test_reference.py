@@ -16,7 +16,7 @@ import optim.reference as ref_module
 from agents.cli import main as predkin
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
-from optim.reference import (REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
+from optim.reference import (ITERATE_TOL, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
                              load_reference, reference)
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
@@ -49,7 +49,7 @@ def test_short_references_replay_their_objective_and_are_feasible(short):
     for ref in (spline, free):
         _check_replay(ref)
         assert ref.result.objective_mps > 5.0  # a toss, not the resting arm
-        assert ref.result.extra["max_defect"] < 1e-8
+        assert ref.result.extra["max_defect"] <= ITERATE_TOL  # a trajectory, its nodes joined
     # The free reference is the upper one: it had the spline optimum among its guesses.
     assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
     assert free.result.extra["warm_start"]["objective_mps"] == spline.result.objective_mps
@@ -86,6 +86,34 @@ def test_result_json_records_the_solve_the_replay_and_the_spread(short):
         assert record["n_rollouts"] > 0 and record["wall_s"] > 0
         assert (ref.path / "excitations.npy").exists() and (ref.path / "trajectory.csv").exists()
         assert ref.path.parent == cache
+
+
+def test_guesses_include_a_cmaes_search_and_solves_stop_on_a_stalled_replay(short):
+    """The second guess starts from a CMA-ES toss (better than the resting arm); every solve ends
+    on its replay stall or IPOPT's own tests, and the kept iterate is the best replayed one."""
+    _, spline, _ = short
+    guesses = {g["guess"]: g for g in spline.result.extra["guesses"]}
+    assert set(guesses) == {"static", "cmaes-0"}
+    search = guesses["cmaes-0"]
+    assert 0 < search["search_rollouts"] <= FAST.cmaes_rollouts and search["search_wall_s"] > 0
+    assert search["guess_feasible"] and search["guess_mps"] > guesses["static"]["guess_mps"] + 1.0
+    assert guesses["static"]["search_rollouts"] == 0
+    for g in guesses.values():
+        assert g["stalled"] == (g["ipopt_status_name"] == "User_Requested_Stop")
+        assert g["best_iteration"] <= g["iterations"]
+        assert g["stalled"] or g["iterations"] == FAST.max_iter or g["ipopt_status_name"].startswith("Solve")
+
+
+def test_a_stalled_replay_stops_the_solve_early():
+    """With a 5-iteration stall window the same solve stops sooner, at a replay no better than the full one's."""
+    task = SHORT.compile()
+    guess = ref_module.initial_guesses(task, replace(FAST, spline=True, n_guesses=1), RolloutEngine(task))[0]
+    full = ref_module.solve_guess(task, replace(FAST, spline=True), guess, nthread=1)
+    short_window = ref_module.solve_guess(task, replace(FAST, spline=True, stall_iterations=5, stall_tol=1e-2),
+                                          guess, nthread=1)
+    assert short_window["stalled"] and short_window["iterations"] < full["iterations"]
+    assert short_window["record"]["feasible"]
+    assert short_window["record"]["objective_mps"] <= full["record"]["objective_mps"] * (1 + 1e-2)
 
 
 def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch):
@@ -159,6 +187,8 @@ def test_command_rejects_bad_arm_options(tmp_path, capsys):
 @pytest.mark.parametrize("bad", [
     {"hessian": "newton"}, {"n_guesses": 0}, {"block": 7}, {"n_knots": 1}, {"max_iter": 0},
     {"tol": 0.0}, {"margin": -1.0}, {"guess_amplitude": float("nan")}, {"n_guesses": 2.5},
+    {"differences": "backward"}, {"cmaes_guesses": -1}, {"cmaes_rollouts": 0}, {"stall_iterations": 0},
+    {"stall_tol": float("nan")},
 ])
 def test_bad_settings_raise(bad, tmp_path):
     with pytest.raises(ValueError):
@@ -176,11 +206,12 @@ def test_bad_task_and_workers_raise(tmp_path):
 
 # ---- the transcription ----------------------------------------------------------------------
 @pytest.mark.parametrize("spline", [False, True])
-def test_jacobian_gradient_and_fd_hessian_match_differences(spline):
+@pytest.mark.parametrize("differences, jacobian_tol", [("forward", 1e-5), ("central", 1e-7)])
+def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences, jacobian_tol):
     """On a 50-ms toss away from the joint stops and the activation clamp (kinks)."""
     task = TossTask(duration=0.05).compile()
     sp = SplineParameterization(task) if spline else None
-    problem = MultipleShooting(task, spline=sp, hessian="finite-difference")
+    problem = MultipleShooting(task, spline=sp, hessian="finite-difference", differences=differences)
     engine = RolloutEngine(task)
     rng = np.random.default_rng(3)
     knots = np.clip(sp.static_params() + rng.uniform(0.1, 0.3, sp.n_params), 0, 1) if spline else None
@@ -196,7 +227,7 @@ def test_jacobian_gradient_and_fd_hessian_match_differences(spline):
         return _sparse_to_dense(structure, problem.jacobian(zz), (problem.m, problem.n))
 
     J = jacobian(z)
-    assert np.abs(J - _dense_jacobian(problem.constraints, z)).max() < 1e-6 * max(1.0, np.abs(J).max())
+    assert np.abs(J - _dense_jacobian(problem.constraints, z)).max() < jacobian_tol * max(1.0, np.abs(J).max())
     np.testing.assert_allclose(problem.gradient(z), _dense_jacobian(problem.objective, z), atol=1e-9)
     lam, sigma = rng.normal(size=problem.m), 0.7
     H = _sparse_to_dense(problem.hessianstructure(), problem.hessian(z, lam, sigma), (problem.n, problem.n))

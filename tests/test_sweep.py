@@ -135,7 +135,11 @@ def test_a_condition_that_cannot_be_solved_is_a_row_not_a_crash(earth_and_weight
 def test_a_reference_below_cmaes_is_flagged():
     """Both search the same spline space: a reference below CMA-ES has not converged."""
     stuck = judge({"reference_feasible": True, "reference_mps": 0.0, "cmaes_feasible": True, "cmaes_mps": 2.9})
-    assert stuck["feasible"] and "not converged" in stuck["warning"] and "cmaes_fraction" not in stuck
+    assert stuck["feasible"] and "did not find the optimum" in stuck["warning"] and "cmaes_fraction" not in stuck
+    above = judge({"reference_feasible": True, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 7.2})
+    assert "below CMA-ES's 7.200" in above["warning"] and "cmaes_fraction" not in above  # no fraction > 1
+    tie = judge({"reference_feasible": True, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 7.004})
+    assert "warning" not in tie and tie["cmaes_fraction"] == pytest.approx(7.004 / 7.0)  # within BEATEN_TOL
     fine = judge({"reference_feasible": True, "reference_mps": 7.3, "cmaes_feasible": True, "cmaes_mps": 5.1})
     assert "warning" not in fine and fine["cmaes_fraction"] == pytest.approx(5.1 / 7.3)
     infeasible = judge({"reference_feasible": False, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 5.0})
