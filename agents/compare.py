@@ -58,7 +58,7 @@ class Budget:
 
 BUDGETS = {
     "quick": Budget(seeds=1, max_rollouts=2000, timesteps={"ppo": 20_000, "sac": 2_000},
-                    reference={"n_guesses": 2}),
+                    reference={"n_guesses": 2, "extra_guesses": 0}),
     "full": Budget(seeds=3, max_rollouts=3000, timesteps={"ppo": 1_000_000, "sac": 200_000}),
 }
 

@@ -133,6 +133,8 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
             settings = replace(settings, block=compiled.n_controls // segments)
         if args.guesses is not None:
             settings = replace(settings, n_guesses=args.guesses)
+        if args.extra_guesses is not None:
+            settings = replace(settings, extra_guesses=args.extra_guesses)
         ref = reference(task, settings, args.cache, recompute=args.recompute, compiled=compiled)
         result, extra = ref.result, ref.result.extra
         write_reference_run(out, ref)
@@ -144,7 +146,8 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
               + (" (cached)" if ref.from_cache else ""))
         print(f"guesses: {spread['n']}, feasible {spread['n_feasible']}, "
               f"best {spread.get('best_mps', float('nan')):.4f}, "
-              f"worst {spread.get('worst_mps', float('nan')):.4f} m/s; cache {ref.path}")
+              f"worst {spread.get('worst_mps', float('nan')):.4f} m/s, best reached by {extra['confirmations']} "
+              f"({'confirmed' if extra['confirmed'] else 'unconfirmed'}); cache {ref.path}")
         record = result.to_dict()
         record.update(
             objective=result.objective_mps, cost=extra["cost"], peak_control=extra["peak_control"],
@@ -180,6 +183,8 @@ def register(subparsers) -> None:
     parser.add_argument("--spline", action="store_true",
                         help="arm: reference (b), excitations in the 32-knot spline space (default: (a), free)")
     parser.add_argument("--guesses", type=int, default=None, help="arm: initial guesses (default 5)")
+    parser.add_argument("--extra-guesses", type=int, default=None,
+                        help="arm: most CMA-ES-seeded guesses added while the best is unconfirmed (default 5)")
     parser.add_argument("--recompute", action="store_true", help="arm: solve again instead of using the cache")
     parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                         help="arm: reference cache folder (default runs/reference)")

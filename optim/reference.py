@@ -39,11 +39,14 @@ quasi-Newton); ``'finite-difference'`` takes every block by second differences o
 map (one batched rollout call of N (1 + n + n (n + 1) / 2), n = nx + L n_muscles: ~10 times the
 cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
 
-Several initial guesses (``n_guesses``): the static excitations and random spline perturbations
-of them, shrunk until the arm stays within its ranges; for (a) also the best (b). Every accepted
-iterate is replayed open loop (one rollout); a solve ends when neither that best replay nor the
-iterates' objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own
-tests). The best replayed feasible solve is kept and the spread is recorded.
+Several initial guesses (``n_guesses``): the static excitations, the best tosses of short CMA-ES
+searches over the knots (``cmaes_guesses``) and random spline perturbations of the static knots,
+shrunk until the arm stays within its ranges; for (a) also the best (b). Every accepted iterate
+is replayed open loop (one rollout); a solve ends when neither that best replay nor the iterates'
+objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
+best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
+further CMA-ES-seeded guesses run (at most ``extra_guesses``). result.json records the spread of
+all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -59,6 +62,7 @@ import shutil
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -572,6 +576,10 @@ class ReferenceSettings:
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
     cmaes_rollouts: int = 1000
+    extra_guesses: int = 5
+    """At most this many more CMA-ES-seeded guesses, a round of one per worker at a time, while the
+    best replay is unconfirmed: no second guess within ``confirm_tol`` (relative) of it."""
+    confirm_tol: float = 1e-3
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
@@ -594,15 +602,15 @@ class ReferenceSettings:
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
         for name in ("n_knots", "block", "n_guesses", "max_iter", "seed", "stall_iterations", "cmaes_guesses",
-                     "cmaes_rollouts"):
+                     "cmaes_rollouts", "extra_guesses"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
                 raise ValueError(f"{name} must be an integer, got {value!r}")
         if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations) < 1:
             raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1 and stall_iterations >= 1")
-        if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1:
-            raise ValueError("need cmaes_guesses >= 0 and cmaes_rollouts >= 1")
-        for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol"):
+        if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1 or self.extra_guesses < 0:
+            raise ValueError("need cmaes_guesses >= 0, cmaes_rollouts >= 1 and extra_guesses >= 0")
+        for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol"):
             value = getattr(self, name)
             if name == "mu_init" and value is None:
                 continue
@@ -833,16 +841,25 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         start += time.perf_counter() - warm_start  # (a)'s own time excludes (b)'s
         guesses.append(Guess("best spline reference (b)", warm.excitations))
     workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
-    if workers == 1:
-        runs = [solve_guess(compiled, settings, g) for g in guesses]
-    else:
-        # fork: the children build their own MuJoCo objects and never touch the parent's idle
-        # thread pools; spawn would re-run an unguarded calling script in every child.
-        methods = multiprocessing.get_all_start_methods()
-        context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            runs = list(pool.map(_solve_guess_worker, [task.to_dict()] * len(guesses),
-                                 [settings] * len(guesses), guesses))
+    with ExitStack() as stack:
+        if workers == 1:
+            def solve(batch: list[Guess]) -> list[dict]:
+                return [solve_guess(compiled, settings, g) for g in batch]
+        else:
+            # fork: the children build their own MuJoCo objects and never touch the parent's idle
+            # thread pools; spawn would re-run an unguarded calling script in every child.
+            methods = multiprocessing.get_all_start_methods()
+            context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=context))
+
+            def solve(batch: list[Guess]) -> list[dict]:
+                return list(pool.map(_solve_guess_worker, [task.to_dict()] * len(batch), [settings] * len(batch), batch))
+        runs = solve(guesses)
+        seed, limit = settings.seed + min(settings.cmaes_guesses, settings.n_guesses - 1), len(guesses) + settings.extra_guesses
+        while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
+            n = min(workers, limit - len(runs))
+            runs += solve([Guess(f"cmaes-{k}", cmaes_seed=k) for k in range(seed, seed + n)])
+            seed += n
     wall = time.perf_counter() - start
 
     best = max(runs, key=_rank)
@@ -867,6 +884,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                    "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
         "max_defect": best["max_defect"],
         "spread": _spread([r["record"]["objective_mps"] if r["record"]["feasible"] else None for r in runs]),
+        "confirmations": _confirmations(runs, settings.confirm_tol),
+        "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": len(runs) - len(guesses),
         "guesses": [{k: r[k] for k in ("guess", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
                                        "iterations", "ipopt_status_name", "wall_s", "search_wall_s", "max_defect",
                                        "best_iteration", "stalled", "final_iterate_mps", "final_iterate_violation")}
@@ -894,6 +913,15 @@ def _rank(run: dict) -> tuple[bool, float]:
     rec = run["record"]
     ok = rec["feasible"] and _replay_error(run) <= REPLAY_TOL
     return ok, -np.inf if rec["objective_mps"] is None else rec["objective_mps"]
+
+
+def _confirmations(runs: list[dict], tol: float) -> int:
+    """How many solves found the best feasible replay, to ``tol`` relative."""
+    ok = [r["record"]["objective_mps"] for r in runs if _rank(r)[0]]
+    if not ok:
+        return 0
+    best = max(ok)
+    return sum(v >= best - tol * max(abs(best), 1e-12) for v in ok)
 
 
 def _replay_error(run: dict) -> float:

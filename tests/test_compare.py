@@ -18,7 +18,7 @@ from agents.compare import Budget, CompareOptions, compare
 from envs.task import TossTask
 
 SHORT = TossTask(duration=0.2)
-TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference={"n_guesses": 2})
+TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference={"n_guesses": 2, "extra_guesses": 0})
 METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
 
 

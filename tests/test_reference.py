@@ -22,7 +22,7 @@ from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
 
 SHORT = TossTask(duration=0.2)
-FAST = ReferenceSettings(n_guesses=2)
+FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +104,23 @@ def test_guesses_include_a_cmaes_search_and_solves_stop_on_a_stalled_replay(shor
         assert g["stalled"] or g["iterations"] == FAST.max_iter or g["ipopt_status_name"].startswith("Solve")
 
 
+def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
+    """One guess cannot confirm itself: CMA-ES-seeded rounds follow until a second solve reaches the
+    best (to confirm_tol) or extra_guesses are spent."""
+    settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=2)
+    extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
+    names = [g["guess"] for g in extra["guesses"]]
+    assert names[0] == "static" and names[1:] == [f"cmaes-{k}" for k in range(len(names) - 1)]
+    assert 1 <= extra["extra_guesses_run"] == len(names) - 1 <= 2
+    ok = [g["objective_mps"] for g in extra["guesses"] if g["feasible"]]
+    best = max(ok)
+    close = sum(v >= best - settings.confirm_tol * best for v in ok)
+    assert extra["confirmations"] == close and extra["confirmed"] == (close >= 2)
+    assert extra["confirmed"] or extra["extra_guesses_run"] == 2  # it stops at the first confirmation
+    if extra["extra_guesses_run"] == 2:
+        assert sum(v >= best - settings.confirm_tol * best for v in ok[:2]) < 2
+
+
 def test_a_stalled_replay_stops_the_solve_early():
     """With a 5-iteration stall window the same solve stops sooner, at a replay no better than the full one's."""
     task = SHORT.compile()
@@ -134,7 +151,7 @@ def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch
 
 def test_cache_key_follows_task_and_settings():
     key = cache_key(SHORT, FAST)
-    assert key == cache_key(TossTask(duration=0.2), ReferenceSettings(n_guesses=2))
+    assert key == cache_key(TossTask(duration=0.2), ReferenceSettings(n_guesses=2, extra_guesses=0))
     assert key.startswith("arm28-free-")
     assert cache_key(SHORT, replace(FAST, spline=True)).startswith("arm28-spline-")
     others = {cache_key(SHORT, replace(FAST, spline=True)), cache_key(SHORT, replace(FAST, seed=1)),
@@ -165,7 +182,7 @@ def test_stale_cache_entry_is_not_returned(short, tmp_path):
 def test_command_writes_the_cached_reference(short, tmp_path, capsys):
     cache, spline, _ = short
     out = tmp_path / "b"
-    code = predkin(["collocate", "arm28", "--spline", "--duration", "0.2", "--guesses", "2",
+    code = predkin(["collocate", "arm28", "--spline", "--duration", "0.2", "--guesses", "2", "--extra-guesses", "0",
                     "--cache", str(cache), "--out", str(out)])
     assert code == 0
     assert "(cached)" in capsys.readouterr().out
@@ -179,7 +196,7 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
 
 def test_command_rejects_bad_arm_options(tmp_path, capsys):
     for extra in (["--scheme", "trapezoid"], ["--derivatives", "analytic"], ["--nodes", "7"],
-                  ["--guesses", "0"]):
+                  ["--guesses", "0"], ["--extra-guesses", "-1"]):
         assert predkin(["collocate", "arm28", *extra, "--out", str(tmp_path)]) == 2
         assert "error" in capsys.readouterr().err
 

@@ -19,7 +19,7 @@ from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, Swee
                          parse_gravities, parse_loads, sweep)
 
 SHORT_DURATION = 0.2
-SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, max_iter=100)
+SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=100)
 PLOTS = ("sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png")
 
 
