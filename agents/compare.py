@@ -364,18 +364,10 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
 
 
 # ---- plots -------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path, dpi: int) -> Path:
-    import matplotlib.pyplot as plt
+    from envs.plotting import pyplot
 
+    plt = pyplot()
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
@@ -387,7 +379,9 @@ def _colours(methods) -> dict:
 
 
 def plot_convergence_all(path: Path, runs: list[MethodRun], model: str) -> Path:
-    plt = _pyplot()
+    from envs.plotting import pyplot
+
+    plt = pyplot()
     colours = _colours({r.method for r in runs})
     fig, ax = plt.subplots(figsize=(8, 4.8))
     labelled = set()
@@ -409,7 +403,9 @@ def plot_convergence_all(path: Path, runs: list[MethodRun], model: str) -> Path:
 
 
 def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
-    plt = _pyplot()
+    from envs.plotting import pyplot
+
+    plt = pyplot()
     colours = _colours({r.method for r in runs})
     fig, axes = plt.subplots(1, len(task.coordinates) + 1, figsize=(5 * (len(task.coordinates) + 1), 4))
     for run in runs:
@@ -431,7 +427,9 @@ def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
 
 
 def plot_excitations(path: Path, runs: list[MethodRun], task) -> Path:
-    plt = _pyplot()
+    from envs.plotting import pyplot
+
+    plt = pyplot()
     colours = _colours({r.method for r in runs})
     n = task.n_muscles
     cols = 4

@@ -397,10 +397,9 @@ def read_curve(path: Path) -> list[dict]:
 
 
 def plot_curve(path: Path, rows: list[dict], title: str, reference_mps: float | None = None) -> Path:
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     steps = np.array([r["timesteps"] for r in rows], dtype=float)
     objective = np.array([np.nan if r["objective_mps"] is None else r["objective_mps"] for r in rows])

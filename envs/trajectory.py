@@ -84,10 +84,9 @@ def write_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str 
 
 def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str = "trajectory", i: int = 0,
                     title: str | None = None) -> dict[str, Path]:
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out, t = Path(out_dir), rollouts.times
     title = title or f"{task.task.model}: {rollouts.metrics.record(i)['objective_mps'] or float('nan'):.3f} m/s at T"

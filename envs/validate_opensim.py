@@ -261,10 +261,9 @@ def force_length_check(task) -> dict:
 
 def plot_case(task, case: str, mj, os_run, out_dir: Path) -> list[Path]:
     """Figures like the report's 3 to 5: joints, activations, muscle lengths; OpenSim vs MuJoCo."""
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     t, stem = mj.times, f"{task.task.model}_{case.replace(':', '_')}"
     paths = []

@@ -39,10 +39,9 @@ def _trajectory_record(model: str, run) -> dict:
 
 
 def _plot_pendulum(runs, path: Path, title: str) -> None:
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (ax_angle, ax_torque) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 6.0))
     for run, style in zip(runs, ("-", "--")):

@@ -118,10 +118,9 @@ def fd_study(out, params=None, muscle: str = "TRIlong", knot: int = 3, span: flo
 
 
 def _plot(out: Path, summary: dict, sweep: np.ndarray, zoom: np.ndarray):
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     what = f"{summary['muscle']} knot {summary['knot']} (t = {summary['knot_time_s']:g} s)"
     for name, deltas, key, title in (("fig10_sweep.png", sweep, "sweep", "Figure 10"),

@@ -222,10 +222,9 @@ def call_order_summary(call_log: list[tuple[str, int]], head: int = 60) -> dict:
 
 def plot_call_order(path, call_log: list[tuple[str, int]], title: str):
     """Figure 8: which callback was called at each call, against the id of its parameter vector."""
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = ("objective", "constraints", "gradient", "jacobian")
     fig, (ax_order, ax_vector) = plt.subplots(2, 1, sharex=True, figsize=(8, 4.5))

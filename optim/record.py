@@ -69,10 +69,9 @@ def write_history(path, history) -> Path:
 
 
 def plot_convergence(path, history, title: str) -> Path:
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = np.asarray(history, dtype=float).reshape(-1, 3)
     fig, ax = plt.subplots(figsize=(7, 4))

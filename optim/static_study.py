@@ -274,11 +274,11 @@ def plot_cases(out: Path, model: StaticModel, study: Study) -> list[str]:
     """Force, activation and moment against p for each criterion with p (failures as crosses, the
     minmax levels dashed), and the lowest-norm polynomial solution per p against minmax.
     Returns the file names written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter
+
+    from envs.plotting import pyplot
+
+    plt = pyplot()
 
     written = []
 

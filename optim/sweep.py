@@ -347,10 +347,9 @@ def write_tables(out: Path, rows: list[dict]) -> None:
 
 def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     """The per-condition trajectories overlaid (reference solid, CMA-ES dashed); returns the file names."""
-    import matplotlib
+    from envs.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     def lines(ax, series):
         """series(rollouts) -> (t, y) drawn for every condition's reference and CMA-ES."""
