@@ -244,8 +244,11 @@ def compare(options: CompareOptions) -> dict:
     if warning:
         print(f"[compare] warning: {warning}", flush=True)
         reference_mps = None  # no fractions of a reference that is not the optimum of its space
+    note = unconfirmed_note(runs) if reference_mps is not None else None
+    if note:
+        print(f"[compare] note: {note}", flush=True)
     rows = table_rows(runs, reference_mps)
-    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning),
+    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning or note),
              "table_csv": write_table_csv(out / "table.csv", rows),
              "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
              "joints": plot_joints(out / "joints.png", best_runs(runs), compiled),
@@ -275,6 +278,18 @@ def reference_warning(runs: list[MethodRun], reference_mps: float | None) -> str
     doubt = reference_doubt(reference_mps, spline_ref.result.feasible, rivals)
     return doubt if doubt is None or not spline_ref.result.feasible else f"{doubt} (see {spline_ref.path}/result.json)"
 
+
+
+def unconfirmed_note(runs: list[MethodRun]) -> str | None:
+    """A caveat when no second guess of reference (b)'s solve reached its best (``confirmed`` in its
+    record): a better optimum may exist, so the fractions are upper bounds."""
+    spline_ref = next((r for r in runs if r.method == "reference-spline"), None)
+    if spline_ref is None or spline_ref.result.extra.get("confirmed", True):
+        return None
+    spread = spline_ref.result.extra.get("spread", {})
+    return (f"reference (b) was reached by one of its {spread.get('n', '?')} guesses only (they ended at "
+            f"{_fmt(spread.get('worst_mps'))} to {_fmt(spread.get('best_mps'))} m/s): a better optimum may exist, "
+            f"so the fractions are upper bounds")
 
 
 def budget_name(options: CompareOptions) -> str:
@@ -338,6 +353,7 @@ def learned_budgets(options: CompareOptions) -> list[str]:
 
 def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float,
                    warning: str | None = None) -> Path:
+    """table.md; ``warning``: a caveat about reference (b) printed above the table."""
     budget = options.budget
     lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
              *([f"**Warning: {warning}.**", ""] if warning else []),

@@ -183,3 +183,9 @@ class RolloutEngine:
 
     def close(self):
         self._pool.close()
+
+    def __enter__(self) -> "RolloutEngine":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

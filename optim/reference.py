@@ -45,8 +45,8 @@ shrunk until the arm stays within its ranges; for (a) also the best (b). Every a
 is replayed open loop (one rollout); a solve ends when neither that best replay nor the iterates'
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
-further CMA-ES-seeded guesses run (at most ``extra_guesses``). result.json records the spread of
-all of them and whether the best was confirmed.
+further guesses run (at most ``extra_guesses``), alternately a hop from the best solve and a new
+CMA-ES seed. result.json records the spread of all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -577,9 +577,14 @@ class ReferenceSettings:
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
     cmaes_rollouts: int = 1000
     extra_guesses: int = 5
-    """At most this many more CMA-ES-seeded guesses, a round of one per worker at a time, while the
-    best replay is unconfirmed: no second guess within ``confirm_tol`` (relative) of it."""
+    """At most this many more guesses (see ``hop_amplitude``), a round of one per worker at a time,
+    while the best replay is unconfirmed: no second guess within ``confirm_tol`` (relative) of it."""
     confirm_tol: float = 1e-3
+    hop_amplitude: float = 0.1
+    """Confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by halves
+    until the toss is feasible; for (a) that perturbation's spline shape added to its excitations)
+    with a new CMA-ES seed: the hop tells a solve stopped short from a local optimum, the seed
+    looks for other optima."""
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
@@ -610,7 +615,7 @@ class ReferenceSettings:
             raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1 and stall_iterations >= 1")
         if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1 or self.extra_guesses < 0:
             raise ValueError("need cmaes_guesses >= 0, cmaes_rollouts >= 1 and extra_guesses >= 0")
-        for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol"):
+        for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol", "hop_amplitude"):
             value = getattr(self, name)
             if name == "mu_init" and value is None:
                 continue
@@ -668,15 +673,27 @@ def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: Rol
     n_cmaes = min(settings.cmaes_guesses, settings.n_guesses - 1)
     guesses += [Guess(f"cmaes-{settings.seed + i}", cmaes_seed=settings.seed + i) for i in range(n_cmaes)]
     rng = np.random.default_rng(settings.seed)
-    shrink = 0.5 ** np.arange(6)
-    lo, hi = spline.bounds
     for i in range(1, settings.n_guesses - n_cmaes):
         delta = rng.uniform(-settings.guess_amplitude, settings.guess_amplitude, static.size)
-        candidates = np.clip(static + shrink[:, None] * delta, lo, hi)
-        feasible = engine.simulate(spline.excitations(candidates)).metrics.feasible
-        k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
-        guesses.append(Guess(f"random-{i} (x{shrink[k]:g})", spline.excitations(candidates[k])[0], candidates[k]))
+        guesses.append(_perturbed(f"random-{i}", spline, engine, delta, params=static))
     return guesses
+
+
+def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine, delta: np.ndarray,
+               params: np.ndarray | None = None, excitations: np.ndarray | None = None) -> Guess:
+    """Knots ``params`` + s delta (or ``excitations`` + the spline shape of s delta, clipped to
+    [0, 1]) with s = 1, 1/2, ... 1/32, the first whose toss is feasible (else the smallest)."""
+    shrink = 0.5 ** np.arange(6)
+    if excitations is None:
+        knots = np.clip(params + shrink[:, None] * delta, *spline.bounds)
+        candidates = spline.excitations(knots)
+    else:
+        static = spline.static_params()
+        shape = spline.excitations(static + shrink[:, None] * delta) - spline.excitations(static)
+        knots, candidates = [None] * shrink.size, np.clip(excitations + shape, 0.0, 1.0)
+    feasible = engine.simulate(candidates).metrics.feasible
+    k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
+    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k])
 
 
 def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
@@ -827,11 +844,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     compiled = task.compile() if compiled is None else compiled
     if compiled.n_controls % settings.block:
         raise ValueError(f"block {settings.block} does not divide the {compiled.n_controls} control intervals")
-    engine = RolloutEngine(compiled)
-    try:
+    with RolloutEngine(compiled) as engine:
         guesses = initial_guesses(compiled, settings, engine)
-    finally:
-        engine.close()
     warm = None
     if not settings.spline and settings.warm_from_spline:
         spline_settings = settings.warm_settings()
@@ -856,18 +870,25 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                 return list(pool.map(_solve_guess_worker, [task.to_dict()] * len(batch), [settings] * len(batch), batch))
         runs = solve(guesses)
         seed, limit = settings.seed + min(settings.cmaes_guesses, settings.n_guesses - 1), len(guesses) + settings.extra_guesses
+        hop_rng, spline, hops = np.random.default_rng([settings.seed, 1]), SplineParameterization(compiled, settings.n_knots), 0
+        engine = stack.enter_context(RolloutEngine(compiled))
         while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
-            n = min(workers, limit - len(runs))
-            runs += solve([Guess(f"cmaes-{k}", cmaes_seed=k) for k in range(seed, seed + n)])
-            seed += n
+            batch, best = [], max(runs, key=_rank)
+            for _ in range(min(workers, limit - len(runs))):
+                if (len(runs) + len(batch) - len(guesses)) % 2 == 0 and _rank(best)[0]:  # hop, seed, hop, ...
+                    hops += 1
+                    delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
+                    batch.append(_perturbed(f"hop-{hops} from {best['guess']}", spline, engine, delta,
+                                            params=best["params"], excitations=None if settings.spline else best["excitations"]))
+                else:
+                    batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
+                    seed += 1
+            runs += solve(batch)
     wall = time.perf_counter() - start
 
     best = max(runs, key=_rank)
-    engine = RolloutEngine(compiled)
-    try:
+    with RolloutEngine(compiled) as engine:
         rollouts = engine.simulate(best["excitations"][None])
-    finally:
-        engine.close()
     steps_per_rollout = compiled.n_controls * compiled.n_substeps
     replayed = rollouts.metrics.record(0)["objective_mps"]
     extra = {

@@ -140,3 +140,20 @@ def test_a_reference_below_a_shooting_method_is_flagged_and_gives_no_fractions(t
     assert "below cmaes's 1.700 m/s" in reference_warning(bad, 0.28)
     assert "infeasible" in reference_warning([run("reference-spline", 1.0, feasible=False)], 1.0)
     assert all(r["fraction_of_spline_reference"] is None for r in table_rows(bad, None))
+
+
+def test_an_unconfirmed_reference_gets_a_caveat():
+    """Fractions of a reference (b) that only one guess reached are upper bounds, and say so."""
+    from pathlib import Path
+
+    from agents.compare import MethodRun, unconfirmed_note
+    from optim.record import RunResult
+
+    def run(confirmed):
+        extra = {"confirmed": confirmed, "spread": {"n": 10, "worst_mps": 1.8, "best_mps": 2.26}}
+        result = RunResult("reference-spline", "arm26", 0, 2.26, {}, 0.0, True, 100, 1.0, "done", extra=extra)
+        return MethodRun("reference-spline", 0, result, None, None, Path("ref"))
+
+    assert unconfirmed_note([run(True)]) is None
+    note = unconfirmed_note([run(False)])
+    assert "one of its 10 guesses" in note and "1.800 to 2.260" in note and "upper bounds" in note
