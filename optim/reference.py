@@ -45,8 +45,8 @@ shrunk until the arm stays within its ranges; for (a) also the best (b). Every a
 is replayed open loop (one rollout); a solve ends when neither that best replay nor the iterates'
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
-further guesses run (at most ``extra_guesses``), alternately a hop from the best solve and a new
-CMA-ES seed. result.json records the spread of all of them and whether the best was confirmed.
+further guesses run (at most ``extra_guesses``): new CMA-ES seeds, for (b) alternating with hops
+from the best solve. result.json records the spread of all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -581,10 +581,11 @@ class ReferenceSettings:
     while the best replay is unconfirmed: no second guess within ``confirm_tol`` (relative) of it."""
     confirm_tol: float = 1e-3
     hop_amplitude: float = 0.1
-    """Confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by halves
-    until the toss is feasible; for (a) that perturbation's spline shape added to its excitations)
-    with a new CMA-ES seed: the hop tells a solve stopped short from a local optimum, the seed
-    looks for other optima."""
+    """(b): confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by
+    halves until the toss is feasible) with a new CMA-ES seed: the hop tells a solve stopped short
+    from a local optimum (Arm26: four hops from a 2.258 m/s best gave 2.255 to 2.279), the seed
+    looks for other optima. (a) takes seeds only: the free optimum sits on a knife edge, and on
+    Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
@@ -680,17 +681,11 @@ def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: Rol
 
 
 def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine, delta: np.ndarray,
-               params: np.ndarray | None = None, excitations: np.ndarray | None = None) -> Guess:
-    """Knots ``params`` + s delta (or ``excitations`` + the spline shape of s delta, clipped to
-    [0, 1]) with s = 1, 1/2, ... 1/32, the first whose toss is feasible (else the smallest)."""
+               params: np.ndarray) -> Guess:
+    """Knots ``params`` + s delta with s = 1, 1/2, ... 1/32, the first whose toss is feasible (else the smallest)."""
     shrink = 0.5 ** np.arange(6)
-    if excitations is None:
-        knots = np.clip(params + shrink[:, None] * delta, *spline.bounds)
-        candidates = spline.excitations(knots)
-    else:
-        static = spline.static_params()
-        shape = spline.excitations(static + shrink[:, None] * delta) - spline.excitations(static)
-        knots, candidates = [None] * shrink.size, np.clip(excitations + shape, 0.0, 1.0)
+    knots = np.clip(params + shrink[:, None] * delta, *spline.bounds)
+    candidates = spline.excitations(knots)
     feasible = engine.simulate(candidates).metrics.feasible
     k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
     return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k])
@@ -875,11 +870,11 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
             batch, best = [], max(runs, key=_rank)
             for _ in range(min(workers, limit - len(runs))):
-                if (len(runs) + len(batch) - len(guesses)) % 2 == 0 and _rank(best)[0]:  # hop, seed, hop, ...
+                if settings.spline and (len(runs) + len(batch) - len(guesses)) % 2 == 0 and _rank(best)[0]:
                     hops += 1
                     delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
-                    batch.append(_perturbed(f"hop-{hops} from {best['guess']}", spline, engine, delta,
-                                            params=best["params"], excitations=None if settings.spline else best["excitations"]))
+                    batch.append(_perturbed(f"hop-{hops} of {best['guess'].split(' (x')[0]}", spline, engine, delta,
+                                            params=best["params"]))
                 else:
                     batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
                     seed += 1

@@ -110,7 +110,7 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=2)
     extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
     names = [g["guess"] for g in extra["guesses"]]
-    assert names[0] == "static" and names[1].startswith("hop-1 from static (x")
+    assert names[0] == "static" and names[1].startswith("hop-1 of static (x")
     assert names[2:] in ([], ["cmaes-0"])
     assert 1 <= extra["extra_guesses_run"] == len(names) - 1 <= 2
     ok = [g["objective_mps"] for g in extra["guesses"] if g["feasible"]]
@@ -122,20 +122,15 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
         assert sum(v >= best - settings.confirm_tol * best for v in ok[:2]) < 2
 
 
-def test_hops_perturb_knots_or_free_excitations_and_stay_feasible(arm28, engine28):
-    """A hop moves the knots (b) or adds the perturbation's spline shape to free excitations (a),
-    shrunk until the toss is feasible."""
+def test_a_hop_perturbs_the_knots_and_stays_feasible(arm28, engine28):
+    """A hop moves the knots, shrunk until the toss is feasible."""
     sp = SplineParameterization(arm28)
     static = sp.static_params()
     delta = np.random.default_rng(0).uniform(0.0, 0.1, sp.n_params)  # co-contraction: the elbow stays off its stop
-    knots = ref_module._perturbed("hop", sp, engine28, delta, params=static)
-    free = ref_module._perturbed("hop", sp, engine28, delta, excitations=sp.excitations(static)[0])
-    for guess in (knots, free):
-        assert engine28.simulate(guess.excitations[None]).metrics.feasible[0]
-        assert np.all((guess.excitations >= 0) & (guess.excitations <= 1))
-        assert np.abs(guess.excitations - sp.excitations(static)[0]).max() > 1e-4
-    np.testing.assert_array_equal(knots.excitations, sp.excitations(knots.params)[0])
-    assert free.params is None and knots.name.startswith("hop (x")
+    hop = ref_module._perturbed("hop", sp, engine28, delta, params=static)
+    assert engine28.simulate(hop.excitations[None]).metrics.feasible[0]
+    assert np.abs(hop.params - static).max() > 1e-4 and hop.name.startswith("hop (x")
+    np.testing.assert_array_equal(hop.excitations, sp.excitations(hop.params)[0])
 
 
 def test_a_stalled_replay_stops_the_solve_early():
