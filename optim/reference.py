@@ -578,7 +578,8 @@ class ReferenceSettings:
     cmaes_rollouts: int = 1000
     extra_guesses: int = 5
     """At most this many more guesses (see ``hop_amplitude``), a round of one per worker at a time,
-    while the best replay is unconfirmed: no second guess within ``confirm_tol`` (relative) of it."""
+    while the best replay is unconfirmed: no second independent guess (a hop is not one) within
+    ``confirm_tol`` (relative) of it."""
     confirm_tol: float = 1e-3
     hop_amplitude: float = 0.1
     """(b): confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by
@@ -661,6 +662,8 @@ class Guess:
     excitations: np.ndarray | None = None
     params: np.ndarray | None = None
     cmaes_seed: int | None = None
+    independent: bool = True
+    """False for a hop from another solve: it can refine that solve's optimum but not confirm it."""
 
 
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
@@ -688,7 +691,7 @@ def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine,
     candidates = spline.excitations(knots)
     feasible = engine.simulate(candidates).metrics.feasible
     k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
-    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k])
+    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k], independent=False)
 
 
 def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
@@ -721,6 +724,7 @@ def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarr
 def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
     """One multiple-shooting solve from ``guess``; returns the excitations and the numbers."""
     search = {"search_rollouts": 0, "search_wall_s": 0.0}
+    independent = guess.independent
     if guess.cmaes_seed is not None:
         guess, search = cmaes_guess(task, settings, guess.cmaes_seed, nthread)
     spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
@@ -749,7 +753,7 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         problem.close()
     unclipped, C = chosen["unclipped"], chosen["C"]
     return {
-        "guess": guess.name, "excitations": chosen["excitations"], "params": None if spline is None else C,
+        "guess": guess.name, "independent": independent, "excitations": chosen["excitations"], "params": None if spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
         "stalled": problem.stalled,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
@@ -902,7 +906,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "spread": _spread([r["record"]["objective_mps"] if r["record"]["feasible"] else None for r in runs]),
         "confirmations": _confirmations(runs, settings.confirm_tol),
         "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": len(runs) - len(guesses),
-        "guesses": [{k: r[k] for k in ("guess", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
+        "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
                                        "iterations", "ipopt_status_name", "wall_s", "search_wall_s", "max_defect",
                                        "best_iteration", "stalled", "final_iterate_mps", "final_iterate_violation")}
                     | {"objective_mps": r["record"]["objective_mps"], "feasible": r["record"]["feasible"],
@@ -932,12 +936,13 @@ def _rank(run: dict) -> tuple[bool, float]:
 
 
 def _confirmations(runs: list[dict], tol: float) -> int:
-    """How many solves found the best feasible replay, to ``tol`` relative."""
-    ok = [r["record"]["objective_mps"] for r in runs if _rank(r)[0]]
+    """How many solves from independent guesses (not hops) reached the best feasible replay, to
+    ``tol`` relative: two mean that the best is not one start's accident."""
+    ok = [(r["record"]["objective_mps"], r["independent"]) for r in runs if _rank(r)[0]]
     if not ok:
         return 0
-    best = max(ok)
-    return sum(v >= best - tol * max(abs(best), 1e-12) for v in ok)
+    best = max(v for v, _ in ok)
+    return sum(v >= best - tol * max(abs(best), 1e-12) for v, independent in ok if independent)
 
 
 def _replay_error(run: dict) -> float:

@@ -113,13 +113,13 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     assert names[0] == "static" and names[1].startswith("hop-1 of static (x")
     assert names[2:] in ([], ["cmaes-0"])
     assert 1 <= extra["extra_guesses_run"] == len(names) - 1 <= 2
-    ok = [g["objective_mps"] for g in extra["guesses"] if g["feasible"]]
-    best = max(ok)
-    close = sum(v >= best - settings.confirm_tol * best for v in ok)
+    assert [g["independent"] for g in extra["guesses"]] == [not n.startswith("hop-") for n in names]
+    ok = [(g["objective_mps"], g["independent"]) for g in extra["guesses"] if g["feasible"]]
+    best = max(v for v, _ in ok)
+    close = sum(v >= best - settings.confirm_tol * best for v, independent in ok if independent)
     assert extra["confirmations"] == close and extra["confirmed"] == (close >= 2)
-    assert extra["confirmed"] or extra["extra_guesses_run"] == 2  # it stops at the first confirmation
-    if extra["extra_guesses_run"] == 2:
-        assert sum(v >= best - settings.confirm_tol * best for v in ok[:2]) < 2
+    # A hop cannot confirm: after static and hop-1 only a CMA-ES seed can; it stops once confirmed.
+    assert extra["extra_guesses_run"] == 2 and not (extra["confirmed"] and names[2:] == [])
 
 
 def test_a_hop_perturbs_the_knots_and_stays_feasible(arm28, engine28):
