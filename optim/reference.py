@@ -679,19 +679,19 @@ def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: Rol
     rng = np.random.default_rng(settings.seed)
     for i in range(1, settings.n_guesses - n_cmaes):
         delta = rng.uniform(-settings.guess_amplitude, settings.guess_amplitude, static.size)
-        guesses.append(_perturbed(f"random-{i}", spline, engine, delta, params=static))
+        guesses.append(_perturbed(f"random-{i}", spline, engine, delta, static, independent=True))
     return guesses
 
 
 def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine, delta: np.ndarray,
-               params: np.ndarray) -> Guess:
+               params: np.ndarray, independent: bool) -> Guess:
     """Knots ``params`` + s delta with s = 1, 1/2, ... 1/32, the first whose toss is feasible (else the smallest)."""
     shrink = 0.5 ** np.arange(6)
     knots = np.clip(params + shrink[:, None] * delta, *spline.bounds)
     candidates = spline.excitations(knots)
     feasible = engine.simulate(candidates).metrics.feasible
     k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
-    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k], independent=False)
+    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k], independent=independent)
 
 
 def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
@@ -878,7 +878,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                     hops += 1
                     delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
                     batch.append(_perturbed(f"hop-{hops} of {best['guess'].split(' (x')[0]}", spline, engine, delta,
-                                            params=best["params"]))
+                                            best["params"], independent=False))
                 else:
                     batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
                     seed += 1

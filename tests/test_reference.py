@@ -122,14 +122,20 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     assert extra["extra_guesses_run"] == 2 and not (extra["confirmed"] and names[2:] == [])
 
 
+def test_the_initial_guesses_are_independent_starts(arm28, engine28):
+    guesses = ref_module.initial_guesses(arm28, ReferenceSettings(), engine28)
+    assert [g.name.split(" (x")[0] for g in guesses] == ["static", "cmaes-0", "cmaes-1", "random-1", "random-2"]
+    assert all(g.independent for g in guesses) and [g.cmaes_seed for g in guesses[1:3]] == [0, 1]
+
+
 def test_a_hop_perturbs_the_knots_and_stays_feasible(arm28, engine28):
     """A hop moves the knots, shrunk until the toss is feasible."""
     sp = SplineParameterization(arm28)
     static = sp.static_params()
     delta = np.random.default_rng(0).uniform(0.0, 0.1, sp.n_params)  # co-contraction: the elbow stays off its stop
-    hop = ref_module._perturbed("hop", sp, engine28, delta, params=static)
+    hop = ref_module._perturbed("hop", sp, engine28, delta, static, independent=False)
     assert engine28.simulate(hop.excitations[None]).metrics.feasible[0]
-    assert np.abs(hop.params - static).max() > 1e-4 and hop.name.startswith("hop (x")
+    assert np.abs(hop.params - static).max() > 1e-4 and hop.name.startswith("hop (x") and not hop.independent
     np.testing.assert_array_equal(hop.excitations, sp.excitations(hop.params)[0])
 
 
