@@ -23,13 +23,11 @@ Per condition, in ``DIR/<condition>/``:
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.optimize_cli``),
   its own run folder (checkpoint, history, convergence plot).
 
-Budgets: the reference with ``optim.reference``'s defaults (5 guesses of up to 500 IPOPT iterations,
-one core each; about 5 to 8 min a condition on 2 cores) and CMA-ES 3,000 rollouts; ``--quick``: 2
-guesses of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500 rollouts. Measured
-with 2 guesses on this 2-core machine: 150 iterations left both guesses without a feasible toss that
-replays (the static start, 0 m/s, was returned; Earth); 300 iterations gave 7.35, 7.59 and 7.67 m/s on
-Earth, Mars and the Moon (3 to 4 min each, loaded machine) but again only the static start
-weightless; 500 iterations gave 7.79 m/s weightless (7 min). The defaults gave 7.353 m/s on Earth.
+Budgets: the reference with ``optim.reference``'s defaults (5 guesses, confirming rounds; about
+2 min a condition on 2 cores) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one
+and one CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
+rollouts, about 1 min a condition. Measured on this machine (2026-12-13, gravity 9.81, 3.71, 1.62,
+0): the defaults 7.354, 7.593, 7.671 and 7.734 m/s, --quick the same to 0.002 m/s.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
