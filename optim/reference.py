@@ -1052,7 +1052,7 @@ def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = N
         e = ref.result.extra
         return {"wall_s": ref.result.wall_s, "objective_mps": ref.result.objective_mps,
                 "feasible": ref.result.feasible, "replay_relative_error": e["replay"]["relative_error"],
-                "iterations_best": e["iterations"], "guesses": len(e["guesses"]),
+                "iterations_best": e["iterations"], "guesses": len(e["guesses"]), "confirmed": e["confirmed"],
                 "per_guess_wall_s": [g["wall_s"] for g in e["guesses"]], "spread": e["spread"]}
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None

@@ -308,7 +308,7 @@ def test_bench_reference_reports_both_times():
     out = bench_reference("arm28", ReferenceSettings(n_guesses=2))
     for key in ("spline_b", "free_a"):
         assert out[key]["wall_s"] > 0 and out[key]["feasible"]
-        assert out[key]["replay_relative_error"] < REPLAY_TOL
+        assert out[key]["replay_relative_error"] < REPLAY_TOL and isinstance(out[key]["confirmed"], bool)
 
 
 def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
