@@ -110,7 +110,7 @@ class TransitionDerivatives:
 
         task = spline.task
         self.spline = spline
-        self.segments = Segments(task, block=task.n_controls, nthread=1)
+        self.segments = Segments(task, block=task.n_controls, nthread=1, centered=True)
         self.endpoint = Endpoint(task)
         nm, n_free = task.n_muscles, spline.n_knots - 1
         # dU[t, m] / dK[m' n_free + i] = W[t, 1 + i] if m == m' (the unclipped spline), rows (t, m) row-major

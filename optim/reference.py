@@ -73,6 +73,7 @@ from mujoco import rollout as mj_rollout
 from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask, TossTask
 from optim.collocation import coo_sum_index
+from optim.derivatives import DIFFERENCES
 from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
@@ -81,7 +82,6 @@ VERSION = 4
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
-DIFFERENCES = ("forward", "central")
 TRANSITION_EPS = {"forward": 1e-7, "central": 1e-6}
 """Steps of the transition differences; measured against central differences of the segment map
 (50-ms toss): forward 1e-6: 2e-5 relative, 1e-7: 2e-6, 1e-8: 5e-7 (rounding takes over); central 1e-6: 3e-9."""
@@ -566,8 +566,9 @@ class ReferenceSettings:
     """Control intervals per shooting segment (nodes every ``block`` x 10 ms)."""
     hessian: str = "block-bfgs"
     differences: str = "forward"
-    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 from 5
-    guesses: 4 of 5 at 7.350-7.354 m/s, central 1 of 5, the others at 7.244)."""
+    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b) from
+    the static guess and four random ones, step 1e-6, 500 iterations without the stall stop: forward
+    4 of 5 at 7.350-7.354 m/s, central 2 of 5, the others at 7.244)."""
     stall_iterations: int = 30
     stall_tol: float = 1e-4
     """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``)."""
@@ -668,9 +669,9 @@ class Guess:
 
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
     """Static excitations, CMA-ES searches, then random spline perturbations kept within the
-    joint ranges. The searches matter where the optima are many: Arm26 (b), IPOPT from the static
-    guess and four near-static perturbations 1.91-2.31 m/s, from 1000-rollout CMA-ES tosses of
-    seeds 0-2 1.84, 3.09 and 1.85; Arm28 (b) 7.351 from both CMA-ES seeds tried."""
+    joint ranges (amplitude 0.3 shrinks to 0.009 on Arm28: near-static starts). The searches start
+    elsewhere: Arm28 (b), both seeds end at 7.351 m/s; Arm26 (a), of eleven guesses only CMA-ES
+    seed 5 and the warm start from (b) leave the 1.07 m/s optimum (5.10 m/s)."""
     spline = SplineParameterization(task, settings.n_knots)
     static = spline.static_params()
     guesses = [Guess("static", spline.excitations(static)[0], static)]
@@ -706,12 +707,10 @@ def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthr
         run = run_population(optimizer, problem, settings.cmaes_rollouts, progress=False)
         best = problem.best_feasible
         params = np.asarray(best[1] if best is not None else optimizer.final_point(), float)
-        stats = {"search_rollouts": problem.n_rollouts, "search_wall_s": run.wall_s,
-                 "search_feasible": problem.best_feasible is not None}
+        guess = Guess(f"cmaes-{seed}", problem.spline.excitations(params)[0], params)
     finally:
         problem.engine.close()
-    spline = SplineParameterization(task, settings.n_knots)
-    return Guess(f"cmaes-{seed}", spline.excitations(params)[0], params), stats
+    return guess, {"search_rollouts": problem.n_rollouts, "search_wall_s": run.wall_s}
 
 
 def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarray:
