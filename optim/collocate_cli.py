@@ -174,7 +174,8 @@ def register(subparsers) -> None:
     parser.add_argument("model", metavar="{" + ",".join(MODELS) + "}", help="what to solve")
     parser.add_argument("--duration", type=float, default=None, help="movement time T (s); default 1 (arm: 2)")
     parser.add_argument("--nodes", type=int, default=None,
-                        help="collocation nodes N; default 100 (arm: shooting nodes, default 201, one per 10 ms)")
+                        help="collocation nodes N; default 100 (arm: shooting nodes, default 51, one per 40 ms; "
+                             "the excitations change every 10 ms whatever N is)")
     parser.add_argument("--scheme", choices=SCHEME_CHOICES, default=None,
                         help="report: the report's three-point formulation (default; arm: multiple-shooting)")
     parser.add_argument("--derivatives", choices=DERIVATIVE_CHOICES, default=None,

@@ -8,8 +8,10 @@ own objective, so the transition is the simulator's own (a collocation solution 
 continuous dynamics does not survive an open-loop replay of this unstable arm).
 
 Multiple shooting. Nodes s_k = (qpos, qvel, act) at t_k = k L dt_c, k = 0 .. N (N = n_controls / L,
-s_0 the task's static start, fixed); controls U (n_controls x n_muscles). Segment k is L control
-intervals of MuJoCo steps (10 per interval: the engine's dynamics exactly):
+s_0 the task's static start, fixed; L = ``block``, 4 by default: 40-ms shots, each of them the
+simulator's own steps, so the 10-ms excitations and the 10-ms activation time constant are
+resolved whatever L is); controls U (n_controls x n_muscles). Segment k is L control intervals
+of MuJoCo steps (10 per interval: the engine's dynamics exactly):
 
     (F_k(s_k, U_k) - s_{k+1}) / state_scale = 0      defects
     lo + margin <= q(t) <= hi - margin               every physics step inside a segment
@@ -78,7 +80,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 4
+VERSION = 5
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -239,7 +241,7 @@ class MultipleShooting:
     Free vector (scaled): z = [s_1 .. s_N (row-major), C] / scale, where C is the excitations U
     (n_controls x n_muscles, row-major) or, with a spline, its free knots K (its layout). Segment
     k's local variables are [s_k, U_k (its L intervals)] or [s_k, K]: with a spline every segment
-    shares K, so each iteration's 200 block updates all refine the curvature in K.
+    shares K, so each iteration's N block updates all refine the curvature in K.
     Constraints: [defects (N nx), inner angles (N (L n_substeps - 1) nq), hand x at T].
     """
 
@@ -421,7 +423,7 @@ class MultipleShooting:
         within ``stall_tol`` (relative) of it for ``stall_iterations``. IPOPT's own tests seldom
         pass here: on the kinks of the clip and of the activation clamp the iterates chatter
         (defects 1e-14, then 1e-4) and the dual infeasibility stalls near 1e-2, for hundreds of
-        iterations that no longer change the trajectory (measured on Arm28: the best replay was
+        iterations that no longer change the trajectory (measured on Arm28, block 1: the best replay was
         final to 1e-4 by iteration 200 to 330 of 500)."""
         method = -self.objective(z) / self.objective_scale
         if self.violation(z) <= ITERATE_TOL:
@@ -562,11 +564,20 @@ class ReferenceSettings:
     spline: bool = False
     """False: reference (a), free excitations; True: reference (b), the spline's knots."""
     n_knots: int = 5
-    block: int = 1
-    """Control intervals per shooting segment (nodes every ``block`` x 10 ms)."""
+    block: int = 4
+    """Control intervals per shooting segment (nodes every ``block`` x 10 ms; the excitations still
+    change every 10 ms and the joint ranges hold at every physics step). Which optimum a solve
+    finds depends on it. Measured 2026-12-14, five guesses each, 2 cores, (b): Arm28 block 1
+    7.351 m/s in 112 s, block 4 7.372 in 98 s (4 of 5 guesses within 0.1%), block 8 7.378 but two
+    of five guesses failed (80 ms of the unstable arm is too long a shot); Arm26 block 1 2.210,
+    block 4 3.128. (a): Arm28 block 1 8.107 in 194 s (confirmed), block 4 8.129 in 122 s
+    (confirmed), guesses alternating 1 and 4: 8.129 unconfirmed in 301 s; but Arm26 block 1 5.099
+    (one guess of eleven), block 4 1.777 before solves kept their start (seven of eleven solves hit
+    500 iterations). Fewer nodes cost the same transition derivatives (one call per physics step)
+    and a smaller KKT system."""
     hessian: str = "block-bfgs"
     differences: str = "forward"
-    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b) from
+    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b), block 1, from
     the static guess and four random ones, step 1e-6, 500 iterations without the stall stop: forward
     4 of 5 at 7.350-7.354 m/s, central 2 of 5, the others at 7.244)."""
     stall_iterations: int = 30
@@ -585,7 +596,7 @@ class ReferenceSettings:
     hop_amplitude: float = 0.1
     """(b): confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by
     halves until the toss is feasible) with a new CMA-ES seed: the hop tells a solve stopped short
-    from a local optimum (Arm26: four hops from a 2.258 m/s best gave 2.255 to 2.279), the seed
+    from a local optimum (Arm26, block 1: four hops from a 2.258 m/s best gave 2.255 to 2.279), the seed
     looks for other optima. (a) takes seeds only: the free optimum sits on a knife edge, and on
     Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
     seed: int = 0
@@ -632,12 +643,13 @@ class ReferenceSettings:
         return replace(self, spline=True, n_guesses=self.warm_guesses or self.n_guesses, warm_guesses=None)
 
     def ipopt_options(self) -> dict:
-        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each, central
+        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each, block 1, central
         transition differences):
 
         - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
         - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
-          barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04);
+          barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04); again with block 4 and forward
+          differences (2026-12-14, (b) static guess): 1e-5: 7.372, 1e-4: 7.074, 1e-3: 7.233;
         - tight defects (the unstable arm amplifies them in the replay);
         - 'acceptable' once the objective has stalled (relative 1e-6) for 10 iterations with the
           defects below 1e-8 and the complementarity below 1e-4: the dual infeasibility stalls
@@ -665,13 +677,16 @@ class Guess:
     cmaes_seed: int | None = None
     independent: bool = True
     """False for a hop from another solve: it can refine that solve's optimum but not confirm it."""
+    origin: str | None = None
+    """A hop's independent ancestor (the guess whose solve it, or the hop it hops from, refined)."""
 
 
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
     """Static excitations, CMA-ES searches, then random spline perturbations kept within the
     joint ranges (amplitude 0.3 shrinks to 0.009 on Arm28: near-static starts). The searches start
-    elsewhere: Arm28 (b), both seeds end at 7.351 m/s; Arm26 (a), of eleven guesses only CMA-ES
-    seed 5 and the warm start from (b) leave the 1.07 m/s optimum (5.10 m/s)."""
+    elsewhere: Arm28 (b) (block 4), both seeds end within 0.1% of the static guess's 7.372 m/s;
+    Arm26 (a) (block 1), of eleven guesses only CMA-ES seed 5 and the warm start from (b) left the
+    1.07 m/s optimum (5.10 m/s)."""
     spline = SplineParameterization(task, settings.n_knots)
     static = spline.static_params()
     guesses = [Guess("static", spline.excitations(static)[0], static)]
@@ -685,14 +700,14 @@ def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: Rol
 
 
 def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine, delta: np.ndarray,
-               params: np.ndarray, independent: bool) -> Guess:
+               params: np.ndarray, independent: bool, origin: str | None = None) -> Guess:
     """Knots ``params`` + s delta with s = 1, 1/2, ... 1/32, the first whose toss is feasible (else the smallest)."""
     shrink = 0.5 ** np.arange(6)
     knots = np.clip(params + shrink[:, None] * delta, *spline.bounds)
     candidates = spline.excitations(knots)
     feasible = engine.simulate(candidates).metrics.feasible
     k = int(np.argmax(feasible)) if feasible.any() else shrink.size - 1
-    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k], independent=independent)
+    return Guess(f"{name} (x{shrink[k]:g})", candidates[k], knots[k], independent=independent, origin=origin)
 
 
 def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
@@ -723,7 +738,7 @@ def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarr
 def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
     """One multiple-shooting solve from ``guess``; returns the excitations and the numbers."""
     search = {"search_rollouts": 0, "search_wall_s": 0.0}
-    independent = guess.independent
+    independent, origin = guess.independent, guess.origin or guess.name
     if guess.cmaes_seed is not None:
         guess, search = cmaes_guess(task, settings, guess.cmaes_seed, nthread)
     spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
@@ -736,14 +751,17 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         if spline is not None and params is None:
             params = spline.fit(guess.excitations)
         excitations = spline.excitations(params)[0] if spline is not None else guess.excitations
-        start = problem.engine.simulate(excitations[None]).metrics.record(0)
         S = _node_states(problem, excitations)
-        problem.n_replays += 2
+        problem.n_replays += 1
         z0 = np.clip(problem.pack(S, excitations, params), lb, ub)
+        # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
+        # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
+        initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
+        start = initial["record"]
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
         final_violation = problem.violation(result.x)
         final_mps = -result.objective / problem.objective_scale
-        candidates = [] if problem.best is None else [problem.best]
+        candidates = [initial] if problem.best is None else [initial, problem.best]
         if final_violation <= ITERATE_TOL or not candidates:
             candidates.append(problem.replay(result.x, final_mps) | {"iteration": result.n_iter})
         chosen = max(candidates, key=_rank)  # judged by their replays, like the guesses
@@ -752,7 +770,7 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         problem.close()
     unclipped, C = chosen["unclipped"], chosen["C"]
     return {
-        "guess": guess.name, "independent": independent, "excitations": chosen["excitations"], "params": None if spline is None else C,
+        "guess": guess.name, "independent": independent, "origin": origin, "excitations": chosen["excitations"], "params": None if spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
         "stalled": problem.stalled,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
@@ -876,8 +894,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                 if settings.spline and (len(runs) + len(batch) - len(guesses)) % 2 == 0 and _rank(best)[0]:
                     hops += 1
                     delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
-                    batch.append(_perturbed(f"hop-{hops} of {best['guess'].split(' (x')[0]}", spline, engine, delta,
-                                            best["params"], independent=False))
+                    batch.append(_perturbed(f"hop-{hops} of {best['origin']}", spline, engine, delta,
+                                            best["params"], independent=False, origin=best["origin"]))
                 else:
                     batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
                     seed += 1

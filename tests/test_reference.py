@@ -151,6 +151,18 @@ def test_a_stalled_replay_stops_the_solve_early():
     assert short_window["record"]["objective_mps"] <= full["record"]["objective_mps"] * (1 + 1e-2)
 
 
+def test_a_solve_never_ends_below_its_feasible_start(short):
+    """Started at the reference (b) and cut off after one iteration (IPOPT first pushes the knots
+    off their bounds), the solve returns its start, not a worse iterate."""
+    _, spline, _ = short
+    task = SHORT.compile()
+    run = ref_module.solve_guess(task, replace(FAST, spline=True, max_iter=1),
+                                 ref_module.Guess("reference (b)", params=spline.params), nthread=1)
+    assert run["guess_feasible"] and run["guess_mps"] == spline.result.objective_mps
+    assert run["record"]["feasible"] and run["record"]["objective_mps"] >= spline.result.objective_mps
+    assert run["best_iteration"] == 0 or run["record"]["objective_mps"] > spline.result.objective_mps
+
+
 def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch):
     cache, spline, free = short
 
@@ -223,7 +235,7 @@ def test_command_rejects_bad_arm_options(tmp_path, capsys):
     {"hessian": "newton"}, {"n_guesses": 0}, {"block": 7}, {"n_knots": 1}, {"max_iter": 0},
     {"tol": 0.0}, {"margin": -1.0}, {"guess_amplitude": float("nan")}, {"n_guesses": 2.5},
     {"differences": "backward"}, {"cmaes_guesses": -1}, {"cmaes_rollouts": 0}, {"stall_iterations": 0},
-    {"stall_tol": float("nan")},
+    {"stall_tol": float("nan")}, {"block": 0}, {"block": True},
 ])
 def test_bad_settings_raise(bad, tmp_path):
     with pytest.raises(ValueError):
