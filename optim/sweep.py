@@ -26,8 +26,8 @@ Per condition, in ``DIR/<condition>/``:
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses, confirming rounds; about
 2 min a condition on 2 cores) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one
 and one CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
-rollouts, about 1 min a condition. Measured on this machine (2026-12-13, gravity 9.81, 3.71, 1.62,
-0): the defaults 7.354, 7.593, 7.671 and 7.734 m/s, --quick the same to 0.002 m/s.
+rollouts, about 1 min a condition. Measured on this machine (2026-12-14, gravity 9.81, 3.71, 1.62,
+0, 40-ms shooting nodes): the defaults 7.372, 7.613, 7.691 and 7.754 m/s, --quick the same to 0.002 m/s.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
@@ -51,6 +51,7 @@ import numpy as np
 
 from envs.mjcf import LOAD_KINDS, HandLoad
 from envs.models import MODELS
+from envs.plotting import pyplot
 
 EARTH = 9.80665
 DEFAULT_GRAVITIES = "9.81,3.71,1.62,0"
@@ -345,8 +346,6 @@ def write_tables(out: Path, rows: list[dict]) -> None:
 
 def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     """The per-condition trajectories overlaid (reference solid, CMA-ES dashed); returns the file names."""
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     def lines(ax, series):
