@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.plotting import pyplot
+
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
 SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
 LEARNED = ("ppo", "sac")
@@ -381,8 +383,6 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
 
 # ---- plots -------------------------------------------------------------------------------------
 def _save(fig, path: Path, dpi: int) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
@@ -395,8 +395,6 @@ def _colours(methods) -> dict:
 
 
 def plot_convergence_all(path: Path, runs: list[MethodRun], model: str) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
     colours = _colours({r.method for r in runs})
     fig, ax = plt.subplots(figsize=(8, 4.8))
@@ -419,8 +417,6 @@ def plot_convergence_all(path: Path, runs: list[MethodRun], model: str) -> Path:
 
 
 def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
     colours = _colours({r.method for r in runs})
     fig, axes = plt.subplots(1, len(task.coordinates) + 1, figsize=(5 * (len(task.coordinates) + 1), 4))
@@ -443,8 +439,6 @@ def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
 
 
 def plot_excitations(path: Path, runs: list[MethodRun], task) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
     colours = _colours({r.method for r in runs})
     n = task.n_muscles

@@ -56,6 +56,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from envs.plotting import pyplot
+
 if typing.TYPE_CHECKING:
     from optim.record import RunResult
 
@@ -397,8 +399,6 @@ def read_curve(path: Path) -> list[dict]:
 
 
 def plot_curve(path: Path, rows: list[dict], title: str, reference_mps: float | None = None) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     steps = np.array([r["timesteps"] for r in rows], dtype=float)

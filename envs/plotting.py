@@ -1,7 +1,7 @@
 """Headless matplotlib for every figure predkin writes.
 
-Imported inside the plotting functions, so that the command line and the environments start
-without matplotlib.
+matplotlib is imported when :func:`pyplot` is first called, so that the command line and the
+environments start without it.
 """
 
 

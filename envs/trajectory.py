@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.plotting import pyplot
 from envs.rollout import Rollouts
 from envs.task import CompiledTask
 
@@ -84,8 +85,6 @@ def write_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str 
 
 def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str = "trajectory", i: int = 0,
                     title: str | None = None) -> dict[str, Path]:
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     out, t = Path(out_dir), rollouts.times

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.models import MODELS
+from envs.plotting import pyplot
 
 DEFAULT_CASES = ("static", "const:0.05", "const:0.2", "const:0.5", "ramp:0.3", "ramp:0.8",
                  "random:0", "random:1", "random:2")
@@ -261,8 +262,6 @@ def force_length_check(task) -> dict:
 
 def plot_case(task, case: str, mj, os_run, out_dir: Path) -> list[Path]:
     """Figures like the report's 3 to 5: joints, activations, muscle lengths; OpenSim vs MuJoCo."""
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     t, stem = mj.times, f"{task.task.model}_{case.replace(':', '_')}"

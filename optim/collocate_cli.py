@@ -24,6 +24,8 @@ from typing import Callable
 
 import numpy as np
 
+from envs.plotting import pyplot
+
 SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson", "multiple-shooting")
 DERIVATIVE_CHOICES = ("analytic", "numeric", "both")
 
@@ -39,8 +41,6 @@ def _trajectory_record(model: str, run) -> dict:
 
 
 def _plot_pendulum(runs, path: Path, title: str) -> None:
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     fig, (ax_angle, ax_torque) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 6.0))

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.plotting import pyplot
+
 INTEGRATORS = ("Euler", "implicitfast", "RK4")
 TIMESTEPS = (0.001, 0.0005)
 STEPS_H = np.logspace(-10, -1, 19)
@@ -118,8 +120,6 @@ def fd_study(out, params=None, muscle: str = "TRIlong", knot: int = 3, span: flo
 
 
 def _plot(out: Path, summary: dict, sweep: np.ndarray, zoom: np.ndarray):
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     what = f"{summary['muscle']} knot {summary['knot']} (t = {summary['knot_time_s']:g} s)"

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from envs.plotting import pyplot
 from optim.ipopt import solve_ipopt
 from optim.problem import RolloutFailed, ShootingProblem
 
@@ -222,8 +223,6 @@ def call_order_summary(call_log: list[tuple[str, int]], head: int = 60) -> dict:
 
 def plot_call_order(path, call_log: list[tuple[str, int]], title: str):
     """Figure 8: which callback was called at each call, against the id of its parameter vector."""
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     names = ("objective", "constraints", "gradient", "jacobian")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.plotting import pyplot
 from envs.records import machine_info, write_json
 from envs.rollout import Rollouts
 from envs.task import CompiledTask
@@ -69,8 +70,6 @@ def write_history(path, history) -> Path:
 
 
 def plot_convergence(path, history, title: str) -> Path:
-    from envs.plotting import pyplot
-
     plt = pyplot()
 
     rows = np.asarray(history, dtype=float).reshape(-1, 3)

@@ -22,6 +22,7 @@ from typing import Callable
 
 import numpy as np
 
+from envs.plotting import pyplot
 from optim.static import CRITERIA, LEG, StaticModel, StaticResult, holmberg_factor, solve_static
 
 P_VALUES = (2.0, 3.0, *np.geomspace(5.0, 50.0, 5).tolist())
@@ -275,8 +276,6 @@ def plot_cases(out: Path, model: StaticModel, study: Study) -> list[str]:
     minmax levels dashed), and the lowest-norm polynomial solution per p against minmax.
     Returns the file names written."""
     from matplotlib.ticker import NullFormatter
-
-    from envs.plotting import pyplot
 
     plt = pyplot()
 
