@@ -14,12 +14,16 @@ resolved whatever L is); controls U (n_controls x n_muscles). Segment k is L con
 of MuJoCo steps (10 per interval: the engine's dynamics exactly):
 
     (F_k(s_k, U_k) - s_{k+1}) / state_scale = 0      defects
-    lo + margin <= q(t) <= hi - margin               every physics step inside a segment
+    KSmax_k(q) <= hi - margin, KSmin_k(q) >= lo + margin   the physics steps inside segment k
                                                      (at the nodes: bounds of s_k)
     hand_x(s_N) - anterior_limit >= margin           (m)
     minimise  -objective_scale * v_hand,y(s_N)       (m/s)
 
 ``margin`` (1e-6 rad or m) keeps the replay strictly feasible despite the solver's tolerances.
+KSmax and KSmin are Kreisselmeier-Steinhauser smooth bounds of each coordinate over a segment's
+inner steps, conservative by construction (``MultipleShooting._path``): every step stays in range
+with two rows per coordinate and segment instead of one per step (in the first ``START_WINDOW_S``,
+and with ``path_sharpness=None`` everywhere, every step is its own row).
 Spline (b): the free knots K (within the spline's bounds) replace U as variables and
 U = clip(W K + W_0 a_0, 0, 1) feeds every segment, exactly as in the shooting methods: MuJoCo
 clamps the excitations to their range and its transition derivatives are zero there, which is
@@ -80,7 +84,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 5
+VERSION = 6
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -92,11 +96,22 @@ ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
+PATH_SHARPNESS = 1e4
+"""rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
+(``MultipleShooting._path``); None: one constraint row per step. Measured 2026-12-14 on Arm28 (b),
+five guesses, 2 cores: one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.406 (5 of 5)
+in 77 s; Moon 7.691 against 7.719."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 BEATEN_TOL = 1e-3
 """Relative margin by which a feasible toss of the same spline space must beat reference (b) to
 show that the reference solve missed its optimum (below it: solver tolerances)."""
+
+
+def _check_sharpness(value) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                              or not (np.isfinite(value) and value > 0)):
+        raise ValueError(f"path_sharpness must be None or a positive number, got {value!r}")
 
 
 # ---- the simulator over shooting segments ----------------------------------------------------
@@ -140,15 +155,23 @@ class Segments:
         self.steps_run += start.shape[0] * self.n_steps
         return state
 
-    def run(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate B segments from states x (B, nx) with excitations u (B, L, n_muscles): the end
-        states (B, nx) and the angles at the physics steps strictly inside (B, L n_substeps - 1, nq)."""
-        state = self._rollout(self.full_state(x), self._controls(u))
+    def simulate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """B segments from states x (B, nx) with excitations u (B, L, n_muscles): the full-physics
+        states after every physics step (B, L n_substeps, nstate)."""
+        return self._rollout(self.full_state(x), self._controls(u))
+
+    def outputs(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The end states (B, nx) and the angles at the physics steps strictly inside (B, L n_substeps - 1, nq)."""
         return state[:, -1, self.state_index], state[:, :-1, self._qpos]
 
-    def linearize(self, x: np.ndarray, u: np.ndarray):
+    def run(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`outputs` of :meth:`simulate`."""
+        return self.outputs(self.simulate(x, u))
+
+    def linearize(self, x: np.ndarray, u: np.ndarray, state: np.ndarray | None = None):
         """:meth:`run` and the Jacobians of its outputs with respect to (x, u): ``d_end`` (B, nx,
-        nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles).
+        nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles). ``state``:
+        :meth:`simulate` of (x, u), if the caller has it.
 
         ``mjd_transitionFD`` (forward, or central if ``centered``) at every physics step of the
         nominal segments, chained: D_{t+1} = A_t D_t + B_t E_t, D_0 = [I 0], where E_t puts the
@@ -158,7 +181,7 @@ class Segments:
             raise ValueError("transition derivatives need nq == nv (hinge and slide joints only)")
         nm, batch = self.task.n_muscles, x.shape[0]
         start, ctrl = self.full_state(x), self._controls(u)
-        state = self._rollout(start, ctrl)
+        state = self._rollout(start, ctrl) if state is None else state
         before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
         m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
         A = np.empty((batch, self.n_steps, self.nx, self.nx))
@@ -173,7 +196,7 @@ class Segments:
         D[:, :, : self.nx] = np.eye(self.nx)
         inner = np.empty((batch, self.n_steps - 1, self.nq, D.shape[2]))
         for t in range(self.n_steps):
-            D = np.einsum("bij,bjk->bik", A[:, t], D)
+            D = A[:, t] @ D
             col = self.nx + (t // self.task.n_substeps) * nm
             D[:, :, col: col + nm] += B[:, t, :, :nm]
             if t < self.n_steps - 1:
@@ -248,7 +271,7 @@ class MultipleShooting:
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
                  hessian: str = "block-bfgs", margin: float = 1e-6, scales: ShootingScales = ShootingScales(),
                  nthread: int | None = None, differences: str = "forward", stall_iterations: int = 30,
-                 stall_tol: float = 1e-4):
+                 stall_tol: float = 1e-4, path_sharpness: float | None = PATH_SHARPNESS):
         if hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
         if differences not in DIFFERENCES:
@@ -257,6 +280,7 @@ class MultipleShooting:
             raise ValueError("the spline parameterization belongs to another compiled task")
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be >= 0, got {margin}")
+        _check_sharpness(path_sharpness)
         self.task, self.spline, self.hessian_mode, self.margin = task, spline, hessian, float(margin)
         self.seg, self.end = Segments(task, block, nthread, differences == "central"), Endpoint(task)
         self.engine = RolloutEngine(task, nthread=1)
@@ -264,6 +288,15 @@ class MultipleShooting:
         self.L, self.nm, self.nx, self.nq, self.nv = L, nm, seg.nx, seg.nq, seg.nv
         self.N = N = task.n_controls // L
         self.n_sub = seg.n_steps - 1
+        self.path_sharpness = path_sharpness
+        self.n_window = min(N, int(np.ceil(START_WINDOW_S / (L * task.task.control_dt))))
+        # Segments whose inner steps are each a constraint: the start window (a bound held exactly
+        # cannot be aggregated conservatively), or all of them without aggregation.
+        self.n_exact = N if path_sharpness is None else self.n_window
+        self.n_path_seg = (2 + self.n_sub) * self.nq
+        exact = np.arange(N)[:, None] < self.n_exact
+        self._path_keep = np.hstack([np.broadcast_to(~exact & (self.n_sub > 0), (N, 2 * self.nq)),
+                                     np.broadcast_to(exact, (N, self.n_sub * self.nq))])
         if spline is None:
             self.nc, self.nc_seg, c_scale = task.n_controls * nm, L * nm, scales.control
         else:
@@ -284,7 +317,7 @@ class MultipleShooting:
         self.scale = np.concatenate([np.tile(self.x_scale, N), np.full(self.nc, c_scale)])
         self.objective_scale = scales.objective
         self.x0 = task.initial_state[seg.state_index]
-        self.n_def, self.n_path = N * self.nx, N * self.n_sub * self.nq
+        self.n_def, self.n_path = N * self.nx, int(self._path_keep.sum())
         self.row_end = self.n_def + self.n_path
         self.m = self.row_end + 1
         self._end_cols = (N - 1) * self.nx + np.arange(self.nq + self.nv)
@@ -344,20 +377,22 @@ class MultipleShooting:
         x_lo = np.concatenate([q_lo, np.full(seg.nv, -np.inf), np.zeros(seg.na)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv, np.inf), np.ones(seg.na)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
-        node_lo, node_hi = np.tile(x_lo, (self.N, 1)), np.tile(x_hi, (self.N, 1))
-        inner_lo, inner_hi = np.tile(q_lo, (self.N * self.n_sub, 1)), np.tile(q_hi, (self.N * self.n_sub, 1))
+        N, nq, inf = self.N, seg.nq, np.full(seg.nq, np.inf)
+        node_lo, node_hi = np.tile(x_lo, (N, 1)), np.tile(x_hi, (N, 1))
+        # Path rows of a segment: smooth max <= hi, smooth min >= lo, then every inner step.
+        path_lo = np.tile(np.concatenate([-inf, q_lo, np.tile(q_lo, self.n_sub)]), (N, 1))
+        path_hi = np.tile(np.concatenate([q_hi, inf, np.tile(q_hi, self.n_sub)]), (N, 1))
         # A start on a bound (Arm26's elbow rests at 0, its hyperextension limit) cannot leave it by the
         # margin while the activations build up, whatever the controls: there the bound itself applies.
-        q0 = self.x0[: seg.nq]
-        nodes = int(np.ceil(START_WINDOW_S / (self.L * t.task.control_dt)))
-        node_lo[:nodes, : seg.nq] = np.where(q0 < q_lo, q_lo - mg, q_lo)
-        node_hi[:nodes, : seg.nq] = np.where(q0 > q_hi, q_hi + mg, q_hi)
-        inner_lo[: nodes * self.n_sub] = node_lo[0, : seg.nq]
-        inner_hi[: nodes * self.n_sub] = node_hi[0, : seg.nq]
+        q0, nodes = self.x0[:nq], self.n_window
+        node_lo[:nodes, :nq] = np.where(q0 < q_lo, q_lo - mg, q_lo)
+        node_hi[:nodes, :nq] = np.where(q0 > q_hi, q_hi + mg, q_hi)
+        path_lo[:nodes, 2 * nq:] = np.tile(node_lo[0, :nq], self.n_sub)
+        path_hi[:nodes, 2 * nq:] = np.tile(node_hi[0, :nq], self.n_sub)
         lb = np.concatenate([node_lo.ravel(), c_lo])
         ub = np.concatenate([node_hi.ravel(), c_hi])
-        cl = np.concatenate([np.zeros(self.n_def), inner_lo.ravel(), [t.task.anterior_limit + mg]])
-        cu = np.concatenate([np.zeros(self.n_def), inner_hi.ravel(), [np.inf]])
+        cl = np.concatenate([np.zeros(self.n_def), path_lo[self._path_keep], [t.task.anterior_limit + mg]])
+        cu = np.concatenate([np.zeros(self.n_def), path_hi[self._path_keep], [np.inf]])
         return lb / self.scale, ub / self.scale, cl, cu
 
     # ---- evaluation ---------------------------------------------------------------------------
@@ -373,17 +408,55 @@ class MultipleShooting:
             entry["end"] = self.end.value(entry["y"])
             self._cache[key] = entry
         x, u = self._inputs(entry["local"][:, None])
+        if "state" not in entry:
+            entry["state"] = self.seg.simulate(x, u)
+            entry["end_state"], q_inner = self.seg.outputs(entry["state"])
+            entry["path"] = self._path(q_inner)
         if jacobian and "J" not in entry:
-            entry["end_state"], entry["q_inner"], D, inner = self.seg.linearize(x, u)
-            # Outputs: end state / state scale, inner angles; columns: [start, U_k] -> [start, K].
-            J = np.concatenate([D / self.x_scale[:, None], inner.reshape(self.N, -1, D.shape[2])], axis=1)
+            _, q_inner, D, inner = self.seg.linearize(x, u, entry["state"])
+            _, path_jac = self._path(q_inner, inner)
+            # Outputs: end state / state scale, path rows; columns: [start, U_k] -> [start, K].
+            J = np.concatenate([D / self.x_scale[:, None], path_jac], axis=1)
             if self.spline is not None:
                 J = np.concatenate([J[:, :, : self.nx], J[:, :, self.nx:] @ self._G], axis=2)
             entry["J"] = J * self.local_scale
             entry["end_jac"] = self.end.jacobian(entry["y"])
-        elif "end_state" not in entry:
-            entry["end_state"], entry["q_inner"] = self.seg.run(x, u)
         return entry
+
+    def _path(self, q: np.ndarray, dq: np.ndarray | None = None):
+        """Path rows (..., n_path_seg) from the angles at the inner steps (..., n_sub, nq): the
+        Kreisselmeier-Steinhauser smooth max and min of every coordinate over the segment, then each
+        step; with ``dq`` (..., n_sub, nq, n_cols) also their Jacobian (..., n_path_seg, n_cols).
+
+        KS(v) = max v + log(sum exp(rho (v - max v))) / rho lies between max v and max v + log(n_sub) / rho,
+        so its bound keeps every step within range (conservative by at most 3.7e-4 rad at rho = 1e4,
+        40-ms segments). It replaces 39 rows per coordinate and segment by two: with one row per step,
+        the barrier terms of thousands of inactive rows pulled the solution off the optimum (Arm28 (b)
+        7.372 against 7.406 m/s) and the KKT systems were larger (see ``PATH_SHARPNESS``).
+        """
+        lead = q.shape[:-2]
+        flat = q.reshape(*lead, -1)
+        if self.n_sub == 0 or self.path_sharpness is None:
+            smooth, weights = np.zeros((*lead, 2 * self.nq)), None
+        else:
+            rho, parts, weights = self.path_sharpness, [], []
+            for sign in (1.0, -1.0):  # max of q, then -max of -q
+                v = sign * q
+                top = v.max(axis=-2, keepdims=True)
+                w = np.exp(rho * (v - top))
+                total = w.sum(axis=-2, keepdims=True)
+                parts.append(sign * (top + np.log(total) / rho)[..., 0, :])
+                weights.append(w / total)
+            smooth = np.concatenate(parts, axis=-1)
+        values = np.concatenate([smooth, flat], axis=-1)
+        if dq is None:
+            return values
+        flat_jac = dq.reshape(*lead, -1, dq.shape[-1])
+        if weights is None:
+            smooth_jac = np.zeros((*lead, 2 * self.nq, dq.shape[-1]))
+        else:
+            smooth_jac = np.concatenate([np.einsum("...sq,...sqc->...qc", w, dq) for w in weights], axis=-2)
+        return values, np.concatenate([smooth_jac, flat_jac], axis=-2)
 
     def objective(self, z: np.ndarray) -> float:
         return -self.objective_scale * float(self._evaluate(z)["end"][1])
@@ -396,7 +469,8 @@ class MultipleShooting:
 
     def constraints(self, z: np.ndarray) -> np.ndarray:
         e = self._evaluate(z)
-        return np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["q_inner"].ravel(), [e["end"][0]]])
+        return np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["path"][self._path_keep],
+                               [e["end"][0]]])
 
     def violation(self, z: np.ndarray) -> float:
         """Largest constraint violation at z (scaled defects, rad, m)."""
@@ -451,10 +525,11 @@ class MultipleShooting:
     def _build_structure(self) -> None:
         N, nx, nz, nq = self.N, self.nx, self.nz_seg, self.nq
         cols = self._local_columns()
-        n_out = nx + self.n_sub * nq
-        k = np.arange(N)[:, None]
-        seg_rows = np.hstack([k * nx + np.arange(nx), self.n_def + k * self.n_sub * nq + np.arange(self.n_sub * nq)])
-        self._jac_keep = np.broadcast_to(cols[:, None, :] >= 0, (N, n_out, nz))
+        path_rows = np.full(self._path_keep.shape, -1)
+        path_rows[self._path_keep] = self.n_def + np.arange(self.n_path)
+        seg_rows = np.hstack([np.arange(N)[:, None] * nx + np.arange(nx), path_rows])
+        self._row_keep = seg_rows >= 0
+        self._jac_keep = self._row_keep[:, :, None] & (cols[:, None, :] >= 0)
         rows = [np.broadcast_to(seg_rows[:, :, None], self._jac_keep.shape)[self._jac_keep],
                 np.arange(self.n_def), np.full(nq, self.row_end)]
         columns = [np.broadcast_to(cols[:, None, :], self._jac_keep.shape)[self._jac_keep],
@@ -486,8 +561,9 @@ class MultipleShooting:
 
     def hessian(self, z: np.ndarray, lagrange: np.ndarray, obj_factor: float) -> np.ndarray:
         e = self._evaluate(z, jacobian=True)
-        lam = np.hstack([lagrange[: self.n_def].reshape(self.N, self.nx),
-                         lagrange[self.n_def: self.row_end].reshape(self.N, -1)])
+        lam = np.zeros(self._row_keep.shape)
+        lam[:, : self.nx] = lagrange[: self.n_def].reshape(self.N, self.nx)
+        lam[:, self.nx:][self._path_keep] = lagrange[self.n_def: self.row_end]
         blocks = self._fd_blocks(e, lam) if self.hessian_mode == "finite-difference" else self._bfgs_blocks(e, lam)
         weights = np.array([lagrange[self.row_end], -obj_factor * self.objective_scale])
         s = self.scale[self._end_cols]
@@ -513,7 +589,7 @@ class MultipleShooting:
         batch[:, pairs, a] += step[:, a]
         batch[:, pairs, b] += step[:, b]  # a == b: 2 h_a
         end_state, q_inner = self.seg.run(*self._inputs(batch))
-        out = np.hstack([end_state / self.x_scale, q_inner.reshape(end_state.shape[0], -1)])
+        out = np.hstack([end_state / self.x_scale, self._path(q_inner)])
         phi = np.einsum("nbo,no->nb", out.reshape(N, batch.shape[1], -1), lam)
         h = step / self.local_scale
         f0, fi, fij = phi[:, :1], phi[:, 1: 1 + nz], phi[:, 1 + nz:]
@@ -567,7 +643,8 @@ class ReferenceSettings:
     block: int = 4
     """Control intervals per shooting segment (nodes every ``block`` x 10 ms; the excitations still
     change every 10 ms and the joint ranges hold at every physics step). Which optimum a solve
-    finds depends on it. Measured 2026-12-14, five guesses each, 2 cores, (b): Arm28 block 1
+    finds depends on it. Measured 2026-12-14 with a row per step (``path_sharpness=None``), five
+    guesses each, 2 cores, (b): Arm28 block 1
     7.351 m/s in 112 s, block 4 7.372 in 98 s (4 of 5 guesses within 0.1%), block 8 7.378 but two
     of five guesses failed (80 ms of the unstable arm is too long a shot); Arm26 block 1 2.210,
     block 4 3.128. (a): Arm28 block 1 8.107 in 194 s (confirmed), block 4 8.129 in 122 s
@@ -575,6 +652,9 @@ class ReferenceSettings:
     (one guess of eleven), block 4 1.777 before solves kept their start (seven of eleven solves hit
     500 iterations). Fewer nodes cost the same transition derivatives (one call per physics step)
     and a smaller KKT system."""
+    path_sharpness: float | None = PATH_SHARPNESS
+    """Joint ranges inside a segment: smooth max and min per coordinate (rho, per rad), or None: a row
+    per physics step (see ``PATH_SHARPNESS``). Either way every step stays within range."""
     hessian: str = "block-bfgs"
     differences: str = "forward"
     """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b), block 1, from
@@ -617,6 +697,7 @@ class ReferenceSettings:
             raise ValueError(f"unknown hessian {self.hessian!r}; choose from {', '.join(HESSIANS)}")
         if self.differences not in DIFFERENCES:
             raise ValueError(f"unknown differences {self.differences!r}; choose from {', '.join(DIFFERENCES)}")
+        _check_sharpness(self.path_sharpness)
         if self.warm_guesses is not None and (isinstance(self.warm_guesses, bool)
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
@@ -649,7 +730,12 @@ class ReferenceSettings:
         - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
         - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
           barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04); again with block 4 and forward
-          differences (2026-12-14, (b) static guess): 1e-5: 7.372, 1e-4: 7.074, 1e-3: 7.233;
+          differences (2026-12-14, (b) static guess, a row per inner step): 1e-5: 7.372, 1e-4: 7.074,
+          1e-3: 7.233; with the smooth path bounds 1e-6 and 1e-7 found no feasible iterate in 500;
+        - mu stays at mu_init: the solves stall before the barrier problem is solved to
+          ``barrier_tol_factor`` (10) x mu. barrier_tol_factor 1e3 lets mu fall: Arm28 (b) 7.419 m/s
+          in 107 s against 7.406 in 79 s, but (a) then left the 8.10 optimum (best 8.080, 1 of 11
+          guesses, 437 s), so it stays at IPOPT's default;
         - tight defects (the unstable arm amplifies them in the replay);
         - 'acceptable' once the objective has stalled (relative 1e-6) for 10 iterations with the
           defects below 1e-8 and the complementarity below 1e-4: the dual infeasibility stalls
@@ -684,7 +770,7 @@ class Guess:
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
     """Static excitations, CMA-ES searches, then random spline perturbations kept within the
     joint ranges (amplitude 0.3 shrinks to 0.009 on Arm28: near-static starts). The searches start
-    elsewhere: Arm28 (b) (block 4), both seeds end within 0.1% of the static guess's 7.372 m/s;
+    elsewhere: Arm28 (b) (block 4), both seeds end within 0.01% of the static guess's 7.406 m/s;
     Arm26 (a) (block 1), of eleven guesses only CMA-ES seed 5 and the warm start from (b) left the
     1.07 m/s optimum (5.10 m/s)."""
     spline = SplineParameterization(task, settings.n_knots)
@@ -744,7 +830,7 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
     spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
     problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
                                differences=settings.differences, stall_iterations=settings.stall_iterations,
-                               stall_tol=settings.stall_tol)
+                               stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness)
     try:
         lb, ub, cl, cu = problem.bounds()
         params = guess.params if spline is not None else None
@@ -910,7 +996,9 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     extra = {
         "reference": "b: spline knots" if settings.spline else "a: free excitations",
         "transcription": f"multiple shooting: {compiled.n_controls // settings.block} segments of "
-                         f"{settings.block} control interval(s) of MuJoCo steps",
+                         f"{settings.block} control interval(s) of MuJoCo steps; joint ranges inside a segment: "
+                         + ("every step" if settings.path_sharpness is None
+                            else f"smooth max and min (rho {settings.path_sharpness:g})"),
         "settings": asdict(settings), "version": VERSION,
         "cost": -best["method_objective_mps"],
         "iterations": best["iterations"], "ipopt_status": best["ipopt_status"],

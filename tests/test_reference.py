@@ -16,7 +16,7 @@ import optim.reference as ref_module
 from agents.cli import main as predkin
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
-from optim.reference import (ITERATE_TOL, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
+from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
                              load_reference, reference)
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
@@ -235,7 +235,8 @@ def test_command_rejects_bad_arm_options(tmp_path, capsys):
     {"hessian": "newton"}, {"n_guesses": 0}, {"block": 7}, {"n_knots": 1}, {"max_iter": 0},
     {"tol": 0.0}, {"margin": -1.0}, {"guess_amplitude": float("nan")}, {"n_guesses": 2.5},
     {"differences": "backward"}, {"cmaes_guesses": -1}, {"cmaes_rollouts": 0}, {"stall_iterations": 0},
-    {"stall_tol": float("nan")}, {"block": 0}, {"block": True},
+    {"stall_tol": float("nan")}, {"block": 0}, {"block": True}, {"path_sharpness": 0.0},
+    {"path_sharpness": float("inf")}, {"path_sharpness": "1e4"},
 ])
 def test_bad_settings_raise(bad, tmp_path):
     with pytest.raises(ValueError):
@@ -255,10 +256,14 @@ def test_bad_task_and_workers_raise(tmp_path):
 @pytest.mark.parametrize("spline", [False, True])
 @pytest.mark.parametrize("differences, jacobian_tol", [("forward", 1e-5), ("central", 1e-7)])
 def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences, jacobian_tol):
-    """On a 50-ms toss away from the joint stops and the activation clamp (kinks)."""
-    task = TossTask(duration=0.05).compile()
+    """On a 70-ms toss away from the joint stops and the activation clamp (kinks); its last two
+    segments bound their inner steps by the smooth max and min, the first five step by step. A mild
+    rho spreads the smooth max over many steps (and keeps the second differences of the check accurate)."""
+    task = TossTask(duration=0.07).compile()
     sp = SplineParameterization(task) if spline else None
-    problem = MultipleShooting(task, spline=sp, hessian="finite-difference", differences=differences)
+    problem = MultipleShooting(task, spline=sp, hessian="finite-difference", differences=differences,
+                               path_sharpness=100.0)
+    assert problem.n_exact == 5 < problem.N == 7
     engine = RolloutEngine(task)
     rng = np.random.default_rng(3)
     knots = np.clip(sp.static_params() + rng.uniform(0.1, 0.3, sp.n_params), 0, 1) if spline else None
@@ -345,13 +350,40 @@ def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
 
     for model, relaxed in (("arm26", True), ("arm28", False)):
         task = TossTask(model=model, duration=0.2).compile()
-        problem = MultipleShooting(task, margin=1e-6)
-        lb, _, cl, _ = problem.bounds()
         elbow = task.model.joint("r_elbow_flex").qposadr[0]
         nodes = round(START_WINDOW_S / task.task.control_dt)
-        inner = cl[problem.n_def: problem.row_end].reshape(-1, problem.nq)[:, elbow]
-        node = (lb[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, -1)[:, elbow]
-        assert np.all(inner[nodes * problem.n_sub:] == 1e-6) and np.all(node[nodes:] == 1e-6)
         start = 0.0 if relaxed else 1e-6
-        assert np.all(inner[: nodes * problem.n_sub] == start) and np.all(node[:nodes] == start)
-        problem.close()
+        for sharpness in (None, PATH_SHARPNESS):
+            problem = MultipleShooting(task, margin=1e-6, path_sharpness=sharpness)
+            lb, _, cl, cu = problem.bounds()
+            node = (lb[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, -1)[:, elbow]
+            assert np.all(node[nodes:] == 1e-6) and np.all(node[:nodes] == start)
+            path_lo, path_hi = cl[problem.n_def: problem.row_end], cu[problem.n_def: problem.row_end]
+            steps = nodes * problem.n_sub  # the window's segments: a row per inner step
+            assert np.all(path_lo[: steps * problem.nq].reshape(steps, -1)[:, elbow] == start)
+            if sharpness is None:
+                assert problem.n_path == problem.N * problem.n_sub * problem.nq
+                assert np.all(path_lo.reshape(-1, problem.nq)[steps:, elbow] == 1e-6)
+            else:  # then per segment and coordinate: smooth max <= hi, smooth min >= lo + margin
+                rows = (problem.N - nodes) * 2 * problem.nq
+                assert problem.n_path == steps * problem.nq + rows
+                smooth_lo = path_lo[steps * problem.nq:].reshape(-1, 2, problem.nq)
+                smooth_hi = path_hi[steps * problem.nq:].reshape(-1, 2, problem.nq)
+                assert np.all(smooth_lo[:, 1, elbow] == 1e-6) and np.all(smooth_lo[:, 0] == -np.inf)
+                assert np.all(smooth_hi[:, 1] == np.inf) and np.all(np.isfinite(smooth_hi[:, 0, elbow]))
+            problem.close()
+
+
+def test_the_smooth_path_bounds_are_conservative_and_tight():
+    """The smooth max of a segment's angles is >= their max (a feasible row keeps every step in
+    range) and at most log(n_sub) / rho above it; likewise the smooth min below the min."""
+    task = TossTask(duration=0.2).compile()
+    problem = MultipleShooting(task, block=4)
+    q = np.random.default_rng(1).uniform(-1.0, 2.0, (problem.N, problem.n_sub, problem.nq))
+    values = problem._path(q)
+    smooth_max, smooth_min = values[:, : problem.nq], values[:, problem.nq: 2 * problem.nq]
+    slack = np.log(problem.n_sub) / PATH_SHARPNESS
+    assert np.all(smooth_max >= q.max(axis=1)) and np.all(smooth_max <= q.max(axis=1) + slack)
+    assert np.all(smooth_min <= q.min(axis=1)) and np.all(smooth_min >= q.min(axis=1) - slack)
+    np.testing.assert_array_equal(values[:, 2 * problem.nq:], q.reshape(problem.N, -1))
+    problem.close()
