@@ -99,8 +99,9 @@ START_WINDOW_S = 0.05
 PATH_SHARPNESS = 1e4
 """rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
 (``MultipleShooting._path``); None: one constraint row per step. Measured 2026-12-14 on Arm28 (b),
-five guesses, 2 cores: one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.406 (5 of 5)
-in 77 s; Moon 7.691 against 7.719."""
+five guesses, 2 cores: one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5)
+in 70 s, rho = 1e5 7.406 (4 of 5); Moon 7.691 against 7.720; but (a) 8.129 (2 of 6) against 8.103
+(5 of 6), another of its optima."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 BEATEN_TOL = 1e-3
@@ -432,7 +433,7 @@ class MultipleShooting:
         so its bound keeps every step within range (conservative by at most 3.7e-4 rad at rho = 1e4,
         40-ms segments). It replaces 39 rows per coordinate and segment by two: with one row per step,
         the barrier terms of thousands of inactive rows pulled the solution off the optimum (Arm28 (b)
-        7.372 against 7.406 m/s) and the KKT systems were larger (see ``PATH_SHARPNESS``).
+        7.372 against 7.407 m/s) and the KKT systems were larger (see ``PATH_SHARPNESS``).
         """
         lead = q.shape[:-2]
         flat = q.reshape(*lead, -1)
