@@ -682,7 +682,9 @@ class ReferenceSettings:
     Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
     seed: int = 0
     guess_amplitude: float = 0.3
-    """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range."""
+    """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range. Starts
+    that leave the ranges do not converge: Arm28 (b), five unshrunk a = 0.3 starts (violations 0.09 to
+    0.3 rad), none reached a feasible iterate (four hit 500 iterations, one failed restoration)."""
     warm_from_spline: bool = True
     """(a): the best (b) is one more guess, so that (a) >= (b)."""
     warm_guesses: int | None = None
