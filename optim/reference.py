@@ -15,11 +15,12 @@ of MuJoCo steps (10 per interval: the engine's dynamics exactly):
 
     (F_k(s_k, U_k) - s_{k+1}) / state_scale = 0      defects
     KSmax_k(q) <= hi - margin, KSmin_k(q) >= lo + margin   the physics steps inside segment k
-                                                     (at the nodes: bounds of s_k)
+                                                     (at the nodes: bounds of their angles)
     hand_x(s_N) - anterior_limit >= margin           (m)
     minimise  -objective_scale * v_hand,y(s_N)       (m/s)
 
 ``margin`` (1e-6 rad or m) keeps the replay strictly feasible despite the solver's tolerances.
+Only the angles of the nodes are bounded (the simulator keeps the activations in range).
 KSmax and KSmin are Kreisselmeier-Steinhauser smooth bounds of each coordinate over a segment's
 inner steps, conservative by construction (``MultipleShooting._path``): every step stays in range
 with two rows per coordinate and segment instead of one per step (in the first ``START_WINDOW_S``,
@@ -84,7 +85,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 6
+VERSION = 7
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -375,8 +376,12 @@ class MultipleShooting:
         q_hi[qadr] = [t.ranges[c][1] - mg for c in t.coordinates]
         elbow = qadr[t.coordinates.index("r_elbow_flex")]
         q_lo[elbow] = max(q_lo[elbow], t.task.hyperextension_limit + mg)
-        x_lo = np.concatenate([q_lo, np.full(seg.nv, -np.inf), np.zeros(seg.na)])
-        x_hi = np.concatenate([q_hi, np.full(seg.nv, np.inf), np.ones(seg.na)])
+        # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
+        # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
+        # (800 on Arm28) that pull the solution: measured 2026-12-14, five guesses, 2 cores, with
+        # [0, 1] bounds (b) 7.407 and (a) 8.103 m/s, unbounded 7.416 and 8.121 (all guesses within 0.1%).
+        x_lo = np.concatenate([q_lo, np.full(seg.nv + seg.na, -np.inf)])
+        x_hi = np.concatenate([q_hi, np.full(seg.nv + seg.na, np.inf)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
         N, nq, inf = self.N, seg.nq, np.full(seg.nq, np.inf)
         node_lo, node_hi = np.tile(x_lo, (N, 1)), np.tile(x_hi, (N, 1))

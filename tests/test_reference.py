@@ -387,3 +387,16 @@ def test_the_smooth_path_bounds_are_conservative_and_tight():
     assert np.all(smooth_min <= q.min(axis=1)) and np.all(smooth_min >= q.min(axis=1) - slack)
     np.testing.assert_array_equal(values[:, 2 * problem.nq:], q.reshape(problem.N, -1))
     problem.close()
+
+
+def test_only_the_node_angles_are_bounded():
+    """Node velocities and activations are free variables (the simulator clamps the activations at
+    the first step); the angles keep their ranges at every node."""
+    task = TossTask(duration=0.2).compile()
+    problem = MultipleShooting(task, block=4)
+    lb, ub, _, _ = problem.bounds()
+    lo = (lb[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, problem.nx)
+    hi = (ub[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, problem.nx)
+    assert np.all(np.isfinite(lo[:, : problem.nq])) and np.all(np.isfinite(hi[:, : problem.nq]))
+    assert np.all(lo[:, problem.nq:] == -np.inf) and np.all(hi[:, problem.nq:] == np.inf)
+    problem.close()
