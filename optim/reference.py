@@ -100,7 +100,7 @@ START_WINDOW_S = 0.05
 PATH_SHARPNESS = 1e4
 """rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
 (``MultipleShooting._path``); None: one constraint row per step. Measured 2026-12-14 on Arm28 (b),
-five guesses, 2 cores: one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5)
+five guesses, 2 cores, node activations still bounded (see ``MultipleShooting.bounds``): one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5)
 in 70 s, rho = 1e5 7.406 (4 of 5); Moon 7.691 against 7.720; but (a) 8.129 (2 of 6) against 8.103
 (5 of 6), another of its optima."""
 REPLAY_TOL = 0.01

@@ -27,8 +27,8 @@ Budgets: the reference with ``optim.reference``'s defaults (5 guesses, confirmin
 1.5 min a condition on 2 cores) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one
 and one CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
 rollouts, about 45 s a condition. Measured on this machine (2026-12-14, gravity 9.81, 3.71, 1.62,
-0, 40-ms shooting nodes, smooth path bounds): the defaults 7.406, 7.639, 7.720 and 7.780 m/s,
---quick the same to 1e-4 m/s.
+0, 40-ms shooting nodes, smooth path bounds, unbounded node activations): the defaults 7.416,
+7.648, 7.726 and 7.787 m/s, --quick the same to 0.001 m/s.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
