@@ -379,7 +379,8 @@ class MultipleShooting:
         # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
         # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
         # (800 on Arm28) that pull the solution: measured 2026-12-14, five guesses, 2 cores, with
-        # [0, 1] bounds (b) 7.407 and (a) 8.103 m/s, unbounded 7.416 and 8.121 (all guesses within 0.1%).
+        # [0, 1] bounds (b) 7.407 and (a) 8.103 m/s, unbounded 7.416 and 8.121 (all guesses within 0.1%);
+        # Arm26, whose optima are a lottery of start and formulation, (b) 3.161 -> 3.124, (a) 5.236 -> 5.245.
         x_lo = np.concatenate([q_lo, np.full(seg.nv + seg.na, -np.inf)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv + seg.na, np.inf)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
