@@ -19,7 +19,7 @@ from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, Swee
                          parse_gravities, parse_loads, sweep)
 
 SHORT_DURATION = 0.2
-SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=100)
+SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=300)
 PLOTS = ("sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png")
 
 
@@ -94,7 +94,7 @@ def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
     assert all(f"| {row['label']} |" in table_md for row in rows)
     record = json.loads((out / "result.json").read_text())
     assert [c["condition"] for c in record["conditions"]] == ["g9.80665_none", "g0_none"]
-    assert record["cmaes"]["max_rollouts"] == 300 and record["reference_settings"]["max_iter"] == 100
+    assert record["cmaes"]["max_rollouts"] == 300 and record["reference_settings"]["max_iter"] == SHORT_REFERENCE.max_iter
     for name in PLOTS:
         assert (out / name).stat().st_size > 10_000, name
     for row in rows:
@@ -107,7 +107,8 @@ def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
 
 def test_without_gravity_the_same_muscles_toss_faster(earth_and_weightless):
     """Over 0.2 s Earth's gravity costs a free body 2 m/s; the optimal toss loses 0.27 m/s of it
-    (measured, after 100 and after 300 iterations alike), so 0.1 m/s is a safe margin."""
+    (measured 2026-12-14: Earth 7.060, weightless 7.330 m/s, the solves stopping at 113 to 210
+    iterations; capped at 100, the weightless ones had not left their starts), so 0.1 m/s is a safe margin."""
     _, _, (earth, weightless) = earth_and_weightless
     assert weightless["reference_mps"] > earth["reference_mps"] + 0.1
     assert earth["reference_mps"] > 5.0  # a toss, not the resting arm
