@@ -1167,7 +1167,13 @@ def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = N
         return {"wall_s": ref.result.wall_s, "objective_mps": ref.result.objective_mps,
                 "feasible": ref.result.feasible, "replay_relative_error": e["replay"]["relative_error"],
                 "iterations_best": e["iterations"], "guesses": len(e["guesses"]), "confirmed": e["confirmed"],
-                "per_guess_wall_s": [g["wall_s"] for g in e["guesses"]], "spread": e["spread"]}
+                "per_guess_wall_s": [g["wall_s"] for g in e["guesses"]],
+                "per_guess_search_wall_s": [g["search_wall_s"] for g in e["guesses"]],
+                "per_guess_iterations": [g["iterations"] for g in e["guesses"]],
+                # per IPOPT iteration, CMA-ES searches excluded, with the other solves running beside it
+                "seconds_per_iteration": float(sum(g["wall_s"] - g["search_wall_s"] for g in e["guesses"])
+                                               / max(1, sum(g["iterations"] for g in e["guesses"]))),
+                "spread": e["spread"]}
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"model": model, "cores": os.cpu_count(), "load_average": load, "workers": workers,

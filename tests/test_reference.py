@@ -326,6 +326,9 @@ def test_bench_reference_reports_both_times():
     for key in ("spline_b", "free_a"):
         assert out[key]["wall_s"] > 0 and out[key]["feasible"]
         assert out[key]["replay_relative_error"] < REPLAY_TOL and isinstance(out[key]["confirmed"], bool)
+        n = out[key]["guesses"]
+        assert len(out[key]["per_guess_iterations"]) == len(out[key]["per_guess_search_wall_s"]) == n
+        assert 0 < out[key]["seconds_per_iteration"] < max(out[key]["per_guess_wall_s"])
 
 
 def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
