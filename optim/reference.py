@@ -100,9 +100,10 @@ START_WINDOW_S = 0.05
 PATH_SHARPNESS = 1e4
 """rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
 (``MultipleShooting._path``); None: one constraint row per step. Measured 2026-12-14 on Arm28 (b),
-five guesses, 2 cores, node activations still bounded (see ``MultipleShooting.bounds``): one row per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5)
-in 70 s, rho = 1e5 7.406 (4 of 5); Moon 7.691 against 7.720; but (a) 8.129 (2 of 6) against 8.103
-(5 of 6), another of its optima."""
+five guesses, 2 cores, node activations still bounded (see ``MultipleShooting.bounds``): one row
+per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5) in 70 s, rho = 1e5 7.406
+(4 of 5); Moon 7.691 against 7.720; but (a) 8.129 (2 of 6) against 8.103 (5 of 6), another of its
+optima."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 BEATEN_TOL = 1e-3
@@ -267,7 +268,8 @@ class MultipleShooting:
     (n_controls x n_muscles, row-major) or, with a spline, its free knots K (its layout). Segment
     k's local variables are [s_k, U_k (its L intervals)] or [s_k, K]: with a spline every segment
     shares K, so each iteration's N block updates all refine the curvature in K.
-    Constraints: [defects (N nx), inner angles (N (L n_substeps - 1) nq), hand x at T].
+    Constraints: [defects (N nx), path rows (per segment its kept rows of :meth:`_path`: smooth max
+    and min, or every inner step in the start window), hand x at T].
     """
 
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,

@@ -16,8 +16,8 @@ import optim.reference as ref_module
 from agents.cli import main as predkin
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
-from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments, cache_key,
-                             load_reference, reference)
+from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
+                             cache_key, load_reference, reference)
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
 
