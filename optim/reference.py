@@ -36,9 +36,14 @@ so the per-segment curvature updates below all refine the 32-dimensional curvatu
 Derivatives. The segment Jacobians come from MuJoCo's one-step transition derivatives
 (``mjd_transitionFD``, forward differences by default, skipping the position stage where it can)
 at every physics step, chained over the segment: 2 000 calls per iteration (one thread: the
-binding holds the GIL), 0.05 s forward, 0.09 s central, cheaper than one batched call of
-N (1 + nx + L n_muscles) forward-difference segment rollouts and more accurate (differences over a
-whole 10-step segment had left IPOPT's dual infeasibility stalled near 0.2). The Lagrangian is a sum of per-segment terms, so its Hessian
+binding holds the GIL), cheaper than one batched call of N (1 + nx + L n_muscles)
+forward-difference segment rollouts and more accurate (differences over a whole 10-step segment
+had left IPOPT's dual infeasibility stalled near 0.2). Their excitation columns are closed form
+(:func:`excitation_derivatives`: an excitation moves only its own activation within a step), which
+leaves MuJoCo the state columns (a probe on Arm28: 29 us per call with them, 19 without). A solve
+starts with one transition derivative held over every ``HOLD_STEPS`` (5) physics steps (a fifth of
+the calls) and makes them exact once its iterates settle (``SWITCH_*``), so every solve ends on
+exact derivatives. The Lagrangian is a sum of per-segment terms, so its Hessian
 is block diagonal: one (nx + L n_muscles)^2 block per segment plus the (nq + nv)^2 endpoint block
 (differences of ``mj_forward``). ``hessian='block-bfgs'`` (default) keeps one damped-BFGS
 matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T lambda_k (partitioned
@@ -85,7 +90,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 7
+VERSION = 8
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -95,6 +100,18 @@ TRANSITION_EPS = {"forward": 1e-7, "central": 1e-6}
 SECOND_STEP = np.finfo(float).eps ** (1 / 3)  # forward second differences: truncation h f''' against rounding eps f / h^2
 ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
+HOLD_STEPS = 5
+"""Physics steps over which the first phase of a solve holds one transition derivative
+(``Segments.linearize``): a fifth of the derivative cost while the iterates are far from an optimum.
+Measured 2026-12-14, one core per solve, two solves at a time. Arm28 (b), static guess: exact
+throughout 330 iterations, 22 s, 7.4149 m/s; hold 10 throughout 345, 12.5 s, 7.4152 (random-1:
+417, 7.4142: held derivatives alone stop short); hold 10, then exact (``SWITCH_*``) 265, 12.0 s,
+7.4158. Which optimum a solve reaches can depend on it: Arm26 (b) from CMA-ES seed 1 went to 3.123
+m/s exact throughout, 3.108 with hold 2, 3.127 with 5, but 2.311 with 10 (one solve each)."""
+SWITCH_VIOLATION, SWITCH_WINDOW, SWITCH_TOL = 1e-3, 10, 1e-3
+"""The derivatives become exact once an iterate's violation is below SWITCH_VIOLATION and its
+objective is within SWITCH_TOL (relative) of the one SWITCH_WINDOW iterations before (or at half
+the iteration limit)."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4
@@ -138,6 +155,10 @@ class Segments:
         self.eps = TRANSITION_EPS["central" if centered else "forward"]
         self.steps_run = 0
         """Physics steps simulated so far, perturbed steps of the transition derivatives included."""
+        self._act = np.arange(s["act"].start, s["act"].stop)
+        self.exact_excitations = _exact_excitation_columns(self.model, task.n_muscles)
+        """Whether the excitation columns of the transition derivatives are the closed form of
+        :func:`excitation_derivatives` (else ``mjd_transitionFD``'s differences)."""
 
     def full_state(self, x: np.ndarray) -> np.ndarray:
         """(B, nx) -> (B, nstate) MuJoCo full-physics states (time 0; the dynamics do not read it)."""
@@ -171,43 +192,105 @@ class Segments:
         """:meth:`outputs` of :meth:`simulate`."""
         return self.outputs(self.simulate(x, u))
 
-    def linearize(self, x: np.ndarray, u: np.ndarray, state: np.ndarray | None = None):
+    def linearize(self, x: np.ndarray, u: np.ndarray, state: np.ndarray | None = None, hold: int = 1):
         """:meth:`run` and the Jacobians of its outputs with respect to (x, u): ``d_end`` (B, nx,
         nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles). ``state``:
         :meth:`simulate` of (x, u), if the caller has it.
 
         ``mjd_transitionFD`` (forward, or central if ``centered``) at every physics step of the
         nominal segments, chained: D_{t+1} = A_t D_t + B_t E_t, D_0 = [I 0], where E_t puts the
-        muscle columns of B_t on the interval that holds at step t.
+        muscle columns of B_t on the interval that holds at step t. ``hold`` > 1 approximates:
+        A_t is taken at every ``hold``-th step and held over the steps until the next one (B_t stays
+        exact where :attr:`exact_excitations`), for 1 / ``hold`` of the cost.
         """
+        if isinstance(hold, bool) or int(hold) != hold or hold < 1:
+            raise ValueError(f"hold must be a positive integer, got {hold!r}")
+        hold = int(hold)
         if self.nq != self.nv:
             raise ValueError("transition derivatives need nq == nv (hinge and slide joints only)")
+        if self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+            raise ValueError("MuJoCo's transition derivatives do not support the RK4 integrator; use Euler or implicit")
         nm, batch = self.task.n_muscles, x.shape[0]
         start, ctrl = self.full_state(x), self._controls(u)
         state = self._rollout(start, ctrl) if state is None else state
         before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
         m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
         A = np.empty((batch, self.n_steps, self.nx, self.nx))
-        B = np.empty((batch, self.n_steps, self.nx, m.nu))
+        B = None if self.exact_excitations else np.empty((batch, self.n_steps, self.nx, m.nu))
+        taken = np.arange(0, self.n_steps, hold)
         for b in range(batch):
-            for t in range(self.n_steps):
+            for t in taken:
                 mujoco.mj_setState(m, d, before[b, t], spec)
                 d.ctrl[:] = ctrl[b, t]
-                mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], B[b, t], None, None)
-        self.steps_run += batch * self.n_steps * (1 + self.centered) * (self.nx + m.nu)
+                mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], None if B is None else B[b, t], None, None)
+        if hold > 1:
+            A[:] = np.repeat(A[:, taken], hold, axis=1)[:, : self.n_steps]
+            if B is not None:
+                B[:] = np.repeat(B[:, taken], hold, axis=1)[:, : self.n_steps]
+        self.steps_run += batch * taken.size * (1 + self.centered) * (self.nx + (0 if B is None else m.nu))
+        if B is None:  # only activation i moves with excitation i (rows nq + nv + i)
+            dact = excitation_derivatives(m, before[..., self._act], ctrl[..., :nm])
         D = np.zeros((batch, self.nx, self.nx + self.block * nm))
         D[:, :, : self.nx] = np.eye(self.nx)
         inner = np.empty((batch, self.n_steps - 1, self.nq, D.shape[2]))
+        rows = self.nq + self.nv + np.arange(nm)
         for t in range(self.n_steps):
             D = A[:, t] @ D
             col = self.nx + (t // self.task.n_substeps) * nm
-            D[:, :, col: col + nm] += B[:, t, :, :nm]
+            if B is None:
+                D[:, rows, col + np.arange(nm)] += dact[:, t]
+            else:
+                D[:, :, col: col + nm] += B[:, t, :, :nm]
             if t < self.n_steps - 1:
                 inner[:, t] = D[:, : self.nq]
         return state[:, -1, self.state_index], state[:, :-1, self._qpos], D, inner
 
     def close(self):
         self._pool.close()
+
+
+def _exact_excitation_columns(model: mujoco.MjModel, n_muscles: int) -> bool:
+    """Whether :func:`excitation_derivatives` is the whole excitation part of a MuJoCo step: the
+    muscles are the first actuators, with muscle dynamics on their own activation (one each, in
+    order), limited activations and the force from the activation before the step (not actearly)."""
+    if model.na < n_muscles:
+        return False
+    muscles = slice(0, n_muscles)
+    return bool(np.all(model.actuator_dyntype[muscles] == mujoco.mjtDyn.mjDYN_MUSCLE)
+                and np.all(model.actuator_actadr[muscles] == np.arange(n_muscles))
+                and np.all(model.actuator_actnum[muscles] == 1)
+                and np.all(model.actuator_actlimited[muscles]) and not np.any(model.actuator_actearly[muscles]))
+
+
+def excitation_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+    """d act_i(t + h) / d ctrl_i of one MuJoCo step for the first n muscles, from their activations
+    ``act`` (..., n) and excitations ``ctrl`` (..., n) before it: the closed form of MuJoCo's muscle
+    dynamics (``mju_muscleDynamics``; Millard's time constants, blended by the quintic ``mju_sigmoid``
+    over ``tausmooth``), integrated by Euler and clamped to the activation range. Its other
+    derivatives in ctrl are zero (:func:`_exact_excitation_columns`), so this replaces the 2 nu
+    perturbed steps of the excitation columns of ``mjd_transitionFD``."""
+    n = act.shape[-1]
+    lo, hi = model.actuator_ctrlrange[:n].T
+    limited = model.actuator_ctrllimited[:n].astype(bool)
+    u = np.where(limited, np.clip(ctrl, lo, hi), ctrl)
+    passes = (~limited | ((ctrl >= lo) & (ctrl <= hi))) & (u >= 0.0) & (u <= 1.0)  # the clamps' slopes
+    u = np.clip(u, 0.0, 1.0)
+    tau_act0, tau_deact0, width = model.actuator_dynprm[:n, :3].T
+    a = np.clip(act, 0.0, 1.0)
+    tau_act, tau_deact = tau_act0 * (0.5 + 1.5 * a), tau_deact0 / (0.5 + 1.5 * a)
+    excess = u - act
+    smooth = width >= mujoco.mjMINVAL
+    w = np.where(smooth, width, 1.0)
+    x = np.clip(excess / w + 0.5, 0.0, 1.0)
+    blend = x ** 3 * (3 * x * (2 * x - 5) + 10)
+    tau = np.where(smooth, tau_deact + (tau_act - tau_deact) * blend, np.where(excess > 0, tau_act, tau_deact))
+    dtau = np.where(smooth, (tau_act - tau_deact) * 30 * x ** 2 * (x - 1) ** 2 / w, 0.0)
+    rate = np.where(tau > mujoco.mjMINVAL, (tau - excess * dtau) / np.maximum(tau, mujoco.mjMINVAL) ** 2,
+                    1.0 / mujoco.mjMINVAL)
+    h = model.opt.timestep
+    act_lo, act_hi = model.actuator_actrange[:n].T
+    after = act + h * excess / np.maximum(tau, mujoco.mjMINVAL)
+    return np.where(passes & (after >= act_lo) & (after <= act_hi), h * rate, 0.0)
 
 
 class Endpoint:
@@ -275,7 +358,8 @@ class MultipleShooting:
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
                  hessian: str = "block-bfgs", margin: float = 1e-6, scales: ShootingScales = ShootingScales(),
                  nthread: int | None = None, differences: str = "forward", stall_iterations: int = 30,
-                 stall_tol: float = 1e-4, path_sharpness: float | None = PATH_SHARPNESS):
+                 stall_tol: float = 1e-4, path_sharpness: float | None = PATH_SHARPNESS, hold_steps: int = 1,
+                 coarse_limit: int = 250):
         if hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
         if differences not in DIFFERENCES:
@@ -285,6 +369,8 @@ class MultipleShooting:
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be >= 0, got {margin}")
         _check_sharpness(path_sharpness)
+        if isinstance(hold_steps, bool) or int(hold_steps) != hold_steps or hold_steps < 1:
+            raise ValueError(f"hold_steps must be a positive integer, got {hold_steps!r}")
         self.task, self.spline, self.hessian_mode, self.margin = task, spline, hessian, float(margin)
         self.seg, self.end = Segments(task, block, nthread, differences == "central"), Endpoint(task)
         self.engine = RolloutEngine(task, nthread=1)
@@ -335,6 +421,11 @@ class MultipleShooting:
         self.history: list[tuple[float, float]] = []
         """(iterate objective, best replayed objective so far) per accepted iterate, m/s."""
         self.stalled = False
+        self.hold_steps, self.coarse_limit = int(hold_steps), int(coarse_limit)
+        self.exact_from: int | None = 0 if self.hold_steps == 1 else None
+        """Iteration from which the derivatives are exact (None: still held, see ``HOLD_STEPS``)."""
+        self.iteration_offset = 0
+        """Added to IPOPT's iteration count (a continued solve counts on)."""
         self.n_replays = 0
         """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
 
@@ -421,8 +512,10 @@ class MultipleShooting:
             entry["state"] = self.seg.simulate(x, u)
             entry["end_state"], q_inner = self.seg.outputs(entry["state"])
             entry["path"] = self._path(q_inner)
-        if jacobian and "J" not in entry:
-            _, q_inner, D, inner = self.seg.linearize(x, u, entry["state"])
+        hold = self.hold
+        if jacobian and entry.get("hold") != hold:
+            entry["hold"] = hold
+            _, q_inner, D, inner = self.seg.linearize(x, u, entry["state"], hold)
             _, path_jac = self._path(q_inner, inner)
             # Outputs: end state / state scale, path rows; columns: [start, U_k] -> [start, K].
             J = np.concatenate([D / self.x_scale[:, None], path_jac], axis=1)
@@ -431,6 +524,11 @@ class MultipleShooting:
             entry["J"] = J * self.local_scale
             entry["end_jac"] = self.end.jacobian(entry["y"])
         return entry
+
+    @property
+    def hold(self) -> int:
+        """Physics steps per transition derivative now: ``hold_steps`` until :attr:`exact_from`, then 1."""
+        return self.hold_steps if self.exact_from is None else 1
 
     def _path(self, q: np.ndarray, dq: np.ndarray | None = None):
         """Path rows (..., n_path_seg) from the angles at the inner steps (..., n_sub, nq): the
@@ -502,21 +600,30 @@ class MultipleShooting:
 
     def on_iterate(self, iteration: int, z: np.ndarray) -> bool:
         """Replay every accepted iterate within ITERATE_TOL (one rollout) and keep the best feasible
-        replay that agrees with its iterate; stop once that best and the iterates' own objective have both stayed
-        within ``stall_tol`` (relative) of it for ``stall_iterations``. IPOPT's own tests seldom
+        replay that agrees with its iterate; make the derivatives exact when ``SWITCH_*`` say so; once
+        they have been exact for ``stall_iterations``, stop when that best and the iterates' own
+        objective have both stayed within ``stall_tol`` (relative) of it for ``stall_iterations``. IPOPT's own tests seldom
         pass here: on the kinks of the clip and of the activation clamp the iterates chatter
         (defects 1e-14, then 1e-4) and the dual infeasibility stalls near 1e-2, for hundreds of
         iterations that no longer change the trajectory (measured on Arm28, block 1: the best replay was
         final to 1e-4 by iteration 200 to 330 of 500)."""
-        method = -self.objective(z) / self.objective_scale
-        if self.violation(z) <= ITERATE_TOL:
+        iteration += self.iteration_offset
+        method, violation = -self.objective(z) / self.objective_scale, self.violation(z)
+        if violation <= ITERATE_TOL:
             run = self.replay(z, method)
             if _rank(run)[0] and (self.best is None
                                   or run["record"]["objective_mps"] > self.best["record"]["objective_mps"]):
                 self.best = run | {"iteration": iteration}
         best = -np.inf if self.best is None else self.best["record"]["objective_mps"]
         self.history.append((method, best))
-        if self.best is None or len(self.history) <= self.stall_iterations:
+        if self.exact_from is None:
+            before = self.history[-SWITCH_WINDOW - 1][0] if len(self.history) > SWITCH_WINDOW else np.inf
+            if iteration >= self.coarse_limit or (
+                    violation <= SWITCH_VIOLATION and abs(method - before) <= SWITCH_TOL * max(abs(method), 1e-12)):
+                self.exact_from = iteration
+            return True
+        if (self.best is None or len(self.history) <= self.stall_iterations
+                or iteration - self.exact_from < self.stall_iterations):
             return True
         window = np.array(self.history[-self.stall_iterations - 1:])
         tol = self.stall_tol * max(abs(best), 1e-12)
@@ -611,15 +718,19 @@ class MultipleShooting:
         """(N, nz, nz) damped BFGS (Powell's damping keeps every block positive definite): with
         s = z_k - z_k,prev and y = (J_k - J_k,prev)^T lam_k, r = theta y + (1 - theta) B s,
         B+ = B - B s s^T B / s^T B s + r r^T / s^T r; theta = 1 unless s^T y < 0.2 s^T B s.
-        B_0 = I, its shared-knot part I / N (the N blocks sum there)."""
+        B_0 = I, its shared-knot part I / N (the N blocks sum there). No update where the derivatives
+        change from held to exact."""
         local = e["local"] / self.local_scale
         if self._bfgs is None:
             diag = np.ones(self.nz_seg)
             if self.spline is not None:
                 diag[self.nx:] = 1.0 / self.N
-            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"]}
+            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"], "hold": e["hold"]}
             return self._bfgs["B"]
         state = self._bfgs
+        if state["hold"] != e["hold"]:  # held against exact derivatives: a difference of methods, not curvature
+            state["local"], state["J"], state["hold"] = local, e["J"], e["hold"]
+            return state["B"]
         s = local - state["local"]
         y = np.einsum("no,noj->nj", lam, e["J"] - state["J"])
         B = state["B"]
@@ -665,6 +776,9 @@ class ReferenceSettings:
     """Joint ranges inside a segment: smooth max and min per coordinate (rho, per rad), or None: a row
     per physics step (see ``PATH_SHARPNESS``). Either way every step stays within range."""
     hessian: str = "block-bfgs"
+    hold_steps: int = HOLD_STEPS
+    """Physics steps per transition derivative until the iterates near an optimum (``HOLD_STEPS``;
+    1: exact derivatives throughout)."""
     differences: str = "forward"
     """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b), block 1, from
     the static guess and four random ones, step 1e-6, 500 iterations without the stall stop: forward
@@ -713,12 +827,13 @@ class ReferenceSettings:
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
         for name in ("n_knots", "block", "n_guesses", "max_iter", "seed", "stall_iterations", "cmaes_guesses",
-                     "cmaes_rollouts", "extra_guesses"):
+                     "cmaes_rollouts", "extra_guesses", "hold_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
                 raise ValueError(f"{name} must be an integer, got {value!r}")
-        if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations) < 1:
-            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1 and stall_iterations >= 1")
+        if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations, self.hold_steps) < 1:
+            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1, stall_iterations >= 1 "
+                             "and hold_steps >= 1")
         if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1 or self.extra_guesses < 0:
             raise ValueError("need cmaes_guesses >= 0, cmaes_rollouts >= 1 and extra_guesses >= 0")
         for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol", "hop_amplitude"):
@@ -841,7 +956,8 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
     spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
     problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
                                differences=settings.differences, stall_iterations=settings.stall_iterations,
-                               stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness)
+                               stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness,
+                               hold_steps=settings.hold_steps, coarse_limit=settings.max_iter // 2)
     try:
         lb, ub, cl, cu = problem.bounds()
         params = guess.params if spline is not None else None
@@ -856,6 +972,16 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
         start = initial["record"]
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
+        exact = result.n_iter - (result.n_iter if problem.exact_from is None else problem.exact_from)
+        if not problem.stalled and exact < settings.stall_iterations and result.n_iter < settings.max_iter:
+            # IPOPT stopped (its own tests, or a failure) before the exact derivatives had their
+            # stall window: go on from its point with them, the iterations counting on.
+            problem.exact_from = result.n_iter if problem.exact_from is None else problem.exact_from
+            problem.iteration_offset = result.n_iter
+            more = solve_ipopt(problem, result.x, lb, ub, cl, cu,
+                               settings.ipopt_options() | {"max_iter": settings.max_iter - result.n_iter})
+            result = replace(more, n_iter=result.n_iter + more.n_iter, wall_s=result.wall_s + more.wall_s,
+                             calls={k: result.calls.get(k, 0) + more.calls.get(k, 0) for k in more.calls})
         final_violation = problem.violation(result.x)
         final_mps = -result.objective / problem.objective_scale
         candidates = [initial] if problem.best is None else [initial, problem.best]
@@ -869,7 +995,7 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
     return {
         "guess": guess.name, "independent": independent, "origin": origin, "excitations": chosen["excitations"], "params": None if spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
-        "stalled": problem.stalled,
+        "stalled": problem.stalled, "exact_from_iteration": problem.exact_from,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
         "record": chosen["record"], "iterations": result.n_iter, "ipopt_status": result.status,
         "ipopt_status_name": result.status_name, "success": result.success,
@@ -1024,7 +1150,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": len(runs) - len(guesses),
         "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
                                        "iterations", "ipopt_status_name", "wall_s", "search_wall_s", "max_defect",
-                                       "best_iteration", "stalled", "final_iterate_mps", "final_iterate_violation")}
+                                       "best_iteration", "stalled", "exact_from_iteration", "final_iterate_mps",
+                                       "final_iterate_violation")}
                     | {"objective_mps": r["record"]["objective_mps"], "feasible": r["record"]["feasible"],
                        "violation": r["record"]["violation"]} for r in runs],
         "workers": workers, "peak_control": float(np.max(best["excitations"])),

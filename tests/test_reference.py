@@ -17,7 +17,7 @@ from agents.cli import main as predkin
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
 from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
-                             cache_key, load_reference, reference)
+                             cache_key, excitation_derivatives, load_reference, reference)
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
 
@@ -236,7 +236,7 @@ def test_command_rejects_bad_arm_options(tmp_path, capsys):
     {"tol": 0.0}, {"margin": -1.0}, {"guess_amplitude": float("nan")}, {"n_guesses": 2.5},
     {"differences": "backward"}, {"cmaes_guesses": -1}, {"cmaes_rollouts": 0}, {"stall_iterations": 0},
     {"stall_tol": float("nan")}, {"block": 0}, {"block": True}, {"path_sharpness": 0.0},
-    {"path_sharpness": float("inf")}, {"path_sharpness": "1e4"},
+    {"path_sharpness": float("inf")}, {"path_sharpness": "1e4"}, {"hold_steps": 0}, {"hold_steps": 2.5},
 ])
 def test_bad_settings_raise(bad, tmp_path):
     with pytest.raises(ValueError):
@@ -304,6 +304,127 @@ def test_segments_reproduce_the_engine(arm28, engine28):
     inner = state[0, : rows[1]][:, seg._qpos]
     np.testing.assert_allclose(q[0], inner, rtol=0, atol=1e-12)
     seg.close()
+
+
+
+@pytest.mark.parametrize("options", [{}, {"tausmooth": 0.0}, {"model": "arm26"}])
+def test_the_excitation_columns_are_mujocos_own(options):
+    """The closed-form d act(t + h) / d ctrl equals MuJoCo's central transition differences (to their
+    error) on steps with excitations beyond [0, 1] and activations on their clamp, and excitation i
+    moves nothing but activation i (so ``Segments.linearize`` may skip the 2 nu control columns)."""
+    import mujoco
+
+    task = TossTask(duration=0.1, **options).compile()
+    m, nm = task.model, task.n_muscles
+    seg = Segments(task, block=10, nthread=1)
+    assert seg.exact_excitations
+    rng = np.random.default_rng(5)
+    x = np.tile(task.initial_state[seg.state_index], (4, 1))
+    u = rng.uniform(-0.3, 1.3, (4, 10, nm))
+    u[0] = -0.1  # every activation falls onto its clamp at 0.01
+    state = seg.simulate(x, u)
+    before = np.concatenate([seg.full_state(x)[:, None], state[:, :-1]], axis=1)
+    ctrl = seg._controls(u)
+    exact = excitation_derivatives(m, before[..., seg._act], ctrl[..., :nm])
+    assert (exact == 0).mean() > 0.3 and exact.max() > 0.1  # clamped and free steps both occur
+    d, A, B = mujoco.MjData(m), np.zeros((seg.nx, seg.nx)), np.zeros((seg.nx, m.nu))
+    for b in range(4):
+        for t in range(0, seg.n_steps, 7):
+            mujoco.mj_setState(m, d, before[b, t], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+            d.ctrl[:] = ctrl[b, t]
+            mujoco.mjd_transitionFD(m, d, 1e-6, 1, A, B, None, None)
+            expected = np.zeros((seg.nx, nm))
+            expected[seg.nq + seg.nv + np.arange(nm), np.arange(nm)] = exact[b, t]
+            assert np.abs(B[:, :nm] - expected).max() < 1e-7
+    seg.close()
+
+
+def test_without_the_closed_form_the_control_columns_are_mujocos_differences():
+    """With actearly the excitation moves this step's force too: the closed form no longer holds, and
+    the Jacobians come from ``mjd_transitionFD`` alone (checked against differences of the segment
+    map). RK4, which MuJoCo's transition derivatives do not support, is a clear error."""
+    task = TossTask(duration=0.04).compile()
+    task.model.actuator_actearly[:] = 1
+    seg = Segments(task, block=4, nthread=1)
+    assert not seg.exact_excitations
+    rng = np.random.default_rng(2)
+    x = task.initial_state[seg.state_index][None]
+    u = rng.uniform(0.2, 0.6, (1, 4, task.n_muscles))
+    D, h, n = seg.linearize(x, u)[2], 1e-6, task.n_muscles
+    for j in (0, n - 1):
+        du = np.zeros_like(u)
+        du[0, 2, j] = h
+        numeric = (seg.run(x, u + du)[0] - seg.run(x, u - du)[0])[0] / (2 * h)
+        assert np.abs(numeric[: seg.nq + seg.nv]).max() > 0  # the excitation reaches the joints
+        np.testing.assert_allclose(D[0, :, seg.nx + 2 * n + j], numeric, rtol=0, atol=1e-5 * np.abs(numeric).max())
+    seg.close()
+    rk4 = TossTask(duration=0.04, integrator="RK4").compile()
+    seg = Segments(rk4, block=4, nthread=1)
+    with pytest.raises(ValueError, match="RK4"):
+        seg.linearize(rk4.initial_state[seg.state_index][None], u)
+    seg.close()
+
+
+def test_held_transition_derivatives_cost_a_fraction():
+    """hold = 10 takes one transition derivative per control interval and holds it: a tenth of the
+    differenced steps, the same outputs, exact after the first step, then an approximation (crude
+    while the muscles activate from rest: only a solve's first phase uses it)."""
+    task = TossTask(duration=0.04).compile()
+    seg = Segments(task, block=4, nthread=1)
+    rng = np.random.default_rng(4)
+    x = np.tile(task.initial_state[seg.state_index], (3, 1))
+    u = rng.uniform(0.1, 0.7, (3, 4, task.n_muscles))
+    before = seg.steps_run
+    exact = seg.linearize(x, u)
+    exact_steps, before = seg.steps_run - before, seg.steps_run
+    held = seg.linearize(x, u, hold=10)
+    held_steps = seg.steps_run - before
+    rollout = 3 * seg.n_steps  # the nominal segments, simulated by both
+    assert (held_steps - rollout) * 10 == exact_steps - rollout
+    for a, b in zip(exact[:2], held[:2]):
+        np.testing.assert_array_equal(a, b)  # the same outputs
+    np.testing.assert_allclose(held[3][:, 0], exact[3][:, 0], rtol=1e-12, atol=1e-15)  # after one step
+    assert np.abs(held[2] - exact[2]).max() > 0.1 * np.abs(exact[2]).max()
+    with pytest.raises(ValueError, match="hold"):
+        seg.linearize(x, u, hold=0)
+    seg.close()
+
+
+def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
+    """The first phase holds the derivatives (HOLD_STEPS); once the iterates settle they are exact,
+    the stall window counts only exact iterations, and the Jacobians then equal an exact problem's.
+    A solve that IPOPT ends before that (here: cut at 5 iterations) goes on from its point exactly."""
+    task = SHORT.compile()
+    settings = replace(FAST, spline=True, n_guesses=1)
+    guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
+    run = ref_module.solve_guess(task, settings, guess, nthread=1)
+    assert run["exact_from_iteration"] is not None and 0 < run["exact_from_iteration"] < run["iterations"]
+    if run["stalled"]:
+        assert run["iterations"] - run["exact_from_iteration"] >= settings.stall_iterations
+
+    sp = SplineParameterization(task)
+    held = MultipleShooting(task, 4, sp, hold_steps=10, nthread=1)
+    exact = MultipleShooting(task, 4, sp, nthread=1)
+    S = ref_module._node_states(held, sp.excitations(sp.static_params())[0])
+    z = held.pack(S, None, sp.static_params() + 0.05)
+    assert held.hold == 10 and exact.hold == 1 and exact.exact_from == 0
+    assert not np.array_equal(held.jacobian(z), exact.jacobian(z))
+    held.exact_from = 3
+    np.testing.assert_array_equal(held.jacobian(z), exact.jacobian(z))
+    held.close()
+    exact.close()
+
+    calls = []
+    real = ref_module.solve_ipopt
+
+    def cut_first(problem, z0, lb, ub, cl, cu, options):
+        calls.append((z0.copy(), dict(options)))
+        return real(problem, z0, lb, ub, cl, cu, options | ({"max_iter": 5} if len(calls) == 1 else {}))
+
+    monkeypatch.setattr(ref_module, "solve_ipopt", cut_first)
+    cut = ref_module.solve_guess(task, settings, guess, nthread=1)
+    assert len(calls) == 2 and calls[1][1]["max_iter"] == settings.max_iter - 5
+    assert cut["exact_from_iteration"] == 5 < cut["iterations"] and cut["record"]["feasible"]
 
 
 # ---- the full references --------------------------------------------------------------------
