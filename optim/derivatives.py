@@ -101,7 +101,8 @@ class TransitionDerivatives:
     spline's basis. Accurate to ~1e-9 where finite differences of whole rollouts reach ~1e-5.
 
     The excitations are ``clip(W K, 0, 1)``: where the spline is clipped, its derivative is 0.
-    Cost: the nominal rollout plus 2 (nx + nu) perturbed steps per physics step, i.e. 41 rollouts of
+    Cost: the nominal rollout plus 2 nx perturbed steps per physics step (the excitation columns are
+    closed form, ``optim.reference.excitation_derivatives``; else 2 (nx + nu)), i.e. 25 rollouts of
     Arm28 (:attr:`rollouts_per_call`), on one thread (the binding holds the GIL).
     """
 
@@ -118,7 +119,8 @@ class TransitionDerivatives:
         basis[:, np.arange(nm), np.arange(nm), :] = spline.basis[:, None, 1:]
         self._knot_basis = basis.reshape(task.n_controls * nm, nm * n_free)
         self._x0 = task.initial_state[self.segments.state_index]
-        self.rollouts_per_call = 1 + 2 * (self.segments.nx + task.model.nu)
+        differenced = self.segments.nx + (0 if self.segments.exact_excitations else task.model.nu)
+        self.rollouts_per_call = 1 + 2 * differenced
 
     def linearize(self, params) -> PathLinearization:
         spline, seg = self.spline, self.segments

@@ -42,7 +42,7 @@ rollouts for Arm28, the base point usually from the cache). :meth:`evaluate` tak
 population in ONE engine call (uncached rows only).
 
 Transition derivatives (``difference='transition'``): MuJoCo's one-step derivatives chained over
-the whole toss (``optim.derivatives.TransitionDerivatives``), counted as 41 rollouts each (their
+the whole toss (``optim.derivatives.TransitionDerivatives``), counted as 25 rollouts each for Arm28 (their
 physics steps). A min or max over time takes the slope of the angle at its arg-min or arg-max step
 (the sampled and minmax rows are kinked where that step switches); the smooth rows the softmax
 average. Against central differences with h = 1e-6 they agree to ~1e-8 on a smooth 0.5-s toss. On
@@ -123,7 +123,7 @@ class ProblemOptions:
     """Metres per unit of the hand_anterior row."""
     difference: str = "forward"
     """Derivatives: finite differences 'forward' (1 + n rollouts) or 'central' (1 + 2n), or
-    'transition' (MuJoCo's one-step derivatives chained over the toss: 41 rollouts' worth of
+    'transition' (MuJoCo's one-step derivatives chained over the toss: 25 rollouts' worth of
     physics steps for Arm28, ~1e-9 accurate; ``step`` is then unused)."""
     step: float = 1e-6
     """Finite-difference step h in knot units (activation). ``predkin fd-study`` at a polished

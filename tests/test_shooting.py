@@ -99,9 +99,9 @@ def test_transition_derivatives_match_central_differences(form, short_task):
     assert np.linalg.norm(g - ref) <= 1e-5 * np.linalg.norm(ref)
     J, Jref = exact.jacobian(x), fine.jacobian(x)
     assert np.linalg.norm(J - Jref) <= 1e-5 * np.linalg.norm(Jref)
-    # the values are the engine's; the derivatives cost 1 + 2 (nx + nu) rollouts' worth of steps, counted
+    # the values are the engine's; the derivatives cost 1 + 2 nx rollouts' worth of steps (closed-form excitation columns), counted
     assert exact.objective(x) == fine.objective(x)
-    assert exact.n_rollouts == 1 + exact._transition.rollouts_per_call == 42 and exact.n_engine_calls == 1
+    assert exact.n_rollouts == 1 + exact._transition.rollouts_per_call == 26 and exact.n_engine_calls == 1
     exact.close(), fine.close()
 
 
