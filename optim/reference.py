@@ -90,7 +90,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 8
+VERSION = 9
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -106,12 +106,17 @@ HOLD_STEPS = 5
 Measured 2026-12-14, one core per solve, two solves at a time. Arm28 (b), static guess: exact
 throughout 330 iterations, 22 s, 7.4149 m/s; hold 10 throughout 345, 12.5 s, 7.4152 (random-1:
 417, 7.4142: held derivatives alone stop short); hold 10, then exact (``SWITCH_*``) 265, 12.0 s,
-7.4158. Which optimum a solve reaches can depend on it: Arm26 (b) from CMA-ES seed 1 went to 3.123
-m/s exact throughout, 3.108 with hold 2, 3.127 with 5, but 2.311 with 10 (one solve each)."""
-SWITCH_VIOLATION, SWITCH_WINDOW, SWITCH_TOL = 1e-3, 10, 1e-3
+7.4158 (all with SWITCH_VIOLATION 1e-3). Which optimum a solve reaches can depend on it: Arm26 (b)
+from CMA-ES seed 1 went to 3.123 m/s exact throughout, 3.108 with hold 2, 3.127 with 5, but 2.311
+with 10 (one solve each)."""
+SWITCH_VIOLATION, SWITCH_WINDOW, SWITCH_TOL = 1e-4, 10, 1e-3
 """The derivatives become exact once an iterate's violation is below SWITCH_VIOLATION and its
 objective is within SWITCH_TOL (relative) of the one SWITCH_WINDOW iterations before (or at half
-the iteration limit)."""
+the iteration limit). The violation decides: measured 2026-12-14, Arm28 (b), guesses static,
+random-1, random-2 and CMA-ES seed 0, two at a time: SWITCH_VIOLATION 1e-3 59 s of solving in all
+(switches at iterations 93 to 171), 1e-4 53 s (178 to 250), 1e-5 56 s, all within 3e-5 m/s of
+7.4159; SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4. Arm26 (b) from CMA-ES seed 1: 3.128
+(1e-3: 3.127)."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4

@@ -24,12 +24,12 @@ Per condition, in ``DIR/<condition>/``:
   its own run folder (checkpoint, history, convergence plot).
 
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses, confirming rounds; about
-75 s a condition on 2 cores, CMA-ES included) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses
+80 s a condition on 2 cores, CMA-ES included) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses
 (the static one and one CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`)
-and CMA-ES 1,500 rollouts, about 32 s a condition. Measured on this machine (2026-12-14, gravity
+and CMA-ES 1,500 rollouts, about 30 s a condition. Measured on this machine (2026-12-14, gravity
 9.81, 3.71, 1.62, 0, 40-ms shooting nodes, smooth path bounds, unbounded node activations, held
-then exact transition derivatives): the defaults 7.416, 7.648, 7.726 and 7.787 m/s in 5 min 0 s,
---quick the same to 0.001 m/s in 2 min 9 s.
+then exact transition derivatives): the defaults 7.416, 7.648, 7.726 and 7.787 m/s in 5.5 min
+(with other work beside it for 2), --quick the same to 0.001 m/s in 2 min.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
