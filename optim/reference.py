@@ -133,6 +133,11 @@ BEATEN_TOL = 1e-3
 show that the reference solve missed its optimum (below it: solver tolerances)."""
 
 
+def _check_count(name: str, value) -> None:
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
 def _check_sharpness(value) -> None:
     if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                               or not (np.isfinite(value) and value > 0)):
@@ -208,8 +213,7 @@ class Segments:
         A_t is taken at every ``hold``-th step and held over the steps until the next one (B_t stays
         exact where :attr:`exact_excitations`), for 1 / ``hold`` of the cost.
         """
-        if isinstance(hold, bool) or int(hold) != hold or hold < 1:
-            raise ValueError(f"hold must be a positive integer, got {hold!r}")
+        _check_count("hold", hold)
         hold = int(hold)
         if self.nq != self.nv:
             raise ValueError("transition derivatives need nq == nv (hinge and slide joints only)")
@@ -290,11 +294,11 @@ def excitation_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.ndar
     blend = x ** 3 * (3 * x * (2 * x - 5) + 10)
     tau = np.where(smooth, tau_deact + (tau_act - tau_deact) * blend, np.where(excess > 0, tau_act, tau_deact))
     dtau = np.where(smooth, (tau_act - tau_deact) * 30 * x ** 2 * (x - 1) ** 2 / w, 0.0)
-    rate = np.where(tau > mujoco.mjMINVAL, (tau - excess * dtau) / np.maximum(tau, mujoco.mjMINVAL) ** 2,
-                    1.0 / mujoco.mjMINVAL)
+    floored = np.maximum(tau, mujoco.mjMINVAL)  # MuJoCo divides by max(mjMINVAL, tau)
+    rate = np.where(tau > mujoco.mjMINVAL, (tau - excess * dtau) / floored ** 2, 1.0 / mujoco.mjMINVAL)
     h = model.opt.timestep
     act_lo, act_hi = model.actuator_actrange[:n].T
-    after = act + h * excess / np.maximum(tau, mujoco.mjMINVAL)
+    after = act + h * excess / floored
     return np.where(passes & (after >= act_lo) & (after <= act_hi), h * rate, 0.0)
 
 
@@ -374,8 +378,7 @@ class MultipleShooting:
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be >= 0, got {margin}")
         _check_sharpness(path_sharpness)
-        if isinstance(hold_steps, bool) or int(hold_steps) != hold_steps or hold_steps < 1:
-            raise ValueError(f"hold_steps must be a positive integer, got {hold_steps!r}")
+        _check_count("hold_steps", hold_steps)
         self.task, self.spline, self.hessian_mode, self.margin = task, spline, hessian, float(margin)
         self.seg, self.end = Segments(task, block, nthread, differences == "central"), Endpoint(task)
         self.engine = RolloutEngine(task, nthread=1)
@@ -977,11 +980,12 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
         start = initial["record"]
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
-        exact = result.n_iter - (result.n_iter if problem.exact_from is None else problem.exact_from)
+        exact = 0 if problem.exact_from is None else result.n_iter - problem.exact_from
         if not problem.stalled and exact < settings.stall_iterations and result.n_iter < settings.max_iter:
             # IPOPT stopped (its own tests, or a failure) before the exact derivatives had their
             # stall window: go on from its point with them, the iterations counting on.
-            problem.exact_from = result.n_iter if problem.exact_from is None else problem.exact_from
+            if problem.exact_from is None:
+                problem.exact_from = result.n_iter
             problem.iteration_offset = result.n_iter
             more = solve_ipopt(problem, result.x, lb, ub, cl, cu,
                                settings.ipopt_options() | {"max_iter": settings.max_iter - result.n_iter})
@@ -1082,8 +1086,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     ``compiled``: the caller's compilation of ``task``, if it has one.
     """
     settings = _check_inputs(task, settings)
-    if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if workers is not None:
+        _check_count("workers", workers)
     start = time.perf_counter()
     compiled = task.compile() if compiled is None else compiled
     if compiled.n_controls % settings.block:
