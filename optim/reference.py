@@ -113,10 +113,10 @@ SWITCH_VIOLATION, SWITCH_WINDOW, SWITCH_TOL = 1e-4, 10, 1e-3
 """The derivatives become exact once an iterate's violation is below SWITCH_VIOLATION and its
 objective is within SWITCH_TOL (relative) of the one SWITCH_WINDOW iterations before (or at half
 the iteration limit). The violation decides: measured 2026-12-14, Arm28 (b), guesses static,
-random-1, random-2 and CMA-ES seed 0, two at a time: SWITCH_VIOLATION 1e-3 59 s of solving in all
-(switches at iterations 93 to 171), 1e-4 53 s (178 to 250), 1e-5 56 s, all within 3e-5 m/s of
-7.4159; SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4. Arm26 (b) from CMA-ES seed 1: 3.128
-(1e-3: 3.127)."""
+random-1, random-2 and CMA-ES seed 0, two at a time, their wall times summed: SWITCH_VIOLATION 1e-3
+64.7 s (switches at iterations 93 to 171; 7.4149 to 7.4159 m/s), 1e-4 59.0 s (178 to 250; 7.4157
+to 7.4160), 1e-5 62.4 s (7.4157 to 7.4160); SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4.
+Arm26 (b) from CMA-ES seed 1: 3.128 (1e-3: 3.127)."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4
