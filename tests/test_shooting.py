@@ -201,7 +201,9 @@ def test_diverged_rollout_is_reported_not_cached_as_numbers(short_task, monkeypa
     p.close()
 
 
-METHOD_BUDGETS = {"ipopt": 300, "slsqp": 300, "trust-constr": 300, "cmaes": 140, "pso": 100}
+# SLSQP's first steps leave the feasible set; how soon it returns depends on the machine's floating
+# point (its path is chaotic): on one machine by 300 rollouts, on another (AMD EPYC) at 371.
+METHOD_BUDGETS = {"ipopt": 300, "slsqp": 600, "trust-constr": 300, "cmaes": 140, "pso": 100}
 
 
 @pytest.mark.parametrize("method, difference", [(m, None) for m in METHOD_BUDGETS] + [("ipopt", "transition")])

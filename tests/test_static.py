@@ -83,7 +83,10 @@ def test_minmax_split_halves_exactly():
     split = solve_static(LEG.split_muscle("Vast", 0.5), "minmax")
     assert baseline.success and split.success
     np.testing.assert_allclose(split.forces[[VAST, VAST + 1]], baseline.forces[VAST] / 2, atol=1e-3)
-    np.testing.assert_allclose(merge_split(split.forces)[OTHERS], baseline.forces[OTHERS], atol=1e-3)
+    # The other muscles compared in activation, IPOPT's variable (tol 1e-7): one at its zero bound
+    # (Tib) sits about 1e-6 off it in one solve and 1e-8 in the other, 1.1e-3 N apart on some machines.
+    np.testing.assert_allclose(merge_split(split.forces)[OTHERS] / LEG.max_forces[OTHERS],
+                               baseline.activations[OTHERS], atol=1e-6)
 
 
 def test_polynomial_approaches_minmax():
