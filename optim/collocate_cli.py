@@ -143,8 +143,10 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
               f"{extra['replay']['relative_error']:.1e}), feasible {result.feasible}, {result.status}, "
               f"{extra['iterations']} iterations, {result.wall_s:.1f} s"
               + (" (cached)" if ref.from_cache else ""))
-        print(f"guesses: {spread['n']}, feasible {spread['n_feasible']}, "
-              f"best {spread.get('best_mps', float('nan')):.4f}, "
+        screens = extra["screen_spread"]
+        print(f"guesses: {spread['n']}, screened {screens.get('worst_mps', float('nan')):.4f} to "
+              f"{screens.get('best_mps', float('nan')):.4f} m/s; polished {extra['polished']}, feasible "
+              f"{spread['n_feasible']}, best {spread.get('best_mps', float('nan')):.4f}, "
               f"worst {spread.get('worst_mps', float('nan')):.4f} m/s, best reached by {extra['confirmations']} "
               f"({'confirmed' if extra['confirmed'] else 'unconfirmed'}); cache {ref.path}")
         record = result.to_dict()

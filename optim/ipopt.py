@@ -57,6 +57,10 @@ class IpoptResult:
     n_iter: int
     wall_s: float
     mult_g: np.ndarray
+    mult_x_L: np.ndarray
+    mult_x_U: np.ndarray
+    mu: float
+    """The barrier parameter of the last iterate (to continue a solve where it stopped)."""
     calls: dict = field(default_factory=dict)
     """Number of calls of each callback (objective, gradient, constraints, jacobian, hessian)."""
     call_log: list = field(default_factory=list)
@@ -74,6 +78,7 @@ class _Recorder:
         self.calls = {name: 0 for name in self.CALLBACKS}
         self.call_log: list[str] = []
         self.n_iter = 0
+        self.mu = float("nan")
         self.nlp = None
         for name in ("jacobianstructure", "hessianstructure"):
             if hasattr(problem, name):
@@ -91,12 +96,12 @@ class _Recorder:
 
         return call
 
-    def intermediate(self, alg_mod, iter_count, *args):
-        self.n_iter = int(iter_count)
+    def intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, *args):
+        self.n_iter, self.mu = int(iter_count), float(mu)
         keep_going = True
         user = getattr(self._problem, "intermediate", None)
         if user is not None:
-            keep_going = user(alg_mod, iter_count, *args) is not False
+            keep_going = user(alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, *args) is not False
         on_iterate = getattr(self._problem, "on_iterate", None)
         if on_iterate is not None and keep_going:
             x = np.asarray(self.nlp.get_current_iterate(scaled=False)["x"])
@@ -105,12 +110,13 @@ class _Recorder:
 
 
 def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
-                log_calls: bool = False) -> IpoptResult:
+                log_calls: bool = False, multipliers: IpoptResult | None = None) -> IpoptResult:
     """Solve ``min f(x) s.t. lb <= x <= ub, cl <= g(x) <= cu`` with IPOPT.
 
     ``options`` are IPOPT options by name; an unknown name or a bad value raises ValueError.
     Defaults: ``print_level=0``, ``sb='yes'`` (no banner), and the limited-memory Hessian when the
-    problem has no ``hessian`` method.
+    problem has no ``hessian`` method. ``multipliers``: an earlier result whose constraint and bound
+    multipliers start this solve (with ``warm_start_init_point='yes'`` among the options).
     """
     x0 = np.asarray(x0, dtype=float)
     lb, ub = np.broadcast_to(np.asarray(lb, float), x0.shape), np.broadcast_to(np.asarray(ub, float), x0.shape)
@@ -130,7 +136,9 @@ def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
         except TypeError as err:
             raise ValueError(f"invalid IPOPT option {name}={value!r}") from err
     start = time.perf_counter()
-    x, info = nlp.solve(x0)
+    warm = {} if multipliers is None else {"lagrange": multipliers.mult_g, "zl": multipliers.mult_x_L,
+                                           "zu": multipliers.mult_x_U}
+    x, info = nlp.solve(x0, **warm)
     wall = time.perf_counter() - start
     status = int(info["status"])
     msg = info["status_msg"]
@@ -143,8 +151,11 @@ def solve_ipopt(problem, x0, lb, ub, cl=(), cu=(), options: dict | None = None,
         status_msg=msg.decode() if isinstance(msg, bytes) else str(msg),
         success=status in SUCCESS_CODES,
         n_iter=recorder.n_iter,
+        mu=recorder.mu,
         wall_s=wall,
         mult_g=np.asarray(info["mult_g"]),
+        mult_x_L=np.asarray(info["mult_x_L"]),
+        mult_x_U=np.asarray(info["mult_x_U"]),
         calls=dict(recorder.calls),
         call_log=recorder.call_log,
     )

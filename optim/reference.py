@@ -53,11 +53,14 @@ cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
 
 Several initial guesses (``n_guesses``): the static excitations, the best tosses of short CMA-ES
 searches over the knots (``cmaes_guesses``) and random spline perturbations of the static knots,
-shrunk until the arm stays within its ranges; for (a) also the best (b). Every accepted iterate
-is replayed open loop (one rollout); a solve ends when neither that best replay nor the iterates'
+shrunk until the arm stays within its ranges; for (a) also the best (b). Every guess is screened
+(:func:`screen_guess`: the held-derivative phase, which ends near the guess's optimum) and the best
+``polish_guesses`` by their screens are polished (:func:`polish_guess`: on with exact derivatives);
+more are polished while the best is unconfirmed. Every accepted iterate with a small violation
+is replayed open loop (one rollout); a polish ends when neither that best replay nor the iterates'
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
-further guesses run (at most ``extra_guesses``): new CMA-ES seeds, for (b) alternating with hops
+further guesses run (at most ``extra_guesses``, each screened and polished): new CMA-ES seeds, for (b) alternating with hops
 from the best solve. result.json records the spread of all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
@@ -90,7 +93,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 9
+VERSION = 10
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -436,6 +439,8 @@ class MultipleShooting:
         """Added to IPOPT's iteration count (a continued solve counts on)."""
         self.n_replays = 0
         """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
+        self.stop_at_switch = False
+        """Stop IPOPT where the derivatives become exact (the end of a screen, see :func:`screen_guess`)."""
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -629,6 +634,7 @@ class MultipleShooting:
             if iteration >= self.coarse_limit or (
                     violation <= SWITCH_VIOLATION and abs(method - before) <= SWITCH_TOL * max(abs(method), 1e-12)):
                 self.exact_from = iteration
+                return not self.stop_at_switch
             return True
         if (self.best is None or len(self.history) <= self.stall_iterations
                 or iteration - self.exact_from < self.stall_iterations):
@@ -637,6 +643,15 @@ class MultipleShooting:
         tol = self.stall_tol * max(abs(best), 1e-12)
         self.stalled = bool(best - window[0, 1] <= tol and np.max(window[:, 0]) - best <= tol)
         return not self.stalled
+
+    def snapshot(self) -> dict:
+        """What a solve continued in another process needs of this one (:meth:`restore`)."""
+        return {"bfgs": self._bfgs, "best": self.best, "history": list(self.history), "exact_from": self.exact_from,
+                "stalled": self.stalled}
+
+    def restore(self, snapshot: dict) -> None:
+        self._bfgs, self.best, self.history = snapshot["bfgs"], snapshot["best"], list(snapshot["history"])
+        self.exact_from, self.stalled = snapshot["exact_from"], snapshot["stalled"]
 
     def _local_columns(self) -> np.ndarray:
         """(N, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
@@ -799,6 +814,10 @@ class ReferenceSettings:
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
     cmaes_rollouts: int = 1000
+    polish_guesses: int = 2
+    """Of the screened guesses (:func:`screen_guess`), this many, the best by their screen, are solved on
+    with exact derivatives (:func:`polish_guess`); then one more per worker at a time while the best is
+    unconfirmed. Two can confirm each other."""
     extra_guesses: int = 5
     """At most this many more guesses (see ``hop_amplitude``), a round of one per worker at a time,
     while the best replay is unconfirmed: no second independent guess (a hop is not one) within
@@ -835,13 +854,14 @@ class ReferenceSettings:
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
         for name in ("n_knots", "block", "n_guesses", "max_iter", "seed", "stall_iterations", "cmaes_guesses",
-                     "cmaes_rollouts", "extra_guesses", "hold_steps"):
+                     "cmaes_rollouts", "extra_guesses", "hold_steps", "polish_guesses"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
                 raise ValueError(f"{name} must be an integer, got {value!r}")
-        if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations, self.hold_steps) < 1:
-            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1, stall_iterations >= 1 "
-                             "and hold_steps >= 1")
+        if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations, self.hold_steps,
+               self.polish_guesses) < 1:
+            raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1, stall_iterations >= 1, "
+                             "hold_steps >= 1 and polish_guesses >= 1")
         if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1 or self.extra_guesses < 0:
             raise ValueError("need cmaes_guesses >= 0, cmaes_rollouts >= 1 and extra_guesses >= 0")
         for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol", "hop_amplitude"):
@@ -955,19 +975,43 @@ def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarr
     return state[0, rows][:, problem.seg.state_index]
 
 
-def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
-    """One multiple-shooting solve from ``guess``; returns the excitations and the numbers."""
+WARM_START = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
+              "warm_start_slack_bound_push": 1e-9, "warm_start_slack_bound_frac": 1e-9,
+              "warm_start_mult_bound_push": 1e-9}
+"""IPOPT options of a solve continued from an earlier one's point, multipliers and barrier parameter
+(``mu_init``: restarted at its initial 1e-3 instead, Arm28 (a) polishes took twice the iterations or
+failed to find a feasible iterate in 257). Measured on Arm28
+(b), static guess, screened to iteration 190 (7.4043 m/s): continued with those multipliers, 116
+more iterations to 7.41597 m/s (pushes 1e-6: 125, 7.41595), as the uninterrupted solve (115 after
+the switch, 7.41595); from IPOPT's own multiplier estimates, 95 to 7.41465."""
+
+
+def _shooting_problem(task: CompiledTask, settings: ReferenceSettings, nthread: int | None) -> MultipleShooting:
+    spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
+    return MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
+                            differences=settings.differences, stall_iterations=settings.stall_iterations,
+                            stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness,
+                            hold_steps=settings.hold_steps, coarse_limit=settings.max_iter // 2)
+
+
+def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
+    return problem.seg.steps_run + problem.n_replays * task.n_controls * task.n_substeps
+
+
+def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
+    """The first stage of a solve from ``guess``: IPOPT with held derivatives until they would become
+    exact (``SWITCH_*``), or its end if it ends before (with ``hold_steps=1`` the whole solve). Its
+    multiple-shooting objective there ranks the guesses (:func:`compute_reference`); :func:`polish_guess`
+    goes on from its point, multipliers and curvature. (The open-loop replay of such a point says
+    little: Arm28 (b), static guess, 7.404 m/s at a violation of 1.4e-5 replayed to 5.41.)"""
     search = {"search_rollouts": 0, "search_wall_s": 0.0}
     independent, origin = guess.independent, guess.origin or guess.name
     if guess.cmaes_seed is not None:
         guess, search = cmaes_guess(task, settings, guess.cmaes_seed, nthread)
-    spline = SplineParameterization(task, settings.n_knots) if settings.spline else None
-    problem = MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
-                               differences=settings.differences, stall_iterations=settings.stall_iterations,
-                               stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness,
-                               hold_steps=settings.hold_steps, coarse_limit=settings.max_iter // 2)
+    problem = _shooting_problem(task, settings, nthread)
     try:
         lb, ub, cl, cu = problem.bounds()
+        spline = problem.spline
         params = guess.params if spline is not None else None
         if spline is not None and params is None:
             params = spline.fit(guess.excitations)
@@ -978,48 +1022,101 @@ def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, n
         # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
         # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
-        start = initial["record"]
+        problem.stop_at_switch = True
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
-        exact = 0 if problem.exact_from is None else result.n_iter - problem.exact_from
-        if not problem.stalled and exact < settings.stall_iterations and result.n_iter < settings.max_iter:
-            # IPOPT stopped (its own tests, or a failure) before the exact derivatives had their
-            # stall window: go on from its point with them, the iterations counting on.
-            if problem.exact_from is None:
-                problem.exact_from = result.n_iter
+        screen_mps, screen_violation = -result.objective / problem.objective_scale, problem.violation(result.x)
+        snapshot = problem.snapshot()
+        steps = _steps(problem, task)
+    finally:
+        problem.close()
+    start = initial["record"]
+    known = [screen_mps if screen_violation <= SWITCH_VIOLATION else -np.inf,
+             start["objective_mps"] if start["feasible"] and start["objective_mps"] is not None else -np.inf]
+    return {"guess": guess.name, "independent": independent, "origin": origin, "initial": initial,
+            "ipopt": result, "snapshot": snapshot, "search": search, "steps": steps + search["search_rollouts"]
+            * task.n_controls * task.n_substeps, "guess_mps": start["objective_mps"], "guess_feasible": start["feasible"],
+            "screen_mps": screen_mps, "screen_violation": screen_violation, "screen_iterations": result.n_iter,
+            "screen_rank": max(known)}
+
+
+def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict, nthread: int | None = None) -> dict:
+    """The rest of a solve screened by :func:`screen_guess`: on from its point with exact derivatives,
+    warm-started, until its replays stall (``stall_iterations`` exact iterations at least) or
+    ``max_iter``; if IPOPT ends it sooner (its own tests, a failure) it goes on again from there.
+    Returns the excitations of the best candidate (the guess, the best replayed iterate, the last
+    iterate) and the numbers."""
+    problem = _shooting_problem(task, settings, nthread)
+    result, search = screened["ipopt"], screened["search"]
+    try:
+        problem.restore(screened["snapshot"])
+        if problem.exact_from is None:  # IPOPT ended the screen before the switch
+            problem.exact_from = result.n_iter
+        lb, ub, cl, cu = problem.bounds()
+        while (not problem.stalled and result.n_iter - problem.exact_from < settings.stall_iterations
+               and result.n_iter < settings.max_iter):
             problem.iteration_offset = result.n_iter
-            more = solve_ipopt(problem, result.x, lb, ub, cl, cu,
-                               settings.ipopt_options() | {"max_iter": settings.max_iter - result.n_iter})
+            options = settings.ipopt_options() | WARM_START | {"max_iter": settings.max_iter - result.n_iter}
+            if np.isfinite(result.mu):  # where the barrier had got to (Arm28 (a): from 1e-3 to 3e-5)
+                options["mu_init"] = result.mu
+            more = solve_ipopt(problem, result.x, lb, ub, cl, cu, options, multipliers=result)
             result = replace(more, n_iter=result.n_iter + more.n_iter, wall_s=result.wall_s + more.wall_s,
                              calls={k: result.calls.get(k, 0) + more.calls.get(k, 0) for k in more.calls})
+            if more.n_iter == 0:
+                break
         final_violation = problem.violation(result.x)
         final_mps = -result.objective / problem.objective_scale
+        initial = screened["initial"]
         candidates = [initial] if problem.best is None else [initial, problem.best]
-        if final_violation <= ITERATE_TOL or not candidates:
+        if final_violation <= ITERATE_TOL:
             candidates.append(problem.replay(result.x, final_mps) | {"iteration": result.n_iter})
         chosen = max(candidates, key=_rank)  # judged by their replays, like the guesses
         max_defect = float(np.max(np.abs(problem.constraints(chosen["z"])[: problem.n_def])))
+        steps = screened["steps"] + _steps(problem, task)
     finally:
         problem.close()
     unclipped, C = chosen["unclipped"], chosen["C"]
-    return {
-        "guess": guess.name, "independent": independent, "origin": origin, "excitations": chosen["excitations"], "params": None if spline is None else C,
+    return _screen_fields(screened) | {
+        "polished": True, "excitations": chosen["excitations"], "params": None if problem.spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
         "stalled": problem.stalled, "exact_from_iteration": problem.exact_from,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
         "record": chosen["record"], "iterations": result.n_iter, "ipopt_status": result.status,
         "ipopt_status_name": result.status_name, "success": result.success,
         "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s, **search,
-        "guess_mps": start["objective_mps"], "guess_feasible": start["feasible"], "max_defect": max_defect,
-        "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
-        "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))),
-        "steps": problem.seg.steps_run + (problem.n_replays + search["search_rollouts"]) * task.n_controls * task.n_substeps,
+        "max_defect": max_defect, "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
+        "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))), "steps": steps,
         "calls": result.calls,
     }
 
 
-def _solve_guess_worker(task_dict: dict, settings: ReferenceSettings, guess: Guess) -> dict:
-    """Process-pool entry: one core per solve, the task rebuilt from its dict."""
-    return solve_guess(TossTask.from_dict(task_dict).compile(), settings, guess, nthread=1)
+def _screen_fields(screened: dict) -> dict:
+    keys = ("guess", "independent", "origin", "guess_mps", "guess_feasible", "screen_mps", "screen_violation",
+            "screen_iterations")
+    return {k: screened[k] for k in keys}
+
+
+def unpolished(screened: dict) -> dict:
+    """The record of a screened guess that was not polished: its screen's numbers, no trajectory."""
+    result, search = screened["ipopt"], screened["search"]
+    return _screen_fields(screened) | {
+        "polished": False, "excitations": None, "params": None, "method_objective_mps": None, "best_iteration": None,
+        "stalled": False, "exact_from_iteration": None, "final_iterate_mps": screened["screen_mps"],
+        "final_iterate_violation": screened["screen_violation"], "record": None, "iterations": result.n_iter,
+        "ipopt_status": result.status, "ipopt_status_name": result.status_name, "success": result.success,
+        "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s, **search,
+        "max_defect": None, "steps": screened["steps"], "calls": result.calls,
+    }
+
+
+def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
+    """One whole multiple-shooting solve from ``guess``: its screen, then its polish."""
+    return polish_guess(task, settings, screen_guess(task, settings, guess, nthread), nthread)
+
+
+def _worker(stage, task_dict: dict, settings: ReferenceSettings, item) -> dict:
+    """Process-pool entry: ``stage`` (:func:`screen_guess`, :func:`polish_guess` or :func:`solve_guess`)
+    on one core, the task rebuilt from its dict."""
+    return stage(TossTask.from_dict(task_dict).compile(), settings, item, nthread=1)
 
 
 # ---- references --------------------------------------------------------------------------------
@@ -1079,7 +1176,7 @@ def _spread(objectives: list[float | None]) -> dict:
 
 def compute_reference(task: TossTask, settings: ReferenceSettings | None = None, workers: int | None = None,
                       cache_dir: Path | str | None = None, compiled: CompiledTask | None = None) -> Reference:
-    """Solve from every guess and keep the best feasible replay (no caching of this result).
+    """Screen every guess, polish the best, keep the best feasible replay (no caching of this result).
 
     ``workers``: parallel solves (one core each; default min(cores, guesses)); results do not depend
     on it. ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
@@ -1105,23 +1202,36 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
     with ExitStack() as stack:
         if workers == 1:
-            def solve(batch: list[Guess]) -> list[dict]:
-                return [solve_guess(compiled, settings, g) for g in batch]
+            def run(stage, items: list) -> list[dict]:
+                return [stage(compiled, settings, item) for item in items]
         else:
             # fork: the children build their own MuJoCo objects and never touch the parent's idle
             # thread pools; spawn would re-run an unguarded calling script in every child.
             methods = multiprocessing.get_all_start_methods()
             context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            if settings.cmaes_guesses or settings.extra_guesses:
+                import cma  # noqa: F401  (its imports take 1.3 s: once here, not in every forked worker)
             pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=context))
 
-            def solve(batch: list[Guess]) -> list[dict]:
-                return list(pool.map(_solve_guess_worker, [task.to_dict()] * len(batch), [settings] * len(batch), batch))
-        runs = solve(guesses)
+            def run(stage, items: list) -> list[dict]:
+                n = len(items)
+                return list(pool.map(_worker, [stage] * n, [task.to_dict()] * n, [settings] * n, items))
+        # Screen every guess, polish the best (held derivatives stop short of the exact optimum: 0.16%
+        # on Arm28 (b); without a screen all are polished), more of them while the best is unconfirmed.
+        screens = run(screen_guess, guesses)
+        order = sorted(range(len(screens)), key=lambda i: screens[i]["screen_rank"], reverse=True)
+        n_polish = len(screens) if settings.hold_steps == 1 else min(settings.polish_guesses, len(screens))
+        polished = dict(zip(order[:n_polish], run(polish_guess, [screens[i] for i in order[:n_polish]])))
+        pending = order[n_polish:]
+        while _confirmations(list(polished.values()), settings.confirm_tol) < 2 and pending:
+            batch, pending = pending[:workers], pending[workers:]
+            polished.update(zip(batch, run(polish_guess, [screens[i] for i in batch])))
+        runs = [polished[i] if i in polished else unpolished(screens[i]) for i in range(len(screens))]
         seed, limit = settings.seed + min(settings.cmaes_guesses, settings.n_guesses - 1), len(guesses) + settings.extra_guesses
         hop_rng, spline, hops = np.random.default_rng([settings.seed, 1]), SplineParameterization(compiled, settings.n_knots), 0
         engine = stack.enter_context(RolloutEngine(compiled))
         while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
-            batch, best = [], max(runs, key=_rank)
+            batch, best = [], _best(runs)
             for _ in range(min(workers, limit - len(runs))):
                 if settings.spline and (len(runs) + len(batch) - len(guesses)) % 2 == 0 and _rank(best)[0]:
                     hops += 1
@@ -1131,10 +1241,10 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                 else:
                     batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
                     seed += 1
-            runs += solve(batch)
+            runs += run(solve_guess, batch)
     wall = time.perf_counter() - start
 
-    best = max(runs, key=_rank)
+    best = _best(runs)
     with RolloutEngine(compiled) as engine:
         rollouts = engine.simulate(best["excitations"][None])
     steps_per_rollout = compiled.n_controls * compiled.n_substeps
@@ -1154,15 +1264,18 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                    "relative_error": _replay_error(best), "within_tolerance": _replay_error(best) <= REPLAY_TOL,
                    "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
         "max_defect": best["max_defect"],
-        "spread": _spread([r["record"]["objective_mps"] if r["record"]["feasible"] else None for r in runs]),
+        "spread": _spread([r["record"]["objective_mps"] if _rank(r)[0] else None for r in runs]),
+        "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SWITCH_VIOLATION else None for r in runs]),
+        "polished": sum(r["polished"] for r in runs),
         "confirmations": _confirmations(runs, settings.confirm_tol),
         "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": len(runs) - len(guesses),
-        "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts", "method_objective_mps",
-                                       "iterations", "ipopt_status_name", "wall_s", "search_wall_s", "max_defect",
-                                       "best_iteration", "stalled", "exact_from_iteration", "final_iterate_mps",
-                                       "final_iterate_violation")}
-                    | {"objective_mps": r["record"]["objective_mps"], "feasible": r["record"]["feasible"],
-                       "violation": r["record"]["violation"]} for r in runs],
+        "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts",
+                                       "screen_mps", "screen_violation", "screen_iterations", "polished",
+                                       "method_objective_mps", "iterations", "ipopt_status_name", "wall_s",
+                                       "search_wall_s", "max_defect", "best_iteration", "stalled",
+                                       "exact_from_iteration", "final_iterate_mps", "final_iterate_violation")}
+                    | {key: None if r["record"] is None else r["record"][key] for key in ("objective_mps", "violation")}
+                    | {"feasible": r["record"] is not None and bool(r["record"]["feasible"])} for r in runs],
         "workers": workers, "peak_control": float(np.max(best["excitations"])),
     }
     if settings.spline:
@@ -1180,9 +1293,15 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     return Reference(result, rollouts, best["excitations"], compiled)
 
 
+def _best(runs: list[dict]) -> dict:
+    return max((r for r in runs if r["polished"]), key=_rank)
+
+
 def _rank(run: dict) -> tuple[bool, float]:
     """Feasible replays that reproduce their method's objective first, then the replayed objective."""
     rec = run["record"]
+    if rec is None:  # screened, not polished
+        return False, -np.inf
     ok = rec["feasible"] and _replay_error(run) <= REPLAY_TOL
     return ok, -np.inf if rec["objective_mps"] is None else rec["objective_mps"]
 

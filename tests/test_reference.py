@@ -122,6 +122,36 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     assert extra["extra_guesses_run"] == 2 and not (extra["confirmed"] and names[2:] == [])
 
 
+def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
+    """Every guess is screened; the best by its screen is polished, then the next ones until two
+    independent solves agree; the others keep their screen's numbers and no trajectory."""
+    settings = replace(FAST, spline=True, n_guesses=4, cmaes_guesses=1, polish_guesses=1)
+    extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
+    guesses = extra["guesses"]
+
+    def screened(g):
+        return max(g["screen_mps"] if g["screen_violation"] <= ref_module.SWITCH_VIOLATION else -np.inf,
+                   g["guess_mps"] if g["guess_feasible"] else -np.inf)
+
+    order = sorted(guesses, key=screened, reverse=True)
+    n = extra["polished"]
+    assert 2 <= n <= 4 and [g["polished"] for g in order] == [True] * n + [False] * (4 - n)
+    assert extra["confirmed"] or n == 4
+    if n < 4:  # the last one polished confirmed the best
+        assert ref_module._confirmations([{"record": {"objective_mps": g["objective_mps"], "feasible": g["feasible"]},
+                                           "method_objective_mps": g["method_objective_mps"], "polished": True,
+                                           "independent": True} for g in order[: n - 1]], settings.confirm_tol) < 2
+    for g in guesses:
+        assert g["screen_iterations"] <= g["iterations"] and g["screen_mps"] is not None
+        if not g["polished"]:
+            assert g["objective_mps"] is None and not g["feasible"] and g["method_objective_mps"] is None
+            assert g["iterations"] == g["screen_iterations"]
+    best = max(g["objective_mps"] for g in guesses if g["feasible"])
+    assert extra["spread"]["n"] == 4 and extra["spread"]["best_mps"] == best
+    assert extra["spread"]["n_feasible"] == sum(g["feasible"] for g in guesses) <= n
+    assert extra["screen_spread"]["n"] == 4
+
+
 def test_the_initial_guesses_are_independent_starts(arm28, engine28):
     guesses = ref_module.initial_guesses(arm28, ReferenceSettings(), engine28)
     assert [g.name.split(" (x")[0] for g in guesses] == ["static", "cmaes-0", "cmaes-1", "random-1", "random-2"]
@@ -399,6 +429,8 @@ def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
     guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
     run = ref_module.solve_guess(task, settings, guess, nthread=1)
     assert run["exact_from_iteration"] is not None and 0 < run["exact_from_iteration"] < run["iterations"]
+    # The screen ends where the derivatives become exact; the polish goes on from there.
+    assert run["screen_iterations"] == run["exact_from_iteration"] and run["polished"]
     if run["stalled"]:
         assert run["iterations"] - run["exact_from_iteration"] >= settings.stall_iterations
 
@@ -417,13 +449,22 @@ def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
     calls = []
     real = ref_module.solve_ipopt
 
-    def cut_first(problem, z0, lb, ub, cl, cu, options):
-        calls.append((z0.copy(), dict(options)))
-        return real(problem, z0, lb, ub, cl, cu, options | ({"max_iter": 5} if len(calls) == 1 else {}))
+    def cut_first(problem, z0, lb, ub, cl, cu, options, multipliers=None):
+        calls.append((z0.copy(), dict(options), multipliers))
+        result = real(problem, z0, lb, ub, cl, cu, options | ({"max_iter": 5} if len(calls) == 1 else {}),
+                      multipliers=multipliers)
+        results.append(result)
+        return result
 
+    results = []
     monkeypatch.setattr(ref_module, "solve_ipopt", cut_first)
     cut = ref_module.solve_guess(task, settings, guess, nthread=1)
-    assert len(calls) == 2 and calls[1][1]["max_iter"] == settings.max_iter - 5
+    assert len(calls) >= 2 and calls[1][1]["max_iter"] == settings.max_iter - 5
+    # The continuation starts where the cut solve ended, from its multipliers.
+    np.testing.assert_array_equal(calls[1][0], results[0].x)
+    assert calls[1][2] is results[0] and calls[1][1]["warm_start_init_point"] == "yes"
+    assert calls[1][1]["mu_init"] == results[0].mu > 0  # where the barrier parameter had got to
+    assert calls[0][2] is None and "warm_start_init_point" not in calls[0][1]
     assert cut["exact_from_iteration"] == 5 < cut["iterations"] and cut["record"]["feasible"]
 
 
