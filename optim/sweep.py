@@ -23,13 +23,13 @@ Per condition, in ``DIR/<condition>/``:
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.optimize_cli``),
   its own run folder (checkpoint, history, convergence plot).
 
-Budgets: the reference with ``optim.reference``'s defaults (5 guesses, confirming rounds; about
-80 s a condition on 2 cores, CMA-ES included) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses
-(the static one and one CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`)
-and CMA-ES 1,500 rollouts, about 30 s a condition. Measured on this machine (2026-12-14, gravity
-9.81, 3.71, 1.62, 0, 40-ms shooting nodes, smooth path bounds, unbounded node activations, held
-then exact transition derivatives): the defaults 7.416, 7.648, 7.726 and 7.787 m/s in 5.5 min
-(with other work beside it for 2), --quick the same to 0.001 m/s in 2 min.
+Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
+confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
+CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
+rollouts. Measured 2026-12-17 on a 2-core machine that runs this code about half as fast as the one
+of the earlier sessions (gravity 9.81, 3.71, 1.62, 0): the defaults 7.416, 7.648, 7.726 and 7.787
+m/s, each confirmed, in 7 min (59 to 72 s a reference, 35 to 38 s CMA-ES); on the earlier machine
+the previous method (every guess solved through) gave the same values in 5.5 min.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
