@@ -61,7 +61,9 @@ is replayed open loop (one rollout); a polish ends when neither that best replay
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
 further guesses run (at most ``extra_guesses``, each screened and polished): new CMA-ES seeds, for (b) alternating with hops
-from the best solve. result.json records the spread of all of them and whether the best was confirmed.
+from the best solve; a (b) still unconfirmed then solves (a) from its best and starts once more
+from the spline fit of that (a) (``fit_free_round``). result.json records the spread of all of
+them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -829,6 +831,10 @@ class ReferenceSettings:
     from a local optimum (Arm26, block 1: four hops from a 2.258 m/s best gave 2.255 to 2.279), the seed
     looks for other optima. (a) takes seeds only: the free optimum sits on a knife edge, and on
     Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
+    fit_free_round: bool = True
+    """(b): if still unconfirmed after its rounds, one more guess: the spline fit of a free reference
+    (a) solved from this (b)'s best (it costs that (a)); it cannot confirm. Arm26, 2026-12-17: (b)
+    2.407 m/s unconfirmed, from the fit of its (a) (5.245) 3.164."""
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range. Starts
@@ -1175,12 +1181,14 @@ def _spread(objectives: list[float | None]) -> dict:
 
 
 def compute_reference(task: TossTask, settings: ReferenceSettings | None = None, workers: int | None = None,
-                      cache_dir: Path | str | None = None, compiled: CompiledTask | None = None) -> Reference:
+                      cache_dir: Path | str | None = None, compiled: CompiledTask | None = None,
+                      start_from: Guess | None = None) -> Reference:
     """Screen every guess, polish the best, keep the best feasible replay (no caching of this result).
 
     ``workers``: parallel solves (one core each; default min(cores, guesses)); results do not depend
     on it. ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
-    ``compiled``: the caller's compilation of ``task``, if it has one.
+    ``compiled``: the caller's compilation of ``task``, if it has one. ``start_from``: one more
+    guess (the best (b) solve, when (b)'s ``fit_free_round`` solves (a) from it).
     """
     settings = _check_inputs(task, settings)
     if workers is not None:
@@ -1191,6 +1199,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         raise ValueError(f"block {settings.block} does not divide the {compiled.n_controls} control intervals")
     with RolloutEngine(compiled) as engine:
         guesses = initial_guesses(compiled, settings, engine)
+    if start_from is not None:
+        guesses.append(start_from)
     warm = None
     if not settings.spline and settings.warm_from_spline:
         spline_settings = settings.warm_settings()
@@ -1242,6 +1252,16 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                     batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
                     seed += 1
             runs += run(solve_guess, batch)
+        n_rounds = len(runs) - len(guesses)
+        fit_free = None
+        if settings.spline and settings.fit_free_round and _confirmations(runs, settings.confirm_tol) < 2:
+            free_start = time.perf_counter()
+            free = compute_reference(task, replace(settings, spline=False, warm_from_spline=False), workers,
+                                     compiled=compiled, start_from=Guess("best spline solve (b)", _best(runs)["excitations"]))
+            runs += run(solve_guess, [Guess("spline fit of (a)", free.excitations, independent=False,
+                                            origin="free reference (a)")])
+            fit_free = {"free_objective_mps": free.result.objective_mps, "free_wall_s": time.perf_counter() - free_start,
+                        "fit_objective_mps": runs[-1]["record"]["objective_mps"], "fit_feasible": _rank(runs[-1])[0]}
     wall = time.perf_counter() - start
 
     best = _best(runs)
@@ -1268,7 +1288,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SWITCH_VIOLATION else None for r in runs]),
         "polished": sum(r["polished"] for r in runs),
         "confirmations": _confirmations(runs, settings.confirm_tol),
-        "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": len(runs) - len(guesses),
+        "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": n_rounds,
+        "fit_free_round": fit_free,
         "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts",
                                        "screen_mps", "screen_violation", "screen_iterations", "polished",
                                        "method_objective_mps", "iterations", "ipopt_status_name", "wall_s",

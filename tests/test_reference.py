@@ -107,7 +107,7 @@ def test_guesses_include_a_cmaes_search_and_solves_stop_on_a_stalled_replay(shor
 def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     """One guess cannot confirm itself: rounds follow (a hop from the best, then a CMA-ES seed) until
     a second solve reaches the best (to confirm_tol) or extra_guesses are spent."""
-    settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=2)
+    settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=2, fit_free_round=False)
     extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
     names = [g["guess"] for g in extra["guesses"]]
     assert names[0] == "static" and names[1].startswith("hop-1 of static (x")
@@ -150,6 +150,26 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     assert extra["spread"]["n"] == 4 and extra["spread"]["best_mps"] == best
     assert extra["spread"]["n_feasible"] == sum(g["feasible"] for g in guesses) <= n
     assert extra["screen_spread"]["n"] == 4
+
+
+def test_an_unconfirmed_spline_reference_also_starts_from_the_fit_of_a_free_one():
+    """Unconfirmed after its rounds, (b) solves (a) from its best and starts once more from the spline
+    fit of that (a): a guess that cannot confirm, but can be the best."""
+    settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=0)
+    ref = ref_module.compute_reference(SHORT, settings, workers=1)
+    extra = ref.result.extra
+    names = [g["guess"] for g in extra["guesses"]]
+    assert names == ["static", "spline fit of (a)"] and extra["extra_guesses_run"] == 0
+    fit = extra["guesses"][1]
+    assert not fit["independent"] and extra["confirmations"] == 1 and not extra["confirmed"]
+    round_ = extra["fit_free_round"]
+    assert round_["fit_objective_mps"] == fit["objective_mps"] and round_["free_wall_s"] > 0
+    # The free reference started from (b)'s best solve, so it is at least as fast as that toss.
+    assert round_["free_objective_mps"] >= extra["guesses"][0]["objective_mps"] - 1e-9
+    assert ref.result.objective_mps == max(g["objective_mps"] for g in extra["guesses"] if g["feasible"])
+    # Without the round (or once confirmed) no free reference is solved.
+    off = ref_module.compute_reference(SHORT, replace(settings, fit_free_round=False), workers=1).result.extra
+    assert [g["guess"] for g in off["guesses"]] == ["static"] and off["fit_free_round"] is None
 
 
 def test_the_initial_guesses_are_independent_starts(arm28, engine28):
