@@ -60,7 +60,7 @@ class Budget:
 
 BUDGETS = {
     "quick": Budget(seeds=1, max_rollouts=2000, timesteps={"ppo": 20_000, "sac": 2_000},
-                    reference={"n_guesses": 2, "extra_guesses": 0}),
+                    reference={"n_guesses": 2, "extra_guesses": 0, "fit_free_round": False}),
     "full": Budget(seeds=3, max_rollouts=3000, timesteps={"ppo": 1_000_000, "sac": 200_000}),
 }
 

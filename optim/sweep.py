@@ -81,11 +81,12 @@ ONSET_FRACTION = 0.1
 
 
 def quick_reference_settings():
-    """--quick's reference (b): 2 guesses (static, one CMA-ES search), no confirming rounds, 500 IPOPT
-    iterations (``optim.reference`` is imported lazily: the parser is built without it)."""
+    """--quick's reference (b): 2 guesses (static, one CMA-ES search), no confirming rounds and no last
+    round from a free reference, 500 IPOPT iterations (``optim.reference`` is imported lazily: the
+    parser is built without it)."""
     from optim.reference import ReferenceSettings
 
-    return ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=500)
+    return ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=500, fit_free_round=False)
 
 
 # ---- input ------------------------------------------------------------------------------------
