@@ -1052,7 +1052,7 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict
     Returns the excitations of the best candidate (the guess, the best replayed iterate, the last
     iterate) and the numbers."""
     problem = _shooting_problem(task, settings, nthread)
-    result, search = screened["ipopt"], screened["search"]
+    result = screened["ipopt"]
     try:
         problem.restore(screened["snapshot"])
         if problem.exact_from is None:  # IPOPT ended the screen before the switch
@@ -1081,36 +1081,36 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict
     finally:
         problem.close()
     unclipped, C = chosen["unclipped"], chosen["C"]
-    return _screen_fields(screened) | {
+    return _run_fields(screened, result) | {
         "polished": True, "excitations": chosen["excitations"], "params": None if problem.spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
         "stalled": problem.stalled, "exact_from_iteration": problem.exact_from,
-        "final_iterate_mps": final_mps, "final_iterate_violation": final_violation,
-        "record": chosen["record"], "iterations": result.n_iter, "ipopt_status": result.status,
-        "ipopt_status_name": result.status_name, "success": result.success,
-        "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s, **search,
+        "final_iterate_mps": final_mps, "final_iterate_violation": final_violation, "record": chosen["record"],
         "max_defect": max_defect, "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
         "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))), "steps": steps,
-        "calls": result.calls,
     }
 
 
-def _screen_fields(screened: dict) -> dict:
+def _run_fields(screened: dict, result) -> dict:
+    """The fields every run record has: the guess and its screen, and the IPOPT numbers of ``result``
+    (the screen's own, or the polish that went on from it), CMA-ES search included."""
     keys = ("guess", "independent", "origin", "guess_mps", "guess_feasible", "screen_mps", "screen_violation",
             "screen_iterations")
-    return {k: screened[k] for k in keys}
+    search = screened["search"]
+    return {k: screened[k] for k in keys} | {
+        "iterations": result.n_iter, "ipopt_status": result.status, "ipopt_status_name": result.status_name,
+        "success": result.success, "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s,
+        **search, "calls": result.calls,
+    }
 
 
 def unpolished(screened: dict) -> dict:
     """The record of a screened guess that was not polished: its screen's numbers, no trajectory."""
-    result, search = screened["ipopt"], screened["search"]
-    return _screen_fields(screened) | {
+    return _run_fields(screened, screened["ipopt"]) | {
         "polished": False, "excitations": None, "params": None, "method_objective_mps": None, "best_iteration": None,
         "stalled": False, "exact_from_iteration": None, "final_iterate_mps": screened["screen_mps"],
-        "final_iterate_violation": screened["screen_violation"], "record": None, "iterations": result.n_iter,
-        "ipopt_status": result.status, "ipopt_status_name": result.status_name, "success": result.success,
-        "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s, **search,
-        "max_defect": None, "steps": screened["steps"], "calls": result.calls,
+        "final_iterate_violation": screened["screen_violation"], "record": None, "max_defect": None,
+        "steps": screened["steps"],
     }
 
 
