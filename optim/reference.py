@@ -122,6 +122,9 @@ random-1, random-2 and CMA-ES seed 0, two at a time, their wall times summed: SW
 64.7 s (switches at iterations 93 to 171; 7.4149 to 7.4159 m/s), 1e-4 59.0 s (178 to 250; 7.4157
 to 7.4160), 1e-5 62.4 s (7.4157 to 7.4160); SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4.
 Arm26 (b) from CMA-ES seed 1: 3.128 (1e-3: 3.127)."""
+SCREEN_RANK_VIOLATION = 1e-2
+"""A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
+a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2)."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4
@@ -443,6 +446,8 @@ class MultipleShooting:
         """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
         self.stop_at_switch = False
         """Stop IPOPT where the derivatives become exact (the end of a screen, see :func:`screen_guess`)."""
+        self.screen_limit: int | None = None
+        """With ``stop_at_switch``: stop IPOPT at this iteration too, if the derivatives are still held."""
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -526,12 +531,12 @@ class MultipleShooting:
         if "state" not in entry:
             entry["state"] = self.seg.simulate(x, u)
             entry["end_state"], q_inner = self.seg.outputs(entry["state"])
-            entry["path"] = self._path(q_inner)
+            entry["path"], entry["path_weights"] = self._path(q_inner)
         hold = self.hold
         if jacobian and entry.get("hold") != hold:
             entry["hold"] = hold
-            _, q_inner, D, inner = self.seg.linearize(x, u, entry["state"], hold)
-            _, path_jac = self._path(q_inner, inner)
+            _, _, D, inner = self.seg.linearize(x, u, entry["state"], hold)
+            path_jac = self._path_jacobian(entry["path_weights"], inner)
             # Outputs: end state / state scale, path rows; columns: [start, U_k] -> [start, K].
             J = np.concatenate([D / self.x_scale[:, None], path_jac], axis=1)
             if self.spline is not None:
@@ -545,10 +550,10 @@ class MultipleShooting:
         """Physics steps per transition derivative now: ``hold_steps`` until :attr:`exact_from`, then 1."""
         return self.hold_steps if self.exact_from is None else 1
 
-    def _path(self, q: np.ndarray, dq: np.ndarray | None = None):
+    def _path(self, q: np.ndarray) -> tuple[np.ndarray, list | None]:
         """Path rows (..., n_path_seg) from the angles at the inner steps (..., n_sub, nq): the
         Kreisselmeier-Steinhauser smooth max and min of every coordinate over the segment, then each
-        step; with ``dq`` (..., n_sub, nq, n_cols) also their Jacobian (..., n_path_seg, n_cols).
+        step; and the weights of the steps in the smooth max and min (for :meth:`_path_jacobian`).
 
         KS(v) = max v + log(sum exp(rho (v - max v))) / rho lies between max v and max v + log(n_sub) / rho,
         so its bound keeps every step within range (conservative by at most 3.7e-4 rad at rho = 1e4,
@@ -570,15 +575,18 @@ class MultipleShooting:
                 parts.append(sign * (top + np.log(total) / rho)[..., 0, :])
                 weights.append(w / total)
             smooth = np.concatenate(parts, axis=-1)
-        values = np.concatenate([smooth, flat], axis=-1)
-        if dq is None:
-            return values
+        return np.concatenate([smooth, flat], axis=-1), weights
+
+    def _path_jacobian(self, weights: list | None, dq: np.ndarray) -> np.ndarray:
+        """(..., n_path_seg, n_cols) Jacobian of the path rows from that of the inner angles dq (...,
+        n_sub, nq, n_cols) and the weights of :meth:`_path` (those of the same angles)."""
+        lead = dq.shape[:-3]
         flat_jac = dq.reshape(*lead, -1, dq.shape[-1])
         if weights is None:
             smooth_jac = np.zeros((*lead, 2 * self.nq, dq.shape[-1]))
         else:
             smooth_jac = np.concatenate([np.einsum("...sq,...sqc->...qc", w, dq) for w in weights], axis=-2)
-        return values, np.concatenate([smooth_jac, flat_jac], axis=-2)
+        return np.concatenate([smooth_jac, flat_jac], axis=-2)
 
     def objective(self, z: np.ndarray) -> float:
         return -self.objective_scale * float(self._evaluate(z)["end"][1])
@@ -637,7 +645,7 @@ class MultipleShooting:
                     violation <= SWITCH_VIOLATION and abs(method - before) <= SWITCH_TOL * max(abs(method), 1e-12)):
                 self.exact_from = iteration
                 return not self.stop_at_switch
-            return True
+            return not (self.stop_at_switch and self.screen_limit is not None and iteration >= self.screen_limit)
         if (self.best is None or len(self.history) <= self.stall_iterations
                 or iteration - self.exact_from < self.stall_iterations):
             return True
@@ -730,7 +738,7 @@ class MultipleShooting:
         batch[:, pairs, a] += step[:, a]
         batch[:, pairs, b] += step[:, b]  # a == b: 2 h_a
         end_state, q_inner = self.seg.run(*self._inputs(batch))
-        out = np.hstack([end_state / self.x_scale, self._path(q_inner)])
+        out = np.hstack([end_state / self.x_scale, self._path(q_inner)[0]])
         phi = np.einsum("nbo,no->nb", out.reshape(N, batch.shape[1], -1), lam)
         h = step / self.local_scale
         f0, fi, fij = phi[:, :1], phi[:, 1: 1 + nz], phi[:, 1 + nz:]
@@ -815,7 +823,17 @@ class ReferenceSettings:
     cmaes_guesses: int = 2
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
-    cmaes_rollouts: int = 1000
+    cmaes_rollouts: int = 300
+    """Rollouts of each CMA-ES search. A short search starts IPOPT from a rougher toss, which is as
+    good a start, and more diverse. Measured 2026-12-18 (one whole solve per seed 0, 1, 2, one core each,
+    two at a time), (b): Arm28 300 rollouts 7.41589, 7.41554, 7.41591 m/s in 19, 19 and 24 s (4.5 s of
+    search), 1000: 7.41564, 7.41594, 7.41587 in 32 to 35 s (15 s); Arm26 300: 3.024, 2.422, 1.872,
+    1000: 1.871, 2.407, 1.868; 150: 1.870, 0.864 (500 iterations), 1.856."""
+    screen_iterations: int = 100
+    """A screen (:func:`screen_guess`) stops here if its derivatives are still held; a polish goes on
+    held to the switch. The ranks hold: Arm26 (b), five guesses, their objectives at iteration 80 rank
+    them as at their switches (84 to 250); Arm28's screens reach the switch at 190 (7.404 to 7.416
+    m/s, all in one optimum), the unpolished ones now stop at 100."""
     polish_guesses: int = 2
     """Of the screened guesses (:func:`screen_guess`), this many, the best by their screen, are solved on
     with exact derivatives (:func:`polish_guess`); then one more per worker at a time while the best is
@@ -860,14 +878,14 @@ class ReferenceSettings:
                                               or int(self.warm_guesses) != self.warm_guesses or self.warm_guesses < 1):
             raise ValueError(f"warm_guesses must be None or a positive integer, got {self.warm_guesses!r}")
         for name in ("n_knots", "block", "n_guesses", "max_iter", "seed", "stall_iterations", "cmaes_guesses",
-                     "cmaes_rollouts", "extra_guesses", "hold_steps", "polish_guesses"):
+                     "cmaes_rollouts", "extra_guesses", "hold_steps", "polish_guesses", "screen_iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value:
                 raise ValueError(f"{name} must be an integer, got {value!r}")
         if min(self.n_knots - 1, self.block, self.n_guesses, self.max_iter, self.stall_iterations, self.hold_steps,
-               self.polish_guesses) < 1:
+               self.polish_guesses, self.screen_iterations) < 1:
             raise ValueError("need n_knots >= 2, block >= 1, n_guesses >= 1, max_iter >= 1, stall_iterations >= 1, "
-                             "hold_steps >= 1 and polish_guesses >= 1")
+                             "hold_steps >= 1, polish_guesses >= 1 and screen_iterations >= 1")
         if self.cmaes_guesses < 0 or self.cmaes_rollouts < 1 or self.extra_guesses < 0:
             raise ValueError("need cmaes_guesses >= 0, cmaes_rollouts >= 1 and extra_guesses >= 0")
         for name in ("guess_amplitude", "tol", "margin", "mu_init", "stall_tol", "confirm_tol", "hop_amplitude"):
@@ -1028,7 +1046,7 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
         # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
         # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
-        problem.stop_at_switch = True
+        problem.stop_at_switch, problem.screen_limit = True, settings.screen_iterations
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
         screen_mps, screen_violation = -result.objective / problem.objective_scale, problem.violation(result.x)
         snapshot = problem.snapshot()
@@ -1036,7 +1054,7 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
     finally:
         problem.close()
     start = initial["record"]
-    known = [screen_mps if screen_violation <= SWITCH_VIOLATION else -np.inf,
+    known = [screen_mps if screen_violation <= SCREEN_RANK_VIOLATION else -np.inf,
              start["objective_mps"] if start["feasible"] and start["objective_mps"] is not None else -np.inf]
     return {"guess": guess.name, "independent": independent, "origin": origin, "initial": initial,
             "ipopt": result, "snapshot": snapshot, "search": search, "steps": steps + search["search_rollouts"]
@@ -1055,11 +1073,13 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict
     result = screened["ipopt"]
     try:
         problem.restore(screened["snapshot"])
-        if problem.exact_from is None:  # IPOPT ended the screen before the switch
-            problem.exact_from = result.n_iter
         lb, ub, cl, cu = problem.bounds()
-        while (not problem.stalled and result.n_iter - problem.exact_from < settings.stall_iterations
-               and result.n_iter < settings.max_iter):
+        while True:
+            if problem.exact_from is None and result.status_name != "User_Requested_Stop":
+                problem.exact_from = result.n_iter  # IPOPT ended on its own before the switch: on exactly
+            if (problem.stalled or result.n_iter >= settings.max_iter or (
+                    problem.exact_from is not None and result.n_iter - problem.exact_from >= settings.stall_iterations)):
+                break
             problem.iteration_offset = result.n_iter
             options = settings.ipopt_options() | WARM_START | {"max_iter": settings.max_iter - result.n_iter}
             if np.isfinite(result.mu):  # where the barrier had got to (Arm28 (a): from 1e-3 to 3e-5)
@@ -1095,7 +1115,7 @@ def _run_fields(screened: dict, result) -> dict:
     """The fields every run record has: the guess and its screen, and the IPOPT numbers of ``result``
     (the screen's own, or the polish that went on from it), CMA-ES search included."""
     keys = ("guess", "independent", "origin", "guess_mps", "guess_feasible", "screen_mps", "screen_violation",
-            "screen_iterations")
+            "screen_iterations", "screen_rank")
     search = screened["search"]
     return {k: screened[k] for k in keys} | {
         "iterations": result.n_iter, "ipopt_status": result.status, "ipopt_status_name": result.status_name,
@@ -1285,7 +1305,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                    "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
         "max_defect": best["max_defect"],
         "spread": _spread([r["record"]["objective_mps"] if _rank(r)[0] else None for r in runs]),
-        "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SWITCH_VIOLATION else None for r in runs]),
+        "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SCREEN_RANK_VIOLATION else None
+                                  for r in runs]),
         "polished": sum(r["polished"] for r in runs),
         "confirmations": _confirmations(runs, settings.confirm_tol),
         "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": n_rounds,
@@ -1296,7 +1317,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                                        "search_wall_s", "max_defect", "best_iteration", "stalled",
                                        "exact_from_iteration", "final_iterate_mps", "final_iterate_violation")}
                     | {key: None if r["record"] is None else r["record"][key] for key in ("objective_mps", "violation")}
-                    | {"feasible": r["record"] is not None and bool(r["record"]["feasible"])} for r in runs],
+                    | {"feasible": r["record"] is not None and bool(r["record"]["feasible"]),
+                       "screen_rank": float(r["screen_rank"]) if np.isfinite(r["screen_rank"]) else None} for r in runs],
         "workers": workers, "peak_control": float(np.max(best["excitations"])),
     }
     if settings.spline:

@@ -130,9 +130,11 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     guesses = extra["guesses"]
 
     def screened(g):
-        return max(g["screen_mps"] if g["screen_violation"] <= ref_module.SWITCH_VIOLATION else -np.inf,
+        return max(g["screen_mps"] if g["screen_violation"] <= ref_module.SCREEN_RANK_VIOLATION else -np.inf,
                    g["guess_mps"] if g["guess_feasible"] else -np.inf)
 
+    # result.json records the rank (None: neither the screen nor the start counts)
+    assert all(g["screen_rank"] == (screened(g) if np.isfinite(screened(g)) else None) for g in guesses)
     order = sorted(guesses, key=screened, reverse=True)
     n = extra["polished"]
     assert 2 <= n <= 4 and [g["polished"] for g in order] == [True] * n + [False] * (4 - n)
@@ -449,8 +451,8 @@ def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
     guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
     run = ref_module.solve_guess(task, settings, guess, nthread=1)
     assert run["exact_from_iteration"] is not None and 0 < run["exact_from_iteration"] < run["iterations"]
-    # The screen ends where the derivatives become exact; the polish goes on from there.
-    assert run["screen_iterations"] == run["exact_from_iteration"] and run["polished"]
+    # The screen ends where the derivatives become exact or at its limit; the polish goes on from there.
+    assert run["screen_iterations"] == min(run["exact_from_iteration"], settings.screen_iterations) and run["polished"]
     if run["stalled"]:
         assert run["iterations"] - run["exact_from_iteration"] >= settings.stall_iterations
 
@@ -486,6 +488,19 @@ def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
     assert calls[1][1]["mu_init"] == results[0].mu > 0  # where the barrier parameter had got to
     assert calls[0][2] is None and "warm_start_init_point" not in calls[0][1]
     assert cut["exact_from_iteration"] == 5 < cut["iterations"] and cut["record"]["feasible"]
+
+
+def test_a_screen_cut_at_its_limit_goes_on_held_to_the_switch():
+    """A screen stops at ``screen_iterations`` while its derivatives are still held; its polish
+    continues held from that point until the switch, then exactly."""
+    task = SHORT.compile()
+    settings = replace(FAST, spline=True, n_guesses=1, screen_iterations=10)
+    guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
+    screened = ref_module.screen_guess(task, settings, guess, nthread=1)
+    assert screened["screen_iterations"] == 10 and screened["snapshot"]["exact_from"] is None
+    assert screened["ipopt"].status_name == "User_Requested_Stop"
+    run = ref_module.polish_guess(task, settings, screened, nthread=1)
+    assert 10 < run["exact_from_iteration"] < run["iterations"] and run["record"]["feasible"]
 
 
 # ---- the full references --------------------------------------------------------------------
@@ -565,7 +580,7 @@ def test_the_smooth_path_bounds_are_conservative_and_tight():
     task = TossTask(duration=0.2).compile()
     problem = MultipleShooting(task, block=4)
     q = np.random.default_rng(1).uniform(-1.0, 2.0, (problem.N, problem.n_sub, problem.nq))
-    values = problem._path(q)
+    values, _ = problem._path(q)
     smooth_max, smooth_min = values[:, : problem.nq], values[:, problem.nq: 2 * problem.nq]
     slack = np.log(problem.n_sub) / PATH_SHARPNESS
     assert np.all(smooth_max >= q.max(axis=1)) and np.all(smooth_max <= q.max(axis=1) + slack)
