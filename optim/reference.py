@@ -54,8 +54,9 @@ cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
 Several initial guesses (``n_guesses``): the static excitations, the best tosses of short CMA-ES
 searches over the knots (``cmaes_guesses``) and random spline perturbations of the static knots,
 shrunk until the arm stays within its ranges; for (a) also the best (b). Every guess is screened
-(:func:`screen_guess`: the held-derivative phase, which ends near the guess's optimum) and the best
-``polish_guesses`` by their screens are polished (:func:`polish_guess`: on with exact derivatives);
+(:func:`screen_guess`: the held-derivative phase, to the switch or for at most ``screen_iterations``)
+and the best ``polish_guesses`` by their screens are polished (:func:`polish_guess`: on, held to the
+switch, then with exact derivatives);
 more are polished while the best is unconfirmed. Every accepted iterate with a small violation
 is replayed open loop (one rollout); a polish ends when neither that best replay nor the iterates'
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
@@ -122,9 +123,11 @@ random-1, random-2 and CMA-ES seed 0, two at a time, their wall times summed: SW
 64.7 s (switches at iterations 93 to 171; 7.4149 to 7.4159 m/s), 1e-4 59.0 s (178 to 250; 7.4157
 to 7.4160), 1e-5 62.4 s (7.4157 to 7.4160); SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4.
 Arm26 (b) from CMA-ES seed 1: 3.128 (1e-3: 3.127)."""
-SCREEN_RANK_VIOLATION = 1e-2
+SCREEN_RANK_VIOLATION = 0.1
 """A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
-a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2)."""
+a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2).
+With 1e-2 (measured 2026-12-18), Arm26 (a)'s three best screens (5.11, 5.10 and 4.41 m/s, violations
+2e-2 to 6e-2) ranked below three at 1.82 to 1.93 m/s (1e-3 to 1e-2), which were polished first."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4
@@ -1024,9 +1027,10 @@ def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
 
 def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
     """The first stage of a solve from ``guess``: IPOPT with held derivatives until they would become
-    exact (``SWITCH_*``), or its end if it ends before (with ``hold_steps=1`` the whole solve). Its
-    multiple-shooting objective there ranks the guesses (:func:`compute_reference`); :func:`polish_guess`
-    goes on from its point, multipliers and curvature. (The open-loop replay of such a point says
+    exact (``SWITCH_*``) or for ``screen_iterations``, whichever comes first, or its end if it ends
+    before (with ``hold_steps=1`` the whole solve). Its multiple-shooting objective there ranks the
+    guesses (:func:`compute_reference`, ``SCREEN_RANK_VIOLATION``); :func:`polish_guess` goes on from
+    its point, multipliers and curvature. (The open-loop replay of such a point says
     little: Arm28 (b), static guess, 7.404 m/s at a violation of 1.4e-5 replayed to 5.41.)"""
     search = {"search_rollouts": 0, "search_wall_s": 0.0}
     independent, origin = guess.independent, guess.origin or guess.name
@@ -1064,8 +1068,8 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
 
 
 def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict, nthread: int | None = None) -> dict:
-    """The rest of a solve screened by :func:`screen_guess`: on from its point with exact derivatives,
-    warm-started, until its replays stall (``stall_iterations`` exact iterations at least) or
+    """The rest of a solve screened by :func:`screen_guess`: on from its point, warm-started, with held
+    derivatives to the switch if the screen stopped before it, then exact ones, until its replays stall (``stall_iterations`` exact iterations at least) or
     ``max_iter``; if IPOPT ends it sooner (its own tests, a failure) it goes on again from there.
     Returns the excitations of the best candidate (the guess, the best replayed iterate, the last
     iterate) and the numbers."""
@@ -1452,10 +1456,12 @@ def reference_doubt(reference_mps: float | None, reference_feasible: bool, rival
 def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = None,
                     workers: int | None = None) -> dict:
     """Wall times (s) of references (a) and (b) computed from scratch (no cache): (b), then (a)
-    with that (b) as its warm start (its time excludes (b)'s, see ``RunResult.wall_s``)."""
+    with that (b) as its warm start (its time excludes (b)'s, see ``RunResult.wall_s``); and this
+    machine's speed (:func:`machine_speed`), measured first, in the same run."""
     settings = ReferenceSettings() if settings is None else settings
     task = TossTask(model=model)
     compiled = task.compile()
+    speed = machine_speed(compiled)
     spline = compute_reference(task, replace(settings, spline=True), workers, compiled=compiled)
     with tempfile.TemporaryDirectory() as cache:
         folder = Path(cache) / cache_key(task, replace(settings, spline=True), compiled)
@@ -1477,5 +1483,28 @@ def bench_reference(model: str = "arm28", settings: ReferenceSettings | None = N
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"model": model, "cores": os.cpu_count(), "load_average": load, "workers": workers,
-            "spline_b": summary(spline), "free_a": summary(free), "goal_spline_b_s": 30.0,
+            "machine_speed": speed, "spline_b": summary(spline), "free_a": summary(free), "goal_spline_b_s": 30.0,
             "spline_b_meets_goal": spline.result.wall_s <= 30.0}
+
+
+def machine_speed(compiled: CompiledTask, calls: int = 2000, rollouts: int = 10) -> dict:
+    """This machine's speed on the task, one core, best of three: one transition derivative as the
+    solves take it (``mjd_transitionFD``, forward differences, state columns) and one whole toss
+    rollout at the static excitations. The solves' time scales with them, so they set a reference
+    time measured elsewhere against this one."""
+    m, d = compiled.model, mujoco.MjData(compiled.model)
+    mujoco.mj_setState(m, d, compiled.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d.ctrl[: compiled.n_muscles] = compiled.initial_activation
+    A = np.empty((2 * m.nv + m.na, 2 * m.nv + m.na))
+    excitations = np.tile(compiled.initial_activation, (rollouts, compiled.n_controls, 1))
+    derivative, rollout = [], []
+    with RolloutEngine(compiled, nthread=1) as engine:
+        for _ in range(3):
+            start = time.perf_counter()
+            for _ in range(calls):
+                mujoco.mjd_transitionFD(m, d, TRANSITION_EPS["forward"], False, A, None, None, None)
+            derivative.append((time.perf_counter() - start) / calls)
+            start = time.perf_counter()
+            engine.simulate(excitations)
+            rollout.append((time.perf_counter() - start) / rollouts)
+    return {"transition_derivative_us": 1e6 * min(derivative), "toss_rollout_ms": 1e3 * min(rollout)}

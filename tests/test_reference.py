@@ -515,6 +515,14 @@ def test_full_arm28_references(spline, tmp_path_factory):
         assert ref.params.shape == (32,)
 
 
+def test_machine_speed_times_a_derivative_and_a_rollout():
+    from optim.reference import machine_speed
+
+    speed = machine_speed(SHORT.compile(), calls=20, rollouts=2)
+    assert set(speed) == {"transition_derivative_us", "toss_rollout_ms"}
+    assert all(np.isfinite(v) and v > 0 for v in speed.values())
+
+
 @pytest.mark.slow
 def test_bench_reference_reports_both_times():
     from optim.reference import bench_reference
