@@ -96,7 +96,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 10
+VERSION = 11
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")

@@ -26,10 +26,11 @@ Per condition, in ``DIR/<condition>/``:
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
 confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
 CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
-rollouts. Measured 2026-12-17 on a 2-core machine that runs this code about half as fast as the one
+rollouts. Measured 2026-12-18 on a 2-core machine that runs this code about half as fast as the one
 of the earlier sessions (gravity 9.81, 3.71, 1.62, 0): the defaults 7.416, 7.648, 7.726 and 7.787
-m/s, each confirmed, in 7 min (59 to 72 s a reference, 35 to 38 s CMA-ES); on the earlier machine
-the previous method (every guess solved through) gave the same values in 5.5 min.
+m/s, each confirmed, in 6.4 min (39 to 55 s a reference, 41 to 46 s CMA-ES); ``--quick`` the same
+to 0.001 m/s in 4.1 min (30 to 41 s a reference); on the earlier machine the method before the
+screens (every guess solved through) gave the same values in 5.5 min.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
