@@ -63,8 +63,9 @@ objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's 
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
 further guesses run (at most ``extra_guesses``, each screened and polished): new CMA-ES seeds, for (b) alternating with hops
 from the best solve; a (b) still unconfirmed then solves (a) from its best and starts once more
-from the spline fit of that (a) (``fit_free_round``). result.json records the spread of all of
-them and whether the best was confirmed.
+from the spline fits of that (a)'s best solves (``fit_free_round``). A confirmation counts starts,
+not solves: two solves whose guesses share an origin count once. result.json records the spread of
+all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
 model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
@@ -139,6 +140,9 @@ per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5) in 70 s, r
 optima."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
+FIT_FREE_TOL, FIT_FREE_STARTS = 0.01, 2
+"""(b)'s last round (``fit_free_round``) starts from the spline fits of at most FIT_FREE_STARTS solves of
+its free reference (a), the best, within FIT_FREE_TOL (relative) of that (a)."""
 BEATEN_TOL = 1e-3
 """Relative margin by which a feasible toss of the same spline space must beat reference (b) to
 show that the reference solve missed its optimum (below it: solver tolerances)."""
@@ -853,9 +857,11 @@ class ReferenceSettings:
     looks for other optima. (a) takes seeds only: the free optimum sits on a knife edge, and on
     Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
     fit_free_round: bool = True
-    """(b): if still unconfirmed after its rounds, one more guess: the spline fit of a free reference
-    (a) solved from this (b)'s best (it costs that (a)); it cannot confirm. Arm26, 2026-12-17: (b)
-    2.407 m/s unconfirmed, from the fit of its (a) (5.245) 3.164."""
+    """(b): if still unconfirmed after its rounds, one more round: the spline fits of the best solves of
+    a free reference (a) solved from this (b)'s best and its own guesses (it costs that (a);
+    ``FIT_FREE_*``). A fit is as independent as its (a) solve's start. Arm26, 2026-12-17: (b) 2.407 m/s
+    unconfirmed, from the fit of its (a) (5.245) 3.164; 2026-12-18: the fit of the (a) from (b)'s best
+    (5.2445) 3.0975, of the (a) from CMA-ES seed 1 (5.2407) 1.868, unconfirmed."""
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range. Starts
@@ -1161,6 +1167,8 @@ class Reference:
     """The compiled task the rollouts were simulated on."""
     path: Path | None = None
     from_cache: bool = False
+    runs: list[dict] | None = None
+    """The solves of a freshly computed reference, excitations included (None from the cache)."""
 
     @property
     def params(self) -> np.ndarray | None:
@@ -1280,12 +1288,20 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         fit_free = None
         if settings.spline and settings.fit_free_round and _confirmations(runs, settings.confirm_tol) < 2:
             free_start = time.perf_counter()
+            warm_name = "best spline solve (b)"
             free = compute_reference(task, replace(settings, spline=False, warm_from_spline=False), workers,
-                                     compiled=compiled, start_from=Guess("best spline solve (b)", _best(runs)["excitations"]))
-            runs += run(solve_guess, [Guess("spline fit of (a)", free.excitations, independent=False,
-                                            origin="free reference (a)")])
-            fit_free = {"free_objective_mps": free.result.objective_mps, "free_wall_s": time.perf_counter() - free_start,
-                        "fit_objective_mps": runs[-1]["record"]["objective_mps"], "fit_feasible": _rank(runs[-1])[0]}
+                                     compiled=compiled, start_from=Guess(warm_name, _best(runs)["excitations"]))
+            top = free.result.objective_mps
+            near = sorted((r for r in free.runs if _rank(r)[0] and r["record"]["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
+                          key=_rank, reverse=True)[:FIT_FREE_STARTS]
+            # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
+            fits = [Guess(f"spline fit of (a) from {r['guess']}", r["excitations"],
+                          independent=r["independent"] and r["origin"] != warm_name, origin=r["origin"]) for r in near]
+            runs += run(solve_guess, fits)
+            fit_free = {"free_objective_mps": top, "free_wall_s": time.perf_counter() - free_start,
+                        "fits": [{"from": r["guess"], "free_mps": r["record"]["objective_mps"],
+                                  "objective_mps": fit["record"]["objective_mps"], "feasible": _rank(fit)[0],
+                                  "independent": fit["independent"]} for r, fit in zip(near, runs[-len(near):])]}
     wall = time.perf_counter() - start
 
     best = _best(runs)
@@ -1315,7 +1331,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "confirmations": _confirmations(runs, settings.confirm_tol),
         "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": n_rounds,
         "fit_free_round": fit_free,
-        "guesses": [{k: r[k] for k in ("guess", "independent", "guess_mps", "guess_feasible", "search_rollouts",
+        "guesses": [{k: r[k] for k in ("guess", "independent", "origin", "guess_mps", "guess_feasible", "search_rollouts",
                                        "screen_mps", "screen_violation", "screen_iterations", "polished",
                                        "method_objective_mps", "iterations", "ipopt_status_name", "wall_s",
                                        "search_wall_s", "max_defect", "best_iteration", "stalled",
@@ -1337,7 +1353,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         seed=settings.seed, n_rollouts=int(round(sum(r["steps"] for r in runs) / steps_per_rollout)),
         wall_s=wall, status=best["ipopt_status_name"],
         params=None if best["params"] is None else best["params"].tolist(), extra=extra)
-    return Reference(result, rollouts, best["excitations"], compiled)
+    return Reference(result, rollouts, best["excitations"], compiled, runs=runs)
 
 
 def _best(runs: list[dict]) -> dict:
@@ -1354,13 +1370,13 @@ def _rank(run: dict) -> tuple[bool, float]:
 
 
 def _confirmations(runs: list[dict], tol: float) -> int:
-    """How many solves from independent guesses (not hops) reached the best feasible replay, to
-    ``tol`` relative: two mean that the best is not one start's accident."""
-    ok = [(r["record"]["objective_mps"], r["independent"]) for r in runs if _rank(r)[0]]
+    """How many independent starts (guesses, not hops; distinct origins) have a solve that reached the
+    best feasible replay, to ``tol`` relative: two mean that the best is not one start's accident."""
+    ok = [(r["record"]["objective_mps"], r["independent"], r["origin"]) for r in runs if _rank(r)[0]]
     if not ok:
         return 0
-    best = max(v for v, _ in ok)
-    return sum(v >= best - tol * max(abs(best), 1e-12) for v, independent in ok if independent)
+    best = max(v for v, _, _ in ok)
+    return len({origin for v, independent, origin in ok if independent and v >= best - tol * max(abs(best), 1e-12)})
 
 
 def _replay_error(run: dict) -> float:

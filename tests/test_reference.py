@@ -142,7 +142,8 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     if n < 4:  # the last one polished confirmed the best
         assert ref_module._confirmations([{"record": {"objective_mps": g["objective_mps"], "feasible": g["feasible"]},
                                            "method_objective_mps": g["method_objective_mps"], "polished": True,
-                                           "independent": True} for g in order[: n - 1]], settings.confirm_tol) < 2
+                                           "independent": True, "origin": g["origin"]} for g in order[: n - 1]],
+                                         settings.confirm_tol) < 2
     for g in guesses:
         assert g["screen_iterations"] <= g["iterations"] and g["screen_mps"] is not None
         if not g["polished"]:
@@ -154,24 +155,39 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     assert extra["screen_spread"]["n"] == 4
 
 
-def test_an_unconfirmed_spline_reference_also_starts_from_the_fit_of_a_free_one():
+def test_an_unconfirmed_spline_reference_also_starts_from_the_fits_of_a_free_one():
     """Unconfirmed after its rounds, (b) solves (a) from its best and starts once more from the spline
-    fit of that (a): a guess that cannot confirm, but can be the best."""
+    fits of that (a)'s best solves. A fit is as independent as its (a) solve's start: the one from (b)'s
+    best is not, and one from a start (b) solved itself counts once with it."""
     settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=0)
     ref = ref_module.compute_reference(SHORT, settings, workers=1)
     extra = ref.result.extra
-    names = [g["guess"] for g in extra["guesses"]]
-    assert names == ["static", "spline fit of (a)"] and extra["extra_guesses_run"] == 0
-    fit = extra["guesses"][1]
-    assert not fit["independent"] and extra["confirmations"] == 1 and not extra["confirmed"]
-    round_ = extra["fit_free_round"]
-    assert round_["fit_objective_mps"] == fit["objective_mps"] and round_["free_wall_s"] > 0
+    guesses = extra["guesses"]
+    assert guesses[0]["guess"] == "static" and extra["extra_guesses_run"] == 0
+    fits, round_ = guesses[1:], extra["fit_free_round"]
+    assert 1 <= len(fits) <= ref_module.FIT_FREE_STARTS and len(round_["fits"]) == len(fits)
+    for fit, entry in zip(fits, round_["fits"]):
+        assert fit["guess"] == f"spline fit of (a) from {entry['from']}" and entry["objective_mps"] == fit["objective_mps"]
+        assert fit["independent"] == (entry["from"] != "best spline solve (b)") == entry["independent"]
+        assert entry["free_mps"] >= round_["free_objective_mps"] * (1 - ref_module.FIT_FREE_TOL)
+    # Every start here is the static guess or (b)'s own best: one origin, so (b) stays unconfirmed.
+    assert {g["origin"] for g in guesses if g["independent"]} == {"static"}
+    assert extra["confirmations"] == 1 and not extra["confirmed"] and round_["free_wall_s"] > 0
     # The free reference started from (b)'s best solve, so it is at least as fast as that toss.
-    assert round_["free_objective_mps"] >= extra["guesses"][0]["objective_mps"] - 1e-9
-    assert ref.result.objective_mps == max(g["objective_mps"] for g in extra["guesses"] if g["feasible"])
+    assert round_["free_objective_mps"] >= guesses[0]["objective_mps"] - 1e-9
+    assert ref.result.objective_mps == max(g["objective_mps"] for g in guesses if g["feasible"])
     # Without the round (or once confirmed) no free reference is solved.
     off = ref_module.compute_reference(SHORT, replace(settings, fit_free_round=False), workers=1).result.extra
     assert [g["guess"] for g in off["guesses"]] == ["static"] and off["fit_free_round"] is None
+
+
+def test_two_solves_from_one_start_confirm_once():
+    run = {"record": {"objective_mps": 3.0, "feasible": True, "violation": 0.0}, "method_objective_mps": 3.0,
+           "polished": True, "independent": True}
+    same = [run | {"origin": "cmaes-1"}, run | {"origin": "cmaes-1"}]
+    assert ref_module._confirmations(same, 1e-3) == 1
+    assert ref_module._confirmations(same + [run | {"origin": "static"}], 1e-3) == 2
+    assert ref_module._confirmations(same + [run | {"origin": "hop", "independent": False}], 1e-3) == 1
 
 
 def test_the_initial_guesses_are_independent_starts(arm28, engine28):
