@@ -1075,10 +1075,10 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
 
 def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict, nthread: int | None = None) -> dict:
     """The rest of a solve screened by :func:`screen_guess`: on from its point, warm-started, with held
-    derivatives to the switch if the screen stopped before it, then exact ones, until its replays stall (``stall_iterations`` exact iterations at least) or
-    ``max_iter``; if IPOPT ends it sooner (its own tests, a failure) it goes on again from there.
-    Returns the excitations of the best candidate (the guess, the best replayed iterate, the last
-    iterate) and the numbers."""
+    derivatives to the switch if the screen stopped before it, then exact ones, until its replays
+    stall (``stall_iterations`` exact iterations at least) or ``max_iter``; if IPOPT ends it sooner
+    (its own tests, a failure) it goes on again from there. Returns the excitations of the best
+    candidate (the guess, the best replayed iterate, the last iterate) and the numbers."""
     problem = _shooting_problem(task, settings, nthread)
     result = screened["ipopt"]
     try:
@@ -1292,7 +1292,8 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
             free = compute_reference(task, replace(settings, spline=False, warm_from_spline=False), workers,
                                      compiled=compiled, start_from=Guess(warm_name, _best(runs)["excitations"]))
             top = free.result.objective_mps
-            near = sorted((r for r in free.runs if _rank(r)[0] and r["record"]["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
+            near = sorted((r for r in free.runs
+                           if _rank(r)[0] and r["record"]["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
                           key=_rank, reverse=True)[:FIT_FREE_STARTS]
             # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
             fits = [Guess(f"spline fit of (a) from {r['guess']}", r["excitations"],
