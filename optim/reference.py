@@ -451,10 +451,9 @@ class MultipleShooting:
         """Added to IPOPT's iteration count (a continued solve counts on)."""
         self.n_replays = 0
         """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
-        self.stop_at_switch = False
-        """Stop IPOPT where the derivatives become exact (the end of a screen, see :func:`screen_guess`)."""
         self.screen_limit: int | None = None
-        """With ``stop_at_switch``: stop IPOPT at this iteration too, if the derivatives are still held."""
+        """Set for a screen (:func:`screen_guess`): IPOPT stops where the derivatives become exact, or at
+        this iteration if they are still held; None: the solve goes on."""
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -651,8 +650,8 @@ class MultipleShooting:
             if iteration >= self.coarse_limit or (
                     violation <= SWITCH_VIOLATION and abs(method - before) <= SWITCH_TOL * max(abs(method), 1e-12)):
                 self.exact_from = iteration
-                return not self.stop_at_switch
-            return not (self.stop_at_switch and self.screen_limit is not None and iteration >= self.screen_limit)
+                return self.screen_limit is None
+            return self.screen_limit is None or iteration < self.screen_limit
         if (self.best is None or len(self.history) <= self.stall_iterations
                 or iteration - self.exact_from < self.stall_iterations):
             return True
@@ -1056,7 +1055,7 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
         # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
         # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
-        problem.stop_at_switch, problem.screen_limit = True, settings.screen_iterations
+        problem.screen_limit = settings.screen_iterations
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
         screen_mps, screen_violation = -result.objective / problem.objective_scale, problem.violation(result.x)
         snapshot = problem.snapshot()
@@ -1298,11 +1297,12 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
             # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
             fits = [Guess(f"spline fit of (a) from {r['guess']}", r["excitations"],
                           independent=r["independent"] and r["origin"] != warm_name, origin=r["origin"]) for r in near]
-            runs += run(solve_guess, fits)
+            fit_runs = run(solve_guess, fits)
+            runs += fit_runs
             fit_free = {"free_objective_mps": top, "free_wall_s": time.perf_counter() - free_start,
                         "fits": [{"from": r["guess"], "free_mps": r["record"]["objective_mps"],
                                   "objective_mps": fit["record"]["objective_mps"], "feasible": _rank(fit)[0],
-                                  "independent": fit["independent"]} for r, fit in zip(near, runs[-len(near):])]}
+                                  "independent": fit["independent"]} for r, fit in zip(near, fit_runs)]}
     wall = time.perf_counter() - start
 
     best = _best(runs)
