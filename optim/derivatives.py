@@ -102,8 +102,8 @@ class TransitionDerivatives:
 
     The excitations are ``clip(W K, 0, 1)``: where the spline is clipped, its derivative is 0.
     Cost: the nominal rollout plus 2 nx perturbed steps per physics step (the excitation columns are
-    closed form, ``optim.reference.excitation_derivatives``; else 2 (nx + nu)), i.e. 25 rollouts of
-    Arm28 (:attr:`rollouts_per_call`), on one thread (the binding holds the GIL).
+    closed form, ``optim.reference.muscle_step_derivatives``; else 2 (nx + nu)), i.e. 25 rollouts of
+    Arm28 (:attr:`rollouts_per_call`), on one thread.
     """
 
     def __init__(self, spline):

@@ -34,16 +34,16 @@ MUMPS kept enlarging its workspace and one guess ran for over 20 minutes. Every 
 so the per-segment curvature updates below all refine the 32-dimensional curvature in K.
 
 Derivatives. The segment Jacobians come from MuJoCo's one-step transition derivatives
-(``mjd_transitionFD``, forward differences by default, skipping the position stage where it can)
-at every physics step, chained over the segment: 2 000 calls per iteration (one thread: the
-binding holds the GIL), cheaper than one batched call of N (1 + nx + L n_muscles)
+(``mjd_transitionFD``, forward differences by default, skipping the position stage where it can),
+chained over the segment: cheaper than one batched call of N (1 + nx + L n_muscles)
 forward-difference segment rollouts and more accurate (differences over a whole 10-step segment
-had left IPOPT's dual infeasibility stalled near 0.2). Their excitation columns are closed form
-(:func:`excitation_derivatives`: an excitation moves only its own activation within a step), which
-leaves MuJoCo the state columns (a probe on Arm28: 29 us per call with them, 19 without). A solve
-starts with one transition derivative held over every ``HOLD_STEPS`` (5) physics steps (a fifth of
-the calls) and makes them exact once its iterates settle (``SWITCH_*``), so every solve ends on
-exact derivatives. The Lagrangian is a sum of per-segment terms, so its Hessian
+had left IPOPT's dual infeasibility stalled near 0.2). The muscles' rows and columns are closed
+form (:func:`muscle_step_derivatives`: an excitation moves only its
+own activation within a step, and an activation depends on no other state), which leaves MuJoCo the
+joint rows (a probe on Arm28: 29 us per call with the control columns, 19 without). Those change
+smoothly with the state, so MuJoCo differences every ``HOLD_STEPS`` (5)-th physics step and the
+segment's last, and the joint rows are linear in time in between: 450 calls per iteration instead
+of 2 000, for segment Jacobians within 1e-3 of every step's. The Lagrangian is a sum of per-segment terms, so its Hessian
 is block diagonal: one (nx + L n_muscles)^2 block per segment plus the (nq + nv)^2 endpoint block
 (differences of ``mj_forward``). ``hessian='block-bfgs'`` (default) keeps one damped-BFGS
 matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T lambda_k (partitioned
@@ -54,10 +54,8 @@ cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
 Several initial guesses (``n_guesses``): the static excitations, the best tosses of short CMA-ES
 searches over the knots (``cmaes_guesses``) and random spline perturbations of the static knots,
 shrunk until the arm stays within its ranges; for (a) also the best (b). Every guess is screened
-(:func:`screen_guess`: the held-derivative phase, to the switch or for at most ``screen_iterations``)
-and the best ``polish_guesses`` by their screens are polished (:func:`polish_guess`: on, held to the
-switch, then with exact derivatives);
-more are polished while the best is unconfirmed. Every accepted iterate with a small violation
+(:func:`screen_guess`: its first ``screen_iterations``) and the best ``polish_guesses`` by their
+screens are polished (:func:`polish_guess`: on from there); more are polished while the best is unconfirmed. Every accepted iterate with a small violation
 is replayed open loop (one rollout); a polish ends when neither that best replay nor the iterates'
 objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
 best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
@@ -73,6 +71,7 @@ model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.np
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import multiprocessing
@@ -97,7 +96,7 @@ from optim.ipopt import solve_ipopt
 from optim.record import RunResult, replays_to, write_config, write_run
 from optim.spline import SplineParameterization
 
-VERSION = 11
+VERSION = 12
 """Bumped when the method changes what it returns; part of the cache key."""
 DEFAULT_CACHE = Path("runs") / "reference"
 HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
@@ -108,22 +107,11 @@ SECOND_STEP = np.finfo(float).eps ** (1 / 3)  # forward second differences: trun
 ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 HOLD_STEPS = 5
-"""Physics steps over which the first phase of a solve holds one transition derivative
-(``Segments.linearize``): a fifth of the derivative cost while the iterates are far from an optimum.
-Measured 2026-12-14, one core per solve, two solves at a time. Arm28 (b), static guess: exact
-throughout 330 iterations, 22 s, 7.4149 m/s; hold 10 throughout 345, 12.5 s, 7.4152 (random-1:
-417, 7.4142: held derivatives alone stop short); hold 10, then exact (``SWITCH_*``) 265, 12.0 s,
-7.4158 (all with SWITCH_VIOLATION 1e-3). Which optimum a solve reaches can depend on it: Arm26 (b)
-from CMA-ES seed 1 went to 3.123 m/s exact throughout, 3.108 with hold 2, 3.127 with 5, but 2.311
-with 10 (one solve each)."""
-SWITCH_VIOLATION, SWITCH_WINDOW, SWITCH_TOL = 1e-4, 10, 1e-3
-"""The derivatives become exact once an iterate's violation is below SWITCH_VIOLATION and its
-objective is within SWITCH_TOL (relative) of the one SWITCH_WINDOW iterations before (or at half
-the iteration limit). The violation decides: measured 2026-12-14, Arm28 (b), guesses static,
-random-1, random-2 and CMA-ES seed 0, two at a time, their wall times summed: SWITCH_VIOLATION 1e-3
-64.7 s (switches at iterations 93 to 171; 7.4149 to 7.4159 m/s), 1e-4 59.0 s (178 to 250; 7.4157
-to 7.4160), 1e-5 62.4 s (7.4157 to 7.4160); SWITCH_TOL 3e-4 and 1e-4 changed nothing with 1e-4.
-Arm26 (b) from CMA-ES seed 1: 3.128 (1e-3: 3.127)."""
+"""Physics steps per transition derivative of the joint rows (``Segments.linearize``: linear in
+time in between, the muscles' rows closed form at every step). Measured 2026-12-18, Arm28 (b),
+static guess, one core per solve, two at a time: these derivatives 251 iterations, 19.5 s, 7.41459
+m/s; hold 10 335, 21.9 s, 7.41588; held derivatives (A_t constant over the 5 steps, all rows), made
+exact once the iterates settled, as until VERSION 11: 316, 38.1 s, 7.41574."""
 SCREEN_RANK_VIOLATION = 0.1
 """A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
 a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2).
@@ -166,7 +154,9 @@ class Segments:
     def __init__(self, task: CompiledTask, block: int = 1, nthread: int | None = None, centered: bool = False):
         if int(block) != block or block < 1 or task.n_controls % block:
             raise ValueError(f"block must be a whole divisor of the {task.n_controls} control intervals, got {block}")
-        self.task, self.model, self.block = task, task.model, int(block)
+        self.task, self.block = task, int(block)
+        self.model = copy.deepcopy(task.model)  # without the sensors, which the segments never read (9% of a step)
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
         self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
@@ -181,9 +171,15 @@ class Segments:
         self.steps_run = 0
         """Physics steps simulated so far, perturbed steps of the transition derivatives included."""
         self._act = np.arange(s["act"].start, s["act"].stop)
+        m = self.model
+        limited = m.jnt_limited.astype(bool)
+        self._stop_lo = np.full(self.nq, -np.inf)  # MuJoCo's joint limits: where their constraint acts
+        self._stop_hi = np.full(self.nq, np.inf)
+        self._stop_lo[m.jnt_qposadr[limited]] = m.jnt_range[limited, 0] + m.jnt_margin[limited]
+        self._stop_hi[m.jnt_qposadr[limited]] = m.jnt_range[limited, 1] - m.jnt_margin[limited]
         self.exact_excitations = _exact_excitation_columns(self.model, task.n_muscles)
         """Whether the excitation columns of the transition derivatives are the closed form of
-        :func:`excitation_derivatives` (else ``mjd_transitionFD``'s differences)."""
+        :func:`muscle_step_derivatives` (else ``mjd_transitionFD``'s differences)."""
 
     def full_state(self, x: np.ndarray) -> np.ndarray:
         """(B, nx) -> (B, nstate) MuJoCo full-physics states (time 0; the dynamics do not read it)."""
@@ -222,11 +218,17 @@ class Segments:
         nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles). ``state``:
         :meth:`simulate` of (x, u), if the caller has it.
 
-        ``mjd_transitionFD`` (forward, or central if ``centered``) at every physics step of the
-        nominal segments, chained: D_{t+1} = A_t D_t + B_t E_t, D_0 = [I 0], where E_t puts the
-        muscle columns of B_t on the interval that holds at step t. ``hold`` > 1 approximates:
-        A_t is taken at every ``hold``-th step and held over the steps until the next one (B_t stays
-        exact where :attr:`exact_excitations`), for 1 / ``hold`` of the cost.
+        One-step transition derivatives chained over each segment: D_{t+1} = A_t D_t + B_t E_t,
+        D_0 = [I 0], where E_t puts the muscle columns of B_t on the interval that holds at step t.
+        ``mjd_transitionFD`` (forward, or central if ``centered``) takes A_t at every ``hold``-th
+        physics step and at the last, and A_t is linear in t in between (``hold`` = 1: every step);
+        at every step in a segment that reaches a joint stop (MuJoCo's limit constraint stiffens A_t
+        abruptly there: Arm28's elbow, d qvel / d qpos from 1 to 340). Where
+        :attr:`exact_excitations`, only the joint rows of A_t are differenced: the activation
+        rows are closed form at every step (:func:`muscle_step_derivatives`),
+        which matters because they jump with the excitations while the joint rows change smoothly
+        with the state (Arm28, 40-ms segments, hold 5: the segment Jacobians within 9e-4 of every
+        step's, relative; holding all of A_t constant over the 5 steps instead: 6e-2).
         """
         _check_count("hold", hold)
         hold = int(hold)
@@ -234,50 +236,89 @@ class Segments:
             raise ValueError("transition derivatives need nq == nv (hinge and slide joints only)")
         if self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
             raise ValueError("MuJoCo's transition derivatives do not support the RK4 integrator; use Euler or implicit")
-        nm, batch = self.task.n_muscles, x.shape[0]
+        nm, batch, T = self.task.n_muscles, x.shape[0], self.n_steps
         start, ctrl = self.full_state(x), self._controls(u)
         state = self._rollout(start, ctrl) if state is None else state
         before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
         m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
-        A = np.empty((batch, self.n_steps, self.nx, self.nx))
-        B = None if self.exact_excitations else np.empty((batch, self.n_steps, self.nx, m.nu))
-        taken = np.arange(0, self.n_steps, hold)
+        exact = self.exact_excitations
+        taken = np.unique(np.append(np.arange(0, T, hold), T - 1))
+        q = before[..., self._qpos]
+        stopped = np.any((q < self._stop_lo) | (q > self._stop_hi), axis=(1, 2))
+        A = np.empty((batch, T, self.nx, self.nx))
+        B = None if exact else np.empty((batch, T, self.nx, m.nu))
         for b in range(batch):
-            for t in taken:
+            for t in (range(T) if stopped[b] else taken):
                 mujoco.mj_setState(m, d, before[b, t], spec)
                 d.ctrl[:] = ctrl[b, t]
                 mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], None if B is None else B[b, t], None, None)
-        if hold > 1:
-            A[:] = np.repeat(A[:, taken], hold, axis=1)[:, : self.n_steps]
-            if B is not None:
-                B[:] = np.repeat(B[:, taken], hold, axis=1)[:, : self.n_steps]
-        self.steps_run += batch * taken.size * (1 + self.centered) * (self.nx + (0 if B is None else m.nu))
-        if B is None:  # only activation i moves with excitation i (rows nq + nv + i)
-            dact = excitation_derivatives(m, before[..., self._act], ctrl[..., :nm])
+        n_taken = np.where(stopped, T, taken.size).sum()
+        self.steps_run += int(n_taken) * (1 + self.centered) * (self.nx + (0 if exact else m.nu))
+        nqv = self.nq + self.nv
+        if exact:
+            A = A[:, :, :nqv]  # the joint rows
+        smooth = ~stopped
+        if taken.size < T and smooth.any():
+            between = np.setdiff1d(np.arange(T), taken)
+            k = np.searchsorted(taken, between, side="right") - 1
+            w = ((between - taken[k]) / (taken[k + 1] - taken[k]))[None, :, None, None]
+            for M in (A, B) if B is not None else (A,):
+                part = M[smooth]
+                part[:, between] = (1 - w) * part[:, taken[k]] + w * part[:, taken[k + 1]]
+                M[smooth] = part
         D = np.zeros((batch, self.nx, self.nx + self.block * nm))
         D[:, :, : self.nx] = np.eye(self.nx)
-        inner = np.empty((batch, self.n_steps - 1, self.nq, D.shape[2]))
-        rows = self.nq + self.nv + np.arange(nm)
-        for t in range(self.n_steps):
-            D = A[:, t] @ D
-            col = self.nx + (t // self.task.n_substeps) * nm
-            if B is None:
-                D[:, rows, col + np.arange(nm)] += dact[:, t]
-            else:
+        inner = np.empty((batch, T - 1, self.nq, D.shape[2]))
+        if exact:
+            self._chain_muscles(A, *muscle_step_derivatives(m, before[..., self._act], ctrl[..., :nm]), D, inner)
+        else:
+            for t in range(T):
+                col = self.nx + (t // self.task.n_substeps) * nm
+                D[:] = A[:, t] @ D
                 D[:, :, col: col + nm] += B[:, t, :, :nm]
-            if t < self.n_steps - 1:
-                inner[:, t] = D[:, : self.nq]
+                if t < T - 1:
+                    inner[:, t] = D[:, : self.nq]
         return state[:, -1, self.state_index], state[:, :-1, self._qpos], D, inner
+
+    def _chain_muscles(self, A: np.ndarray, d_act: np.ndarray, d_ctrl: np.ndarray, D: np.ndarray,
+                       inner: np.ndarray) -> None:
+        """The chain of :meth:`linearize` from the joint rows A (B, T, nq + nv, nx) and the muscles'
+        closed-form derivatives (B, T, n_muscles) into D and inner. The activation rows of D_t are
+        diagonal on each group of n_muscles columns (its own activations', then each interval's
+        excitations'): a scalar recursion per entry. The joint rows then follow
+        D_{t+1} = A_qv,t D_t + A_act,t D_t^act, whose second term is known for every t at once."""
+        batch, T, nqv, _ = A.shape
+        nm, ns, groups = d_act.shape[2], self.task.n_substeps, 1 + self.block
+        diag = np.zeros((batch, T + 1, groups, nm))  # activation rows after t steps, per column group
+        diag[:, 0, 0] = 1.0
+        for t in range(T):
+            diag[:, t + 1] = d_act[:, t, None] * diag[:, t]
+            diag[:, t + 1, 1 + t // ns] += d_ctrl[:, t]
+        forcing = np.zeros((batch, T, nqv, D.shape[2]))
+        forcing[..., nqv:] = (A[:, :, :, None, nqv:] * diag[:, :T, None]).reshape(batch, T, nqv, groups * nm)
+        joints = np.zeros((batch, nqv, D.shape[2]))
+        joints[:, :, :nqv] = np.eye(nqv)
+        A_qv = A[..., :nqv]
+        for t in range(T):
+            joints = A_qv[:, t] @ joints
+            joints += forcing[:, t]
+            if t < T - 1:
+                inner[:, t] = joints[:, : self.nq]
+        D[:, :nqv] = joints
+        D[:, nqv:, nqv:] = 0.0
+        cols = nqv + np.arange(groups)[:, None] * nm + np.arange(nm)
+        D[:, nqv + np.arange(nm)[None, :], cols] = diag[:, T]
 
     def close(self):
         self._pool.close()
 
 
 def _exact_excitation_columns(model: mujoco.MjModel, n_muscles: int) -> bool:
-    """Whether :func:`excitation_derivatives` is the whole excitation part of a MuJoCo step: the
-    muscles are the first actuators, with muscle dynamics on their own activation (one each, in
-    order), limited activations and the force from the activation before the step (not actearly)."""
-    if model.na < n_muscles:
+    """Whether :func:`muscle_step_derivatives` is the whole excitation part and activation part of a
+    MuJoCo step: the muscles are the first actuators and the only ones with an activation, with
+    muscle dynamics on their own activation (one each, in order), limited activations and the force
+    from the activation before the step (not actearly)."""
+    if model.na != n_muscles:
         return False
     muscles = slice(0, n_muscles)
     return bool(np.all(model.actuator_dyntype[muscles] == mujoco.mjtDyn.mjDYN_MUSCLE)
@@ -286,13 +327,15 @@ def _exact_excitation_columns(model: mujoco.MjModel, n_muscles: int) -> bool:
                 and np.all(model.actuator_actlimited[muscles]) and not np.any(model.actuator_actearly[muscles]))
 
 
-def excitation_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
-    """d act_i(t + h) / d ctrl_i of one MuJoCo step for the first n muscles, from their activations
-    ``act`` (..., n) and excitations ``ctrl`` (..., n) before it: the closed form of MuJoCo's muscle
-    dynamics (``mju_muscleDynamics``; Millard's time constants, blended by the quintic ``mju_sigmoid``
-    over ``tausmooth``), integrated by Euler and clamped to the activation range. Its other
-    derivatives in ctrl are zero (:func:`_exact_excitation_columns`), so this replaces the 2 nu
-    perturbed steps of the excitation columns of ``mjd_transitionFD``."""
+def muscle_step_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d act_i(t + h) / d act_i and d act_i(t + h) / d ctrl_i of one MuJoCo step for the first n
+    muscles, from their activations ``act`` (..., n) and excitations ``ctrl`` (..., n) before it:
+    the closed form of MuJoCo's muscle dynamics (``mju_muscleDynamics``; Millard's time constants,
+    which depend on the activation, blended by the quintic ``mju_sigmoid`` over ``tausmooth``),
+    integrated by Euler and clamped to the activation range. The other derivatives of these rows
+    are zero (:func:`_exact_excitation_columns`): an activation depends on no other state and an
+    excitation moves no other activation. They replace the 2 nu perturbed steps of the excitation
+    columns of ``mjd_transitionFD`` and its activation rows."""
     n = act.shape[-1]
     lo, hi = model.actuator_ctrlrange[:n].T
     limited = model.actuator_ctrllimited[:n].astype(bool)
@@ -300,21 +343,27 @@ def excitation_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.ndar
     passes = (~limited | ((ctrl >= lo) & (ctrl <= hi))) & (u >= 0.0) & (u <= 1.0)  # the clamps' slopes
     u = np.clip(u, 0.0, 1.0)
     tau_act0, tau_deact0, width = model.actuator_dynprm[:n, :3].T
-    a = np.clip(act, 0.0, 1.0)
-    tau_act, tau_deact = tau_act0 * (0.5 + 1.5 * a), tau_deact0 / (0.5 + 1.5 * a)
+    inside = (act > 0.0) & (act < 1.0)  # MuJoCo clamps the activation in the time constants
+    scale = 0.5 + 1.5 * np.clip(act, 0.0, 1.0)
+    tau_act, tau_deact = tau_act0 * scale, tau_deact0 / scale
+    dtau_act = np.where(inside, 1.5 * tau_act0, 0.0)
+    dtau_deact = np.where(inside, -1.5 * tau_deact0 / scale ** 2, 0.0)
     excess = u - act
     smooth = width >= mujoco.mjMINVAL
     w = np.where(smooth, width, 1.0)
     x = np.clip(excess / w + 0.5, 0.0, 1.0)
-    blend = x ** 3 * (3 * x * (2 * x - 5) + 10)
-    tau = np.where(smooth, tau_deact + (tau_act - tau_deact) * blend, np.where(excess > 0, tau_act, tau_deact))
-    dtau = np.where(smooth, (tau_act - tau_deact) * 30 * x ** 2 * (x - 1) ** 2 / w, 0.0)
+    blend = np.where(smooth, x ** 3 * (3 * x * (2 * x - 5) + 10), (excess > 0).astype(float))
+    tau = tau_deact + (tau_act - tau_deact) * blend
+    dtau_dexcess = np.where(smooth, (tau_act - tau_deact) * 30 * x ** 2 * (x - 1) ** 2 / w, 0.0)
     floored = np.maximum(tau, mujoco.mjMINVAL)  # MuJoCo divides by max(mjMINVAL, tau)
-    rate = np.where(tau > mujoco.mjMINVAL, (tau - excess * dtau) / floored ** 2, 1.0 / mujoco.mjMINVAL)
+    live = tau > mujoco.mjMINVAL
+    d_excess = np.where(live, (tau - excess * dtau_dexcess) / floored ** 2, 1.0 / mujoco.mjMINVAL)
+    d_scale = np.where(live, -excess * (blend * dtau_act + (1 - blend) * dtau_deact) / floored ** 2, 0.0)
     h = model.opt.timestep
     act_lo, act_hi = model.actuator_actrange[:n].T
     after = act + h * excess / floored
-    return np.where(passes & (after >= act_lo) & (after <= act_hi), h * rate, 0.0)
+    free = (after >= act_lo) & (after <= act_hi)
+    return np.where(free, 1.0 + h * (d_scale - d_excess), 0.0), np.where(passes & free, h * d_excess, 0.0)
 
 
 class Endpoint:
@@ -381,9 +430,8 @@ class MultipleShooting:
 
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
                  hessian: str = "block-bfgs", margin: float = 1e-6, scales: ShootingScales = ShootingScales(),
-                 nthread: int | None = None, differences: str = "forward", stall_iterations: int = 30,
-                 stall_tol: float = 1e-4, path_sharpness: float | None = PATH_SHARPNESS, hold_steps: int = 1,
-                 coarse_limit: int = 250):
+                 nthread: int | None = None, differences: str = "forward", stall_iterations: int = 20,
+                 stall_tol: float = 1e-4, path_sharpness: float | None = PATH_SHARPNESS, hold_steps: int = 1):
         if hessian not in HESSIANS:
             raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
         if differences not in DIFFERENCES:
@@ -444,16 +492,14 @@ class MultipleShooting:
         self.history: list[tuple[float, float]] = []
         """(iterate objective, best replayed objective so far) per accepted iterate, m/s."""
         self.stalled = False
-        self.hold_steps, self.coarse_limit = int(hold_steps), int(coarse_limit)
-        self.exact_from: int | None = 0 if self.hold_steps == 1 else None
-        """Iteration from which the derivatives are exact (None: still held, see ``HOLD_STEPS``)."""
+        self.hold_steps = int(hold_steps)
+        """Physics steps per transition derivative (``Segments.linearize``, ``HOLD_STEPS``)."""
         self.iteration_offset = 0
         """Added to IPOPT's iteration count (a continued solve counts on)."""
         self.n_replays = 0
         """Whole-toss rollouts of ``engine`` (replays, the guess's own)."""
         self.screen_limit: int | None = None
-        """Set for a screen (:func:`screen_guess`): IPOPT stops where the derivatives become exact, or at
-        this iteration if they are still held; None: the solve goes on."""
+        """Set for a screen (:func:`screen_guess`): IPOPT stops at this iteration; None: the solve goes on."""
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
@@ -538,10 +584,8 @@ class MultipleShooting:
             entry["state"] = self.seg.simulate(x, u)
             entry["end_state"], q_inner = self.seg.outputs(entry["state"])
             entry["path"], entry["path_weights"] = self._path(q_inner)
-        hold = self.hold
-        if jacobian and entry.get("hold") != hold:
-            entry["hold"] = hold
-            _, _, D, inner = self.seg.linearize(x, u, entry["state"], hold)
+        if jacobian and "J" not in entry:
+            _, _, D, inner = self.seg.linearize(x, u, entry["state"], self.hold_steps)
             path_jac = self._path_jacobian(entry["path_weights"], inner)
             # Outputs: end state / state scale, path rows; columns: [start, U_k] -> [start, K].
             J = np.concatenate([D / self.x_scale[:, None], path_jac], axis=1)
@@ -550,11 +594,6 @@ class MultipleShooting:
             entry["J"] = J * self.local_scale
             entry["end_jac"] = self.end.jacobian(entry["y"])
         return entry
-
-    @property
-    def hold(self) -> int:
-        """Physics steps per transition derivative now: ``hold_steps`` until :attr:`exact_from`, then 1."""
-        return self.hold_steps if self.exact_from is None else 1
 
     def _path(self, q: np.ndarray) -> tuple[np.ndarray, list | None]:
         """Path rows (..., n_path_seg) from the angles at the inner steps (..., n_sub, nq): the
@@ -628,46 +667,37 @@ class MultipleShooting:
                 "method_objective_mps": method_mps, "record": self.engine.simulate(played[None]).metrics.record(0)}
 
     def on_iterate(self, iteration: int, z: np.ndarray) -> bool:
-        """Replay every accepted iterate within ITERATE_TOL (one rollout) and keep the best feasible
-        replay that agrees with its iterate; make the derivatives exact when ``SWITCH_*`` say so; once
-        they have been exact for ``stall_iterations``, stop when that best and the iterates' own
-        objective have both stayed within ``stall_tol`` (relative) of it for ``stall_iterations``. IPOPT's own tests seldom
+        """Replay every accepted iterate within ITERATE_TOL whose objective beats the best replay so far
+        (one rollout) and keep the best feasible replay that agrees with its iterate; stop when that best and the iterates' own objective have
+        both stayed within ``stall_tol`` (relative) of it for ``stall_iterations`` (or at
+        :attr:`screen_limit`). IPOPT's own tests seldom
         pass here: on the kinks of the clip and of the activation clamp the iterates chatter
         (defects 1e-14, then 1e-4) and the dual infeasibility stalls near 1e-2, for hundreds of
         iterations that no longer change the trajectory (measured on Arm28, block 1: the best replay was
         final to 1e-4 by iteration 200 to 330 of 500)."""
         iteration += self.iteration_offset
         method, violation = -self.objective(z) / self.objective_scale, self.violation(z)
-        if violation <= ITERATE_TOL:
-            run = self.replay(z, method)
-            if _rank(run)[0] and (self.best is None
-                                  or run["record"]["objective_mps"] > self.best["record"]["objective_mps"]):
-                self.best = run | {"iteration": iteration}
         best = -np.inf if self.best is None else self.best["record"]["objective_mps"]
+        # An iterate no better than the best replay would need a replay above its own objective to beat it.
+        if violation <= ITERATE_TOL and method > best:
+            run = self.replay(z, method)
+            if _rank(run)[0] and run["record"]["objective_mps"] > best:
+                self.best = run | {"iteration": iteration}
+                best = run["record"]["objective_mps"]
         self.history.append((method, best))
-        if self.exact_from is None:
-            before = self.history[-SWITCH_WINDOW - 1][0] if len(self.history) > SWITCH_WINDOW else np.inf
-            if iteration >= self.coarse_limit or (
-                    violation <= SWITCH_VIOLATION and abs(method - before) <= SWITCH_TOL * max(abs(method), 1e-12)):
-                self.exact_from = iteration
-                return self.screen_limit is None
-            return self.screen_limit is None or iteration < self.screen_limit
-        if (self.best is None or len(self.history) <= self.stall_iterations
-                or iteration - self.exact_from < self.stall_iterations):
-            return True
-        window = np.array(self.history[-self.stall_iterations - 1:])
-        tol = self.stall_tol * max(abs(best), 1e-12)
-        self.stalled = bool(best - window[0, 1] <= tol and np.max(window[:, 0]) - best <= tol)
-        return not self.stalled
+        if self.best is not None and len(self.history) > self.stall_iterations:
+            window = np.array(self.history[-self.stall_iterations - 1:])
+            tol = self.stall_tol * max(abs(best), 1e-12)
+            self.stalled = bool(best - window[0, 1] <= tol and np.max(window[:, 0]) - best <= tol)
+        return not self.stalled and (self.screen_limit is None or iteration < self.screen_limit)
 
     def snapshot(self) -> dict:
         """What a solve continued in another process needs of this one (:meth:`restore`)."""
-        return {"bfgs": self._bfgs, "best": self.best, "history": list(self.history), "exact_from": self.exact_from,
-                "stalled": self.stalled}
+        return {"bfgs": self._bfgs, "best": self.best, "history": list(self.history), "stalled": self.stalled}
 
     def restore(self, snapshot: dict) -> None:
         self._bfgs, self.best, self.history = snapshot["bfgs"], snapshot["best"], list(snapshot["history"])
-        self.exact_from, self.stalled = snapshot["exact_from"], snapshot["stalled"]
+        self.stalled = snapshot["stalled"]
 
     def _local_columns(self) -> np.ndarray:
         """(N, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
@@ -757,19 +787,15 @@ class MultipleShooting:
         """(N, nz, nz) damped BFGS (Powell's damping keeps every block positive definite): with
         s = z_k - z_k,prev and y = (J_k - J_k,prev)^T lam_k, r = theta y + (1 - theta) B s,
         B+ = B - B s s^T B / s^T B s + r r^T / s^T r; theta = 1 unless s^T y < 0.2 s^T B s.
-        B_0 = I, its shared-knot part I / N (the N blocks sum there). No update where the derivatives
-        change from held to exact."""
+        B_0 = I, its shared-knot part I / N (the N blocks sum there)."""
         local = e["local"] / self.local_scale
         if self._bfgs is None:
             diag = np.ones(self.nz_seg)
             if self.spline is not None:
                 diag[self.nx:] = 1.0 / self.N
-            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"], "hold": e["hold"]}
+            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"]}
             return self._bfgs["B"]
         state = self._bfgs
-        if state["hold"] != e["hold"]:  # held against exact derivatives: a difference of methods, not curvature
-            state["local"], state["J"], state["hold"] = local, e["J"], e["hold"]
-            return state["B"]
         s = local - state["local"]
         y = np.einsum("no,noj->nj", lam, e["J"] - state["J"])
         B = state["B"]
@@ -816,15 +842,15 @@ class ReferenceSettings:
     per physics step (see ``PATH_SHARPNESS``). Either way every step stays within range."""
     hessian: str = "block-bfgs"
     hold_steps: int = HOLD_STEPS
-    """Physics steps per transition derivative until the iterates near an optimum (``HOLD_STEPS``;
-    1: exact derivatives throughout)."""
+    """Physics steps per transition derivative of the joint rows (``HOLD_STEPS``; 1: every step)."""
     differences: str = "forward"
     """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b), block 1, from
     the static guess and four random ones, step 1e-6, 500 iterations without the stall stop: forward
     4 of 5 at 7.350-7.354 m/s, central 2 of 5, the others at 7.244)."""
-    stall_iterations: int = 30
+    stall_iterations: int = 20
     stall_tol: float = 1e-4
-    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``)."""
+    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``).
+    Measured 2026-12-18, Arm28 (b), two workers: 30 iterations 36.8 s (7.41590 m/s), 20 35.8 s (7.41589)."""
     n_guesses: int = 5
     cmaes_guesses: int = 2
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
@@ -835,14 +861,14 @@ class ReferenceSettings:
     two at a time), (b): Arm28 300 rollouts 7.41589, 7.41554, 7.41591 m/s in 19, 19 and 24 s (4.5 s of
     search), 1000: 7.41564, 7.41594, 7.41587 in 32 to 35 s (15 s); Arm26 300: 3.024, 2.422, 1.872,
     1000: 1.871, 2.407, 1.868; 150: 1.870, 0.864 (500 iterations), 1.856."""
-    screen_iterations: int = 100
-    """A screen (:func:`screen_guess`) stops here if its derivatives are still held; a polish goes on
-    held to the switch. The ranks hold: Arm26 (b), five guesses, their objectives at iteration 80 rank
-    them as at their switches (84 to 250); Arm28's screens reach the switch at 190 (7.404 to 7.416
-    m/s, all in one optimum), the unpolished ones now stop at 100."""
+    screen_iterations: int = 70
+    """A screen (:func:`screen_guess`) stops here; a polish goes on from there. Measured 2026-12-18,
+    Arm28 (b), two workers, ``stall_iterations`` 20: 100 iterations 35.8 s (7.41589 m/s), 70 31.8 s
+    (7.41585), 60 32.8 s (7.41593; its ranks picked a guess that took 303 iterations). With VERSION 10's
+    derivatives, Arm26 (b)'s objectives at iteration 80 ranked its five guesses as at 84 to 250."""
     polish_guesses: int = 2
     """Of the screened guesses (:func:`screen_guess`), this many, the best by their screen, are solved on
-    with exact derivatives (:func:`polish_guess`); then one more per worker at a time while the best is
+    (:func:`polish_guess`); then one more per worker at a time while the best is
     unconfirmed. Two can confirm each other."""
     extra_guesses: int = 5
     """At most this many more guesses (see ``hop_amplitude``), a round of one per worker at a time,
@@ -1012,10 +1038,10 @@ WARM_START = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "wa
               "warm_start_mult_bound_push": 1e-9}
 """IPOPT options of a solve continued from an earlier one's point, multipliers and barrier parameter
 (``mu_init``: restarted at its initial 1e-3 instead, Arm28 (a) polishes took twice the iterations or
-failed to find a feasible iterate in 257). Measured on Arm28
+failed to find a feasible iterate in 257). Measured with VERSION 10's derivatives on Arm28
 (b), static guess, screened to iteration 190 (7.4043 m/s): continued with those multipliers, 116
-more iterations to 7.41597 m/s (pushes 1e-6: 125, 7.41595), as the uninterrupted solve (115 after
-the switch, 7.41595); from IPOPT's own multiplier estimates, 95 to 7.41465."""
+more iterations to 7.41597 m/s (pushes 1e-6: 125, 7.41595), as the uninterrupted solve (7.41595);
+from IPOPT's own multiplier estimates, 95 to 7.41465."""
 
 
 def _shooting_problem(task: CompiledTask, settings: ReferenceSettings, nthread: int | None) -> MultipleShooting:
@@ -1023,7 +1049,7 @@ def _shooting_problem(task: CompiledTask, settings: ReferenceSettings, nthread: 
     return MultipleShooting(task, settings.block, spline, settings.hessian, settings.margin, nthread=nthread,
                             differences=settings.differences, stall_iterations=settings.stall_iterations,
                             stall_tol=settings.stall_tol, path_sharpness=settings.path_sharpness,
-                            hold_steps=settings.hold_steps, coarse_limit=settings.max_iter // 2)
+                            hold_steps=settings.hold_steps)
 
 
 def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
@@ -1031,9 +1057,8 @@ def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
 
 
 def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
-    """The first stage of a solve from ``guess``: IPOPT with held derivatives until they would become
-    exact (``SWITCH_*``) or for ``screen_iterations``, whichever comes first, or its end if it ends
-    before (with ``hold_steps=1`` the whole solve). Its multiple-shooting objective there ranks the
+    """The first ``screen_iterations`` of a solve from ``guess`` (fewer if IPOPT or the stall rule ends it
+    sooner). Its multiple-shooting objective there ranks the
     guesses (:func:`compute_reference`, ``SCREEN_RANK_VIOLATION``); :func:`polish_guess` goes on from
     its point, multipliers and curvature. (The open-loop replay of such a point says
     little: Arm28 (b), static guess, 7.404 m/s at a violation of 1.4e-5 replayed to 5.41.)"""
@@ -1073,22 +1098,16 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
 
 
 def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict, nthread: int | None = None) -> dict:
-    """The rest of a solve screened by :func:`screen_guess`: on from its point, warm-started, with held
-    derivatives to the switch if the screen stopped before it, then exact ones, until its replays
-    stall (``stall_iterations`` exact iterations at least) or ``max_iter``; if IPOPT ends it sooner
-    (its own tests, a failure) it goes on again from there. Returns the excitations of the best
-    candidate (the guess, the best replayed iterate, the last iterate) and the numbers."""
+    """The rest of a solve screened by :func:`screen_guess`: on from its point, warm-started, until its
+    replays stall, IPOPT's own tests pass or ``max_iter``; after a failure of IPOPT's (a restoration
+    that failed, a search direction too small) it goes on again from there. Returns the excitations
+    of the best candidate (the guess, the best replayed iterate, the last iterate) and the numbers."""
     problem = _shooting_problem(task, settings, nthread)
     result = screened["ipopt"]
     try:
         problem.restore(screened["snapshot"])
         lb, ub, cl, cu = problem.bounds()
-        while True:
-            if problem.exact_from is None and result.status_name != "User_Requested_Stop":
-                problem.exact_from = result.n_iter  # IPOPT ended on its own before the switch: on exactly
-            if (problem.stalled or result.n_iter >= settings.max_iter or (
-                    problem.exact_from is not None and result.n_iter - problem.exact_from >= settings.stall_iterations)):
-                break
+        while not (problem.stalled or result.success or result.n_iter >= settings.max_iter):
             problem.iteration_offset = result.n_iter
             options = settings.ipopt_options() | WARM_START | {"max_iter": settings.max_iter - result.n_iter}
             if np.isfinite(result.mu):  # where the barrier had got to (Arm28 (a): from 1e-3 to 3e-5)
@@ -1113,7 +1132,7 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict
     return _run_fields(screened, result) | {
         "polished": True, "excitations": chosen["excitations"], "params": None if problem.spline is None else C,
         "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
-        "stalled": problem.stalled, "exact_from_iteration": problem.exact_from,
+        "stalled": problem.stalled,
         "final_iterate_mps": final_mps, "final_iterate_violation": final_violation, "record": chosen["record"],
         "max_defect": max_defect, "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
         "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))), "steps": steps,
@@ -1137,7 +1156,7 @@ def unpolished(screened: dict) -> dict:
     """The record of a screened guess that was not polished: its screen's numbers, no trajectory."""
     return _run_fields(screened, screened["ipopt"]) | {
         "polished": False, "excitations": None, "params": None, "method_objective_mps": None, "best_iteration": None,
-        "stalled": False, "exact_from_iteration": None, "final_iterate_mps": screened["screen_mps"],
+        "stalled": False, "final_iterate_mps": screened["screen_mps"],
         "final_iterate_violation": screened["screen_violation"], "record": None, "max_defect": None,
         "steps": screened["steps"],
     }
@@ -1257,11 +1276,10 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
             def run(stage, items: list) -> list[dict]:
                 n = len(items)
                 return list(pool.map(_worker, [stage] * n, [task.to_dict()] * n, [settings] * n, items))
-        # Screen every guess, polish the best (held derivatives stop short of the exact optimum: 0.16%
-        # on Arm28 (b); without a screen all are polished), more of them while the best is unconfirmed.
+        # Screen every guess, polish the best, more of them while the best is unconfirmed.
         screens = run(screen_guess, guesses)
         order = sorted(range(len(screens)), key=lambda i: screens[i]["screen_rank"], reverse=True)
-        n_polish = len(screens) if settings.hold_steps == 1 else min(settings.polish_guesses, len(screens))
+        n_polish = min(settings.polish_guesses, len(screens))
         polished = dict(zip(order[:n_polish], run(polish_guess, [screens[i] for i in order[:n_polish]])))
         pending = order[n_polish:]
         while _confirmations(list(polished.values()), settings.confirm_tol) < 2 and pending:
@@ -1336,7 +1354,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                                        "screen_mps", "screen_violation", "screen_iterations", "polished",
                                        "method_objective_mps", "iterations", "ipopt_status_name", "wall_s",
                                        "search_wall_s", "max_defect", "best_iteration", "stalled",
-                                       "exact_from_iteration", "final_iterate_mps", "final_iterate_violation")}
+                                       "final_iterate_mps", "final_iterate_violation")}
                     | {key: None if r["record"] is None else r["record"][key] for key in ("objective_mps", "violation")}
                     | {"feasible": r["record"] is not None and bool(r["record"]["feasible"]),
                        "screen_rank": float(r["screen_rank"]) if np.isfinite(r["screen_rank"]) else None} for r in runs],

@@ -17,7 +17,7 @@ from agents.cli import main as predkin
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
 from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
-                             cache_key, excitation_derivatives, load_reference, reference)
+                             cache_key, load_reference, muscle_step_derivatives, reference)
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
 
@@ -377,9 +377,10 @@ def test_segments_reproduce_the_engine(arm28, engine28):
 
 @pytest.mark.parametrize("options", [{}, {"tausmooth": 0.0}, {"model": "arm26"}])
 def test_the_excitation_columns_are_mujocos_own(options):
-    """The closed-form d act(t + h) / d ctrl equals MuJoCo's central transition differences (to their
-    error) on steps with excitations beyond [0, 1] and activations on their clamp, and excitation i
-    moves nothing but activation i (so ``Segments.linearize`` may skip the 2 nu control columns)."""
+    """The closed-form d act(t + h) / d ctrl and d act(t + h) / d act equal MuJoCo's central transition
+    differences (to their error) on steps with excitations beyond [0, 1] and activations on their
+    clamp, excitation i moves nothing but activation i, and activation i depends on no other state
+    (so ``Segments.linearize`` may skip the 2 nu control columns and difference only the joint rows)."""
     import mujoco
 
     task = TossTask(duration=0.1, **options).compile()
@@ -393,7 +394,7 @@ def test_the_excitation_columns_are_mujocos_own(options):
     state = seg.simulate(x, u)
     before = np.concatenate([seg.full_state(x)[:, None], state[:, :-1]], axis=1)
     ctrl = seg._controls(u)
-    exact = excitation_derivatives(m, before[..., seg._act], ctrl[..., :nm])
+    own, exact = muscle_step_derivatives(m, before[..., seg._act], ctrl[..., :nm])
     assert (exact == 0).mean() > 0.3 and exact.max() > 0.1  # clamped and free steps both occur
     d, A, B = mujoco.MjData(m), np.zeros((seg.nx, seg.nx)), np.zeros((seg.nx, m.nu))
     for b in range(4):
@@ -404,6 +405,9 @@ def test_the_excitation_columns_are_mujocos_own(options):
             expected = np.zeros((seg.nx, nm))
             expected[seg.nq + seg.nv + np.arange(nm), np.arange(nm)] = exact[b, t]
             assert np.abs(B[:, :nm] - expected).max() < 1e-7
+            rows = seg.nq + seg.nv + np.arange(nm)  # the activation rows: diagonal, closed form
+            np.testing.assert_array_equal(A[rows][:, : seg.nq + seg.nv], 0.0)
+            np.testing.assert_allclose(A[rows][:, rows], np.diag(own[b, t]), rtol=0, atol=1e-7)
     seg.close()
 
 
@@ -433,54 +437,56 @@ def test_without_the_closed_form_the_control_columns_are_mujocos_differences():
     seg.close()
 
 
-def test_held_transition_derivatives_cost_a_fraction():
-    """hold = 10 takes one transition derivative per control interval and holds it: a tenth of the
-    differenced steps, the same outputs, exact after the first step, then an approximation (crude
-    while the muscles activate from rest: only a solve's first phase uses it)."""
+def test_interpolated_transition_derivatives_cost_a_fraction():
+    """hold = 10 differences the joint rows at every tenth step and the segment's last (5 of 40) and
+    interpolates them in between: the same outputs, exact after the first step, close to every step's
+    (within 10% while the muscles activate from rest) but not equal; a segment that reaches a joint
+    stop (the first: the elbow at step 39) is differenced at every step."""
     task = TossTask(duration=0.04).compile()
     seg = Segments(task, block=4, nthread=1)
     rng = np.random.default_rng(4)
     x = np.tile(task.initial_state[seg.state_index], (3, 1))
     u = rng.uniform(0.1, 0.7, (3, 4, task.n_muscles))
+    q = seg.simulate(x, u)[..., seg._qpos]
+    assert (q[0] < seg._stop_lo).any() and not (q[1:] < seg._stop_lo).any() and not (q > seg._stop_hi).any()
     before = seg.steps_run
     exact = seg.linearize(x, u)
     exact_steps, before = seg.steps_run - before, seg.steps_run
     held = seg.linearize(x, u, hold=10)
     held_steps = seg.steps_run - before
     rollout = 3 * seg.n_steps  # the nominal segments, simulated by both
-    assert (held_steps - rollout) * 10 == exact_steps - rollout
+    assert (held_steps - rollout) * 3 * seg.n_steps == (exact_steps - rollout) * (seg.n_steps + 2 * 5)
     for a, b in zip(exact[:2], held[:2]):
         np.testing.assert_array_equal(a, b)  # the same outputs
     np.testing.assert_allclose(held[3][:, 0], exact[3][:, 0], rtol=1e-12, atol=1e-15)  # after one step
-    assert np.abs(held[2] - exact[2]).max() > 0.1 * np.abs(exact[2]).max()
+    np.testing.assert_array_equal(held[2][0], exact[2][0])
+    for b in (1, 2):
+        error = np.linalg.norm(held[2][b] - exact[2][b]) / np.linalg.norm(exact[2][b])
+        assert 0 < error < 0.1
     with pytest.raises(ValueError, match="hold"):
         seg.linearize(x, u, hold=0)
     seg.close()
 
 
-def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
-    """The first phase holds the derivatives (HOLD_STEPS); once the iterates settle they are exact,
-    the stall window counts only exact iterations, and the Jacobians then equal an exact problem's.
-    A solve that IPOPT ends before that (here: cut at 5 iterations) goes on from its point exactly."""
+def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
+    """A screen runs ``screen_iterations`` at most and its polish goes on from there; a problem's
+    ``hold_steps`` sets its Jacobians (close to, not equal to, every step's). A solve that IPOPT ends
+    without success (here: cut at 5 iterations) goes on from its point, multipliers and barrier."""
     task = SHORT.compile()
     settings = replace(FAST, spline=True, n_guesses=1)
     guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
     run = ref_module.solve_guess(task, settings, guess, nthread=1)
-    assert run["exact_from_iteration"] is not None and 0 < run["exact_from_iteration"] < run["iterations"]
-    # The screen ends where the derivatives become exact or at its limit; the polish goes on from there.
-    assert run["screen_iterations"] == min(run["exact_from_iteration"], settings.screen_iterations) and run["polished"]
-    if run["stalled"]:
-        assert run["iterations"] - run["exact_from_iteration"] >= settings.stall_iterations
+    assert run["polished"] and run["screen_iterations"] == min(settings.screen_iterations, run["iterations"])
+    assert run["stalled"] or run["success"] or run["iterations"] == settings.max_iter
 
     sp = SplineParameterization(task)
     held = MultipleShooting(task, 4, sp, hold_steps=10, nthread=1)
     exact = MultipleShooting(task, 4, sp, nthread=1)
     S = ref_module._node_states(held, sp.excitations(sp.static_params())[0])
     z = held.pack(S, None, sp.static_params() + 0.05)
-    assert held.hold == 10 and exact.hold == 1 and exact.exact_from == 0
-    assert not np.array_equal(held.jacobian(z), exact.jacobian(z))
-    held.exact_from = 3
-    np.testing.assert_array_equal(held.jacobian(z), exact.jacobian(z))
+    approximate, every_step = held.jacobian(z), exact.jacobian(z)
+    assert not np.array_equal(approximate, every_step)
+    assert np.linalg.norm(approximate - every_step) < 2e-2 * np.linalg.norm(every_step)
     held.close()
     exact.close()
 
@@ -497,26 +503,27 @@ def test_a_solve_holds_its_derivatives_then_makes_them_exact(monkeypatch):
     results = []
     monkeypatch.setattr(ref_module, "solve_ipopt", cut_first)
     cut = ref_module.solve_guess(task, settings, guess, nthread=1)
+    assert results[0].status_name == "Maximum_Iterations_Exceeded"
     assert len(calls) >= 2 and calls[1][1]["max_iter"] == settings.max_iter - 5
     # The continuation starts where the cut solve ended, from its multipliers.
     np.testing.assert_array_equal(calls[1][0], results[0].x)
     assert calls[1][2] is results[0] and calls[1][1]["warm_start_init_point"] == "yes"
     assert calls[1][1]["mu_init"] == results[0].mu > 0  # where the barrier parameter had got to
     assert calls[0][2] is None and "warm_start_init_point" not in calls[0][1]
-    assert cut["exact_from_iteration"] == 5 < cut["iterations"] and cut["record"]["feasible"]
+    assert cut["screen_iterations"] == 5 < cut["iterations"] and cut["record"]["feasible"]
 
 
-def test_a_screen_cut_at_its_limit_goes_on_held_to_the_switch():
-    """A screen stops at ``screen_iterations`` while its derivatives are still held; its polish
-    continues held from that point until the switch, then exactly."""
+def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
+    """A screen stops at ``screen_iterations`` (IPOPT stopped by the callback); its polish continues
+    from that point to a feasible replay."""
     task = SHORT.compile()
     settings = replace(FAST, spline=True, n_guesses=1, screen_iterations=10)
     guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
     screened = ref_module.screen_guess(task, settings, guess, nthread=1)
-    assert screened["screen_iterations"] == 10 and screened["snapshot"]["exact_from"] is None
+    assert screened["screen_iterations"] == 10 and not screened["snapshot"]["stalled"]
     assert screened["ipopt"].status_name == "User_Requested_Stop"
     run = ref_module.polish_guess(task, settings, screened, nthread=1)
-    assert 10 < run["exact_from_iteration"] < run["iterations"] and run["record"]["feasible"]
+    assert run["iterations"] > 10 and run["record"]["feasible"]
 
 
 # ---- the full references --------------------------------------------------------------------
