@@ -30,7 +30,9 @@ rollouts. Measured 2026-12-18 on a 2-core machine that runs this code about half
 of the earlier sessions (gravity 9.81, 3.71, 1.62, 0): the defaults 7.416, 7.648, 7.726 and 7.787
 m/s, each confirmed, in 6.4 min (39 to 55 s a reference, 41 to 46 s CMA-ES); ``--quick`` the same
 to 0.001 m/s in 4.1 min (30 to 41 s a reference); on the earlier machine the method before the
-screens (every guess solved through) gave the same values in 5.5 min.
+screens (every guess solved through) gave the same values in 5.5 min. With the interpolated
+derivatives (reference VERSION 12, 2026-12-18) ``--quick`` took 3.2 min (21 to 27 s a reference):
+7.416, 7.647, 7.726 and 7.787 m/s.
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
