@@ -108,10 +108,11 @@ ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 HOLD_STEPS = 5
 """Physics steps per transition derivative of the joint rows (``Segments.linearize``: linear in
-time in between, the muscles' rows closed form at every step). Measured 2026-12-18, Arm28 (b),
-static guess, one core per solve, two at a time: these derivatives 251 iterations, 19.5 s, 7.41459
-m/s; hold 10 335, 21.9 s, 7.41588; held derivatives (A_t constant over the 5 steps, all rows), made
-exact once the iterates settled, as until VERSION 11: 316, 38.1 s, 7.41574."""
+time in between, the muscles' rows closed form at every step). Measured 2026-12-18 in throwaway
+probes (VERSION 11's stall rule still counting from its switch), Arm28 (b), static guess, one core
+per solve, two at a time: these derivatives 251 iterations, 19.5 s, 7.41459 m/s; hold 10 335, 21.9
+s, 7.41588; held derivatives (A_t constant over the 5 steps, all rows), made exact once the
+iterates settled, as until VERSION 11: 316, 38.1 s, 7.41574."""
 SCREEN_RANK_VIOLATION = 0.1
 """A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
 a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2).
@@ -283,7 +284,7 @@ class Segments:
     def _chain_muscles(self, A: np.ndarray, d_act: np.ndarray, d_ctrl: np.ndarray, D: np.ndarray,
                        inner: np.ndarray) -> None:
         """The chain of :meth:`linearize` from the joint rows A (B, T, nq + nv, nx) and the muscles'
-        closed-form derivatives (B, T, n_muscles) into D and inner. The activation rows of D_t are
+        closed-form derivatives (B, T, n_muscles) into D (given as D_0) and inner. The activation rows of D_t are
         diagonal on each group of n_muscles columns (its own activations', then each interval's
         excitations'): a scalar recursion per entry. The joint rows then follow
         D_{t+1} = A_qv,t D_t + A_act,t D_t^act, whose second term is known for every t at once."""
@@ -305,7 +306,6 @@ class Segments:
             if t < T - 1:
                 inner[:, t] = joints[:, : self.nq]
         D[:, :nqv] = joints
-        D[:, nqv:, nqv:] = 0.0
         cols = nqv + np.arange(groups)[:, None] * nm + np.arange(nm)
         D[:, nqv + np.arange(nm)[None, :], cols] = diag[:, T]
 
@@ -1324,6 +1324,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     wall = time.perf_counter() - start
 
     best = _best(runs)
+    confirmations = _confirmations(runs, settings.confirm_tol)
     with RolloutEngine(compiled) as engine:
         rollouts = engine.simulate(best["excitations"][None])
     steps_per_rollout = compiled.n_controls * compiled.n_substeps
@@ -1347,8 +1348,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SCREEN_RANK_VIOLATION else None
                                   for r in runs]),
         "polished": sum(r["polished"] for r in runs),
-        "confirmations": _confirmations(runs, settings.confirm_tol),
-        "confirmed": _confirmations(runs, settings.confirm_tol) >= 2, "extra_guesses_run": n_rounds,
+        "confirmations": confirmations, "confirmed": confirmations >= 2, "extra_guesses_run": n_rounds,
         "fit_free_round": fit_free,
         "guesses": [{k: r[k] for k in ("guess", "independent", "origin", "guess_mps", "guess_feasible", "search_rollouts",
                                        "screen_mps", "screen_violation", "screen_iterations", "polished",
