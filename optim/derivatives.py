@@ -119,7 +119,7 @@ class TransitionDerivatives:
         basis[:, np.arange(nm), np.arange(nm), :] = spline.basis[:, None, 1:]
         self._knot_basis = basis.reshape(task.n_controls * nm, nm * n_free)
         self._x0 = task.initial_state[self.segments.state_index]
-        differenced = self.segments.nx + (0 if self.segments.exact_excitations else task.model.nu)
+        differenced = self.segments.nx + (0 if self.segments.closed_form_muscles else task.model.nu)
         self.rollouts_per_call = 1 + 2 * differenced
 
     def linearize(self, params) -> PathLinearization:

@@ -178,9 +178,9 @@ class Segments:
         self._stop_hi = np.full(self.nq, np.inf)
         self._stop_lo[m.jnt_qposadr[limited]] = m.jnt_range[limited, 0] + m.jnt_margin[limited]
         self._stop_hi[m.jnt_qposadr[limited]] = m.jnt_range[limited, 1] - m.jnt_margin[limited]
-        self.exact_excitations = _exact_excitation_columns(self.model, task.n_muscles)
-        """Whether the excitation columns of the transition derivatives are the closed form of
-        :func:`muscle_step_derivatives` (else ``mjd_transitionFD``'s differences)."""
+        self.closed_form_muscles = _muscles_in_closed_form(self.model, task.n_muscles)
+        """Whether the muscles' rows and excitation columns of the transition derivatives are the
+        closed form of :func:`muscle_step_derivatives` (else ``mjd_transitionFD``'s differences)."""
 
     def full_state(self, x: np.ndarray) -> np.ndarray:
         """(B, nx) -> (B, nstate) MuJoCo full-physics states (time 0; the dynamics do not read it)."""
@@ -225,7 +225,7 @@ class Segments:
         physics step and at the last, and A_t is linear in t in between (``hold`` = 1: every step);
         at every step in a segment that reaches a joint stop (MuJoCo's limit constraint stiffens A_t
         abruptly there: Arm28's elbow, d qvel / d qpos from 1 to 340). Where
-        :attr:`exact_excitations`, only the joint rows of A_t are differenced: the activation
+        :attr:`closed_form_muscles`, only the joint rows of A_t are differenced: the activation
         rows are closed form at every step (:func:`muscle_step_derivatives`),
         which matters because they jump with the excitations while the joint rows change smoothly
         with the state (Arm28, 40-ms segments, hold 5: the segment Jacobians within 9e-4 of every
@@ -242,21 +242,21 @@ class Segments:
         state = self._rollout(start, ctrl) if state is None else state
         before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
         m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
-        exact = self.exact_excitations
+        closed = self.closed_form_muscles
         taken = np.unique(np.append(np.arange(0, T, hold), T - 1))
         q = before[..., self._qpos]
         stopped = np.any((q < self._stop_lo) | (q > self._stop_hi), axis=(1, 2))
         A = np.empty((batch, T, self.nx, self.nx))
-        B = None if exact else np.empty((batch, T, self.nx, m.nu))
+        B = None if closed else np.empty((batch, T, self.nx, m.nu))
         for b in range(batch):
             for t in (range(T) if stopped[b] else taken):
                 mujoco.mj_setState(m, d, before[b, t], spec)
                 d.ctrl[:] = ctrl[b, t]
                 mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], None if B is None else B[b, t], None, None)
         n_taken = np.where(stopped, T, taken.size).sum()
-        self.steps_run += int(n_taken) * (1 + self.centered) * (self.nx + (0 if exact else m.nu))
+        self.steps_run += int(n_taken) * (1 + self.centered) * (self.nx + (0 if closed else m.nu))
         nqv = self.nq + self.nv
-        if exact:
+        if closed:
             A = A[:, :, :nqv]  # the joint rows
         smooth = ~stopped
         if taken.size < T and smooth.any():
@@ -270,7 +270,7 @@ class Segments:
         D = np.zeros((batch, self.nx, self.nx + self.block * nm))
         D[:, :, : self.nx] = np.eye(self.nx)
         inner = np.empty((batch, T - 1, self.nq, D.shape[2]))
-        if exact:
+        if closed:
             self._chain_muscles(A, *muscle_step_derivatives(m, before[..., self._act], ctrl[..., :nm]), D, inner)
         else:
             for t in range(T):
@@ -313,7 +313,7 @@ class Segments:
         self._pool.close()
 
 
-def _exact_excitation_columns(model: mujoco.MjModel, n_muscles: int) -> bool:
+def _muscles_in_closed_form(model: mujoco.MjModel, n_muscles: int) -> bool:
     """Whether :func:`muscle_step_derivatives` is the whole excitation part and activation part of a
     MuJoCo step: the muscles are the first actuators and the only ones with an activation, with
     muscle dynamics on their own activation (one each, in order), limited activations and the force
@@ -333,7 +333,7 @@ def muscle_step_derivatives(model: mujoco.MjModel, act: np.ndarray, ctrl: np.nda
     the closed form of MuJoCo's muscle dynamics (``mju_muscleDynamics``; Millard's time constants,
     which depend on the activation, blended by the quintic ``mju_sigmoid`` over ``tausmooth``),
     integrated by Euler and clamped to the activation range. The other derivatives of these rows
-    are zero (:func:`_exact_excitation_columns`): an activation depends on no other state and an
+    are zero (:func:`_muscles_in_closed_form`): an activation depends on no other state and an
     excitation moves no other activation. They replace the 2 nu perturbed steps of the excitation
     columns of ``mjd_transitionFD`` and its activation rows."""
     n = act.shape[-1]

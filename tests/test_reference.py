@@ -386,7 +386,7 @@ def test_the_excitation_columns_are_mujocos_own(options):
     task = TossTask(duration=0.1, **options).compile()
     m, nm = task.model, task.n_muscles
     seg = Segments(task, block=10, nthread=1)
-    assert seg.exact_excitations
+    assert seg.closed_form_muscles
     rng = np.random.default_rng(5)
     x = np.tile(task.initial_state[seg.state_index], (4, 1))
     u = rng.uniform(-0.3, 1.3, (4, 10, nm))
@@ -418,7 +418,7 @@ def test_without_the_closed_form_the_control_columns_are_mujocos_differences():
     task = TossTask(duration=0.04).compile()
     task.model.actuator_actearly[:] = 1
     seg = Segments(task, block=4, nthread=1)
-    assert not seg.exact_excitations
+    assert not seg.closed_form_muscles
     rng = np.random.default_rng(2)
     x = task.initial_state[seg.state_index][None]
     u = rng.uniform(0.2, 0.6, (1, 4, task.n_muscles))
