@@ -26,13 +26,11 @@ Per condition, in ``DIR/<condition>/``:
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
 confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
 CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
-rollouts. Measured 2026-12-18 on a 2-core machine that runs this code about half as fast as the one
-of the earlier sessions (gravity 9.81, 3.71, 1.62, 0): the defaults 7.416, 7.648, 7.726 and 7.787
-m/s, each confirmed, in 6.4 min (39 to 55 s a reference, 41 to 46 s CMA-ES); ``--quick`` the same
-to 0.001 m/s in 4.1 min (30 to 41 s a reference); on the earlier machine the method before the
-screens (every guess solved through) gave the same values in 5.5 min. With the interpolated
-derivatives (reference VERSION 12, 2026-12-18) ``--quick`` took 3.2 min (21 to 27 s a reference):
-7.416, 7.647, 7.726 and 7.787 m/s.
+rollouts. Measured 2026-12-18 (reference VERSION 12), gravity 9.81, 3.71, 1.62, 0, from an empty
+cache: the defaults 7.416, 7.647, 7.726 and 7.787 m/s, each confirmed, in 3.2 min (20 to 26 s a
+reference, 22 to 27 s CMA-ES) on a 2-core Intel Xeon machine (19 us per MuJoCo transition
+derivative); ``--quick`` the same to 0.001 m/s in 3.2 min on a machine half as fast (21 to 27 s a
+reference).
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
@@ -275,8 +273,8 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
         write_reference_run(folder / "reference", ref)
         solved.reference = ref.rollouts
         row.update(reference_mps=ref.result.objective_mps, reference_feasible=ref.result.feasible,
-                   reference_status=ref.result.status, reference_wall_s=ref.result.wall_s,
-                   reference_from_cache=ref.from_cache, **_kinematics(ref.rollouts))
+                   reference_confirmed=bool(ref.result.extra.get("confirmed")), reference_status=ref.result.status,
+                   reference_wall_s=ref.result.wall_s, reference_from_cache=ref.from_cache, **_kinematics(ref.rollouts))
     except Exception as err:  # noqa: BLE001
         errors.append(f"reference: {_error(err)}")
     try:
@@ -311,14 +309,15 @@ def judge(row: dict) -> dict:
 
 # ---- outputs ------------------------------------------------------------------------------------
 COLUMNS = ("condition", "label", "gravity_mps2", "load", "load_magnitude", "feasible", "reference_mps",
-           "reference_feasible", "reference_status", "reference_wall_s", "reference_from_cache", "cmaes_mps",
-           "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
+           "reference_feasible", "reference_confirmed", "reference_status", "reference_wall_s", "reference_from_cache",
+           "cmaes_mps", "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
            "shoulder_T_deg", "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m",
            "onset_s", "peak_velocity_s", "mean_excitation", "wall_s", "warning", "error")
 """table.csv's columns; ``reference_wall_s`` is the solve's own time (also when it came from the cache),
 ``wall_s`` the condition's time in this sweep."""
 MARKDOWN_COLUMNS = (("condition", "label", "{}"), ("reference (m/s)", "reference_mps", "{:.3f}"),
-                    ("feasible", "reference_feasible", "{}"), ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"),
+                    ("feasible", "reference_feasible", "{}"), ("confirmed", "reference_confirmed", "{}"),
+                    ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"),
                     ("CMA-ES feasible", "cmaes_feasible", "{}"), ("CMA-ES / ref", "cmaes_fraction", "{:.2f}"),
                     ("shoulder peak (deg)", "shoulder_peak_deg", "{:.1f}"),
                     ("elbow min / max / T (deg)", ("elbow_min_deg", "elbow_peak_deg", "elbow_T_deg"), "{:.1f}"),

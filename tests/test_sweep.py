@@ -99,6 +99,8 @@ def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
         assert (out / name).stat().st_size > 10_000, name
     for row in rows:
         assert row["feasible"] and row["reference_feasible"] and not row.get("error")
+        reference_record = json.loads((out / row["condition"] / "reference" / "result.json").read_text())
+        assert row["reference_confirmed"] is reference_record["extra"]["confirmed"]
         assert row["cmaes_rollouts"] <= 300 and row["cmaes_mps"] is not None
         for run in ("reference", "cmaes"):
             assert json.loads((out / row["condition"] / run / "result.json").read_text())["model"] == "arm28"
