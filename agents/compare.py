@@ -356,15 +356,15 @@ def learned_budgets(options: CompareOptions) -> list[str]:
 def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float,
                    warning: str | None = None) -> Path:
     """table.md; ``warning``: a caveat about reference (b) printed above the table."""
-    budget = options.budget
+    budget, learned = options.budget, learned_budgets(options)
     lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
              *([f"**Warning: {warning}.**", ""] if warning else []),
              f"Hand vertical velocity at T = {options.task.duration:g} s (m/s), every result replayed open loop "
              f"through the same engine. "
              f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "
-             f"Shooting: {budget.max_rollouts} rollouts per run, cold from the static pose; learned: "
-             + ", ".join(learned_budgets(options))
-             + f" (rollouts = training episodes); stochastic methods over {budget.seeds} seed(s). "
+             f"Shooting: {budget.max_rollouts} rollouts per run, cold from the static pose; "
+             + (f"learned: {', '.join(learned)} (rollouts = training episodes); " if learned else "")
+             + f"stochastic methods over {budget.seeds} seed(s). "
              f"Reused: taken from the reference cache or an earlier run, with the wall time it took then. "
              f"Whole comparison: {wall_s:.0f} s.", "",
              "| method | runs | objective median (min - max) | fraction of (b) | feasible | rollouts | wall s |",

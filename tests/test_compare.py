@@ -43,6 +43,7 @@ def test_table_has_every_method_and_its_seeds(compared):
         assert np.isclose(float(row["fraction_of_spline_reference"]), float(row["objective_median_mps"]) / reference)
     table = (out / "table.md").read_text()
     assert all(f"| {m} |" in table for m in METHODS) and "T = 0.2 s" in table
+    assert "learned:" not in table  # none in this comparison: no empty budget clause
 
 
 def test_no_method_beats_the_spline_reference_in_its_own_space(compared):
