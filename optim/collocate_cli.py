@@ -5,7 +5,10 @@ status, wall_s, success; with ``--derivatives both`` also every run under ``runs
 agreement) and, for trajectories, ``DIR/<model>.png`` (joint angle and torque against time, like
 the report's Figures 18 and 19).
 
-``arm28`` and ``arm26`` solve the toss reference (``optim.reference``: multiple shooting on the
+``arm28`` and ``arm26`` solve, with ``--scheme trapezoid`` or ``hermite-simpson``, the toss by
+collocation of MuJoCo's continuous dynamics and replay its excitations open loop
+(``optim.arm_collocation``: not a reference, it shows why the references are not made so);
+otherwise (``multiple-shooting``, the default) the toss reference (``optim.reference``: multiple shooting on the
 simulator, so the result replays open loop): (a) free excitations, or (b) with ``--spline`` the
 spline's knots. The reference comes from (and goes to) the cache under ``--cache`` (default
 ``runs/reference``); ``--recompute`` solves again. ``DIR`` gets the RunResult record plus the
@@ -27,6 +30,8 @@ import numpy as np
 from envs.plotting import pyplot
 
 SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson", "multiple-shooting")
+FEASIBLE_VIOLATION = 1e-6
+"""Largest violation of its own constraints (scaled defects, rad, m) of a successful arm collocation."""
 DERIVATIVE_CHOICES = ("analytic", "numeric", "both")
 
 
@@ -116,13 +121,15 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
         from envs.task import TossTask
         from optim.reference import ReferenceSettings, reference, write_reference_run
 
-        if args.scheme not in (None, "multiple-shooting"):
-            raise ValueError(f"{model}: --scheme {args.scheme} is not offered: a collocation solution of the arm "
-                             "does not replay open loop (issue 4); the reference uses multiple-shooting")
         if args.derivatives not in (None, "numeric"):
-            raise ValueError(f"{model}: only numeric derivatives (MuJoCo's transition derivatives) are offered")
+            raise ValueError(f"{model}: only numeric derivatives (MuJoCo's) are offered")
         task = TossTask(model=model, duration=2.0 if args.duration is None else args.duration)
         compiled = task.compile()
+        if args.scheme in ("trapezoid", "hermite-simpson"):
+            return _collocate_arm(model, compiled, args, out)
+        if args.scheme == "report":
+            raise ValueError(f"{model}: --scheme report is the pendulum's formulation; choose multiple-shooting "
+                             "(the reference, default), trapezoid or hermite-simpson")
         settings = ReferenceSettings(spline=args.spline)
         if args.nodes is not None:
             segments = args.nodes - 1
@@ -161,6 +168,29 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
     return run_arm
 
 
+def _collocate_arm(model: str, compiled, args: argparse.Namespace, out: Path) -> dict:
+    """``--scheme trapezoid|hermite-simpson`` on an arm: collocation of MuJoCo's continuous dynamics
+    (free excitations) and its open-loop replay (``optim.arm_collocation``); not a reference.
+    Success: IPOPT ended at a point that meets its own constraints (the limited-memory solve can
+    end there with a failed step computation), whatever the replay gives."""
+    from optim.arm_collocation import DEFAULT_NODES, collocate_toss
+
+    _reject(model, args, ("spline", "guesses", "extra_guesses", "recompute"))
+    nodes = DEFAULT_NODES if args.nodes is None else args.nodes
+    record = collocate_toss(compiled, out, nodes, args.scheme)
+    extra, replay = record["extra"], record["extra"]["replay"]
+    print(f"{record['method']} on {model}, {nodes} nodes: {extra['objective_collocation_mps']:.4f} m/s by its own "
+          f"defects ({extra['ipopt_status_name']}, {extra['iterations']} iterations, {record['wall_s']:.1f} s); "
+          f"replayed open loop {replay['objective_replayed_mps']:.4f} m/s (relative error {replay['relative_error']:.1e}, "
+          f"feasible {replay['feasible']}, joint angles off by up to {replay['max_angle_drift_rad']:.2f} rad)")
+    record.update(objective=extra["objective_collocation_mps"], cost=extra["cost"], peak_control=extra["peak_control"],
+                  iterations=extra["iterations"], ipopt_status=extra["ipopt_status"],
+                  ipopt_status_name=extra["ipopt_status_name"], success=extra["max_violation"] <= FEASIBLE_VIOLATION,
+                  plots=["collocation_vs_replay.png", "trajectory_joints.png", "trajectory_excitations.png",
+                         "trajectory_lengths.png"])
+    return record
+
+
 MODELS: dict[str, Callable[[argparse.Namespace, Path], dict]] = {
     "pendulum": _run_pendulum,
     "hs051": _run_hs051,
@@ -176,10 +206,11 @@ def register(subparsers) -> None:
     parser.add_argument("model", metavar="{" + ",".join(MODELS) + "}", help="what to solve")
     parser.add_argument("--duration", type=float, default=None, help="movement time T (s); default 1 (arm: 2)")
     parser.add_argument("--nodes", type=int, default=None,
-                        help="collocation nodes N; default 100 (arm: shooting nodes, default 51, one per 40 ms; "
-                             "the excitations change every 10 ms whatever N is)")
+                        help="collocation nodes N; default 100 (arm: shooting nodes, default 51, one per 40 ms, "
+                             "the excitations changing every 10 ms whatever N is; arm collocation: 201)")
     parser.add_argument("--scheme", choices=SCHEME_CHOICES, default=None,
-                        help="report: the report's three-point formulation (default; arm: multiple-shooting)")
+                        help="report: the report's three-point formulation (default; arm: multiple-shooting, the "
+                             "reference; trapezoid or hermite-simpson: collocation of MuJoCo's dynamics, replayed)")
     parser.add_argument("--derivatives", choices=DERIVATIVE_CHOICES, default=None,
                         help="analytic, numeric (MuJoCo), or both overlaid (default; arm: numeric)")
     parser.add_argument("--spline", action="store_true",

@@ -293,7 +293,7 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
 
 
 def test_command_rejects_bad_arm_options(tmp_path, capsys):
-    for extra in (["--scheme", "trapezoid"], ["--derivatives", "analytic"], ["--nodes", "7"],
+    for extra in (["--scheme", "report"], ["--scheme", "trapezoid", "--spline"], ["--derivatives", "analytic"], ["--nodes", "7"],
                   ["--guesses", "0"], ["--extra-guesses", "-1"]):
         assert predkin(["collocate", "arm28", *extra, "--out", str(tmp_path)]) == 2
         assert "error" in capsys.readouterr().err

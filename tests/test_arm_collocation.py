@@ -1,0 +1,91 @@
+"""Collocation of the arm's continuous MuJoCo dynamics (``optim.arm_collocation``) and
+``predkin collocate arm28 --scheme trapezoid|hermite-simpson``, on a 0.2-s toss."""
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from agents.cli import main as predkin
+from envs.task import TossTask
+from optim.arm_collocation import MujocoDynamics, interval_excitations, solve_toss
+from optim.collocation import Trajectory
+
+SHORT = TossTask(duration=0.2)
+
+
+@pytest.fixture(scope="module")
+def short_task():
+    return SHORT.compile()
+
+
+def test_dynamics_are_the_derivative_of_mujocos_step(short_task):
+    """xdot of a state is the limit of MuJoCo's Euler step from it: (step(x) - x) / h for the
+    velocities and activations, and qpos_dot = qvel (semi-implicit Euler moves qpos by h qvel')."""
+    m, d = short_task.model, mujoco.MjData(short_task.model)
+    dyn = MujocoDynamics(short_task)
+    rng = np.random.default_rng(0)
+    nq, nv = m.nq, m.nv
+    for _ in range(5):
+        mujoco.mj_setState(m, d, short_task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        d.qvel[:] = rng.uniform(-2, 2, nv)
+        d.act[:] = rng.uniform(0.05, 0.95, m.na)
+        u = rng.uniform(0, 1, short_task.n_muscles)
+        x = np.concatenate([d.qpos, d.qvel, d.act])
+        xdot = dyn.value(x[None], u[None])[0]
+        d.ctrl[: short_task.n_muscles] = u
+        mujoco.mj_step(m, d)
+        h = m.opt.timestep
+        assert np.allclose((d.qvel - x[nq: nq + nv]) / h, xdot[nq: nq + nv], rtol=1e-9, atol=1e-9)
+        assert np.allclose((d.act - x[nq + nv:]) / h, xdot[nq + nv:], rtol=1e-9, atol=1e-9)
+        assert np.allclose(xdot[:nq], x[nq: nq + nv])
+
+
+def test_interval_excitations_are_the_means_of_the_collocated_controls(short_task):
+    """A control linear in time: each interval plays its mean, the value at the interval's middle."""
+    times = np.linspace(0.0, 0.2, 7)  # points that do not fall on the 10-ms edges
+    controls = np.stack([0.1 + 2.0 * times, 0.9 - 3.0 * times], axis=1)
+    controls = np.hstack([controls, np.full((times.size, short_task.n_muscles - 2), 0.3)])
+    traj = Trajectory("t", times, np.zeros((times.size, 1)), controls, 0.0, 0.0, 0.0, 0, "", True, 0, 0.0,
+                      np.ones(times.size, bool))
+    played = interval_excitations(short_task, traj)
+    middles = (np.arange(short_task.n_controls) + 0.5) * short_task.task.control_dt
+    assert played.shape == (short_task.n_controls, short_task.n_muscles)
+    assert np.allclose(played[:, 0], 0.1 + 2.0 * middles) and np.allclose(played[:, 1], 0.9 - 3.0 * middles)
+    assert np.allclose(played[:, 2:], 0.3)
+
+
+@pytest.mark.parametrize("scheme", ["trapezoid", "hermite-simpson"])
+def test_short_toss_collocates_and_replays_close(short_task, scheme):
+    """Over 0.2 s the unstable arm drifts little: the replay of the collocated excitations is
+    feasible and near the collocation's own objective (over 2 s it is not: README)."""
+    traj, excitations = solve_toss(short_task, nodes=21, scheme=scheme)
+    assert traj.success and traj.max_violation < 1e-6
+    own = -traj.objective
+    assert own > 5.0  # a toss, not the start pose (the short reference (a) reaches 7.29 m/s)
+    assert np.all((traj.controls >= -1e-8) & (traj.controls <= 1 + 1e-8))
+    from optim.arm_collocation import replay
+    record = replay(short_task, excitations).metrics.record(0)
+    assert record["feasible"]
+    assert abs(record["objective_mps"] - own) / own < 0.05
+
+
+def test_command_writes_the_collocation_and_its_replay(tmp_path, capsys):
+    out = tmp_path / "trapezoid"
+    code = predkin(["collocate", "arm28", "--scheme", "trapezoid", "--duration", "0.2", "--nodes", "21",
+                    "--out", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "by its own defects" in printed and "replayed open loop" in printed
+    record = json.loads((out / "result.json").read_text())
+    extra = record["extra"]
+    assert record["method"] == "collocation/trapezoid" and extra["nodes"] == 21 and record["success"]
+    assert record["objective"] == extra["objective_collocation_mps"] == extra["replay"]["objective_method_mps"]
+    assert record["objective_mps"] == extra["replay"]["objective_replayed_mps"]
+    assert extra["replay"]["relative_error"] == pytest.approx(
+        abs(record["objective_mps"] - record["objective"]) / record["objective"])
+    for name in record["plots"]:
+        assert (out / name).stat().st_size > 10_000, name
+    assert (out / "trajectory.csv").exists() and (out / "config.json").exists()
