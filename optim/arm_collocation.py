@@ -17,18 +17,17 @@ mean of the collocated excitations over it (the trapezoid rule's own reading of 
 """
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from envs.plotting import pyplot
-from envs.rollout import RolloutEngine, state_slices
+from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction, Trajectory
 from optim.record import RunResult, write_config, write_run
-from optim.reference import REPLAY_TOL, Endpoint, ShootingScales
+from optim.reference import Endpoint, ShootingScales, angle_bounds, node_state_index, replay_summary, without_sensors
 
 DEFAULT_NODES = 201
 """One node per 10-ms control interval of the 2-s toss: coarser nodes cannot follow the 10-ms
@@ -42,8 +41,7 @@ class MujocoDynamics:
     def __init__(self, task: CompiledTask):
         if task.model.nq != task.model.nv:
             raise ValueError("collocation of the arm needs nq == nv (hinge and slide joints only)")
-        m = copy.deepcopy(task.model)  # without the sensors, which the dynamics never read
-        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
+        m = without_sensors(task.model)
         self.model, self.data, self.task = m, mujoco.MjData(m), task
         self.nq, self.nv, self.na, self.nm = m.nq, m.nv, m.na, task.n_muscles
         self.nx = self.nq + self.nv + self.na
@@ -66,12 +64,7 @@ def toss_problem(task: CompiledTask, scales: ShootingScales = ShootingScales()) 
     m, t = task.model, task.task
     dynamics = MujocoDynamics(task)
     nq, nv, na, nm = dynamics.nq, dynamics.nv, dynamics.na, dynamics.nm
-    q_lo, q_hi = np.full(nq, -np.inf), np.full(nq, np.inf)
-    for name in task.coordinates:
-        adr = m.joint(name).qposadr[0]
-        q_lo[adr], q_hi[adr] = task.ranges[name]
-    elbow = m.joint("r_elbow_flex").qposadr[0]
-    q_lo[elbow] = max(q_lo[elbow], t.hyperextension_limit)
+    q_lo, q_hi = angle_bounds(task)
     act_lo, act_hi = m.actuator_actrange[:nm].T
     lower = np.concatenate([q_lo, np.full(nv, -np.inf), act_lo])
     upper = np.concatenate([q_hi, np.full(nv, np.inf), act_hi])
@@ -80,8 +73,7 @@ def toss_problem(task: CompiledTask, scales: ShootingScales = ShootingScales()) 
     def hand(xT: np.ndarray) -> np.ndarray:
         return end.value(xT[: nq + nv])  # (x position, vertical velocity)
 
-    s = state_slices(m)
-    start = np.concatenate([task.initial_state[s[k]] for k in ("qpos", "qvel", "act")])
+    start = task.initial_state[node_state_index(m)]
     return OptimalControlProblem(
         n_states=dynamics.nx, n_controls=nm, duration=t.duration, dynamics=PointFunction(dynamics.value),
         endpoint_cost=EndpointFunction(lambda x0, xT: -hand(xT)[1:]),
@@ -135,15 +127,11 @@ def collocate_toss(task: CompiledTask, out, nodes: int = DEFAULT_NODES, scheme: 
     trajectory, excitations = solve_toss(task, nodes, scheme, max_iter)
     rollouts = replay(task, excitations)
     own = -trajectory.objective
-    replayed = rollouts.metrics.record(0)["objective_mps"]
-    error = abs(replayed - own) / max(abs(own), 1e-12)
     extra = {"scheme": scheme, "nodes": int(nodes), "objective_collocation_mps": own,
              "max_violation": trajectory.max_violation, "iterations": trajectory.n_iter,
              "ipopt_status": trajectory.status, "ipopt_status_name": trajectory.status_name,
-             "replay": {"objective_method_mps": own, "objective_replayed_mps": replayed, "relative_error": error,
-                        "within_tolerance": error <= REPLAY_TOL, "tolerance": REPLAY_TOL,
-                        "feasible": bool(rollouts.metrics.record(0)["feasible"]),
-                        "max_angle_drift_rad": _angle_drift(task, trajectory, rollouts)},
+             "replay": replay_summary(own, rollouts.metrics.record(0))
+             | {"max_angle_drift_rad": _angle_drift(task, trajectory, rollouts)},
              "peak_control": float(np.max(trajectory.controls)), "cost": trajectory.objective}
     result = RunResult.from_rollout(f"collocation/{scheme}", task, rollouts, seed=None, n_rollouts=1,
                                     wall_s=trajectory.wall_s, status=trajectory.status_name, extra=extra)

@@ -149,6 +149,39 @@ def _check_sharpness(value) -> None:
 
 
 # ---- the simulator over shooting segments ----------------------------------------------------
+def without_sensors(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``model`` that skips MuJoCo's sensors (9% of an Arm28 step), for dynamics that never read them."""
+    copied = copy.deepcopy(model)
+    copied.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
+    return copied
+
+
+def node_state_index(model: mujoco.MjModel) -> np.ndarray:
+    """Where (qpos, qvel, act), a node's state, lie in MuJoCo's full-physics state vector."""
+    s = state_slices(model)
+    return np.concatenate([np.arange(s[k].start, s[k].stop) for k in ("qpos", "qvel", "act")])
+
+
+def angle_bounds(task: CompiledTask, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of qpos: the coordinates' ranges narrowed by ``margin``, the elbow also above its
+    hyperextension limit + ``margin``; unbounded elsewhere."""
+    qadr = np.array([task.model.joint(c).qposadr[0] for c in task.coordinates])
+    lo, hi = np.full(task.model.nq, -np.inf), np.full(task.model.nq, np.inf)
+    lo[qadr] = [task.ranges[c][0] + margin for c in task.coordinates]
+    hi[qadr] = [task.ranges[c][1] - margin for c in task.coordinates]
+    elbow = qadr[task.coordinates.index("r_elbow_flex")]
+    lo[elbow] = max(lo[elbow], task.task.hyperextension_limit + margin)
+    return lo, hi
+
+
+def replay_summary(method_mps: float, record: dict) -> dict:
+    """result.json's ``replay``: a method's own objective against its open-loop replay's ``record``."""
+    replayed = record["objective_mps"]
+    error = np.inf if replayed is None else abs(replayed - method_mps) / max(abs(method_mps), 1e-12)
+    return {"objective_method_mps": method_mps, "objective_replayed_mps": replayed, "relative_error": error,
+            "within_tolerance": error <= REPLAY_TOL, "tolerance": REPLAY_TOL, "feasible": record["feasible"]}
+
+
 class Segments:
     """Batched simulation of shooting segments: L control intervals from given (qpos, qvel, act)."""
 
@@ -156,13 +189,12 @@ class Segments:
         if int(block) != block or block < 1 or task.n_controls % block:
             raise ValueError(f"block must be a whole divisor of the {task.n_controls} control intervals, got {block}")
         self.task, self.block = task, int(block)
-        self.model = copy.deepcopy(task.model)  # without the sensors, which the segments never read (9% of a step)
-        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
+        self.model = without_sensors(task.model)
         self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         s = state_slices(self.model)
-        self.state_index = np.concatenate([np.arange(s[k].start, s[k].stop) for k in ("qpos", "qvel", "act")])
+        self.state_index = node_state_index(self.model)
         self._qpos = np.arange(s["qpos"].start, s["qpos"].stop)
         self.nq, self.nv, self.na = self.model.nq, self.model.nv, self.model.na
         self.nx = self.state_index.size
@@ -535,12 +567,7 @@ class MultipleShooting:
     def bounds(self):
         """(lb, ub) of z and (cl, cu) of the constraints."""
         t, seg, mg = self.task, self.seg, self.margin
-        qadr = np.array([t.model.joint(c).qposadr[0] for c in t.coordinates])
-        q_lo, q_hi = np.full(seg.nq, -np.inf), np.full(seg.nq, np.inf)
-        q_lo[qadr] = [t.ranges[c][0] + mg for c in t.coordinates]
-        q_hi[qadr] = [t.ranges[c][1] - mg for c in t.coordinates]
-        elbow = qadr[t.coordinates.index("r_elbow_flex")]
-        q_lo[elbow] = max(q_lo[elbow], t.task.hyperextension_limit + mg)
+        q_lo, q_hi = angle_bounds(t, mg)
         # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
         # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
         # (800 on Arm28) that pull the solution: measured 2026-12-14, five guesses, 2 cores, with
@@ -1328,7 +1355,6 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
     with RolloutEngine(compiled) as engine:
         rollouts = engine.simulate(best["excitations"][None])
     steps_per_rollout = compiled.n_controls * compiled.n_substeps
-    replayed = rollouts.metrics.record(0)["objective_mps"]
     extra = {
         "reference": "b: spline knots" if settings.spline else "a: free excitations",
         "transcription": f"multiple shooting: {compiled.n_controls // settings.block} segments of "
@@ -1340,9 +1366,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         "iterations": best["iterations"], "ipopt_status": best["ipopt_status"],
         "ipopt_status_name": best["ipopt_status_name"], "best_guess": best["guess"],
         "best_iteration": best["best_iteration"], "stalled": best["stalled"],
-        "replay": {"objective_method_mps": best["method_objective_mps"], "objective_replayed_mps": replayed,
-                   "relative_error": _replay_error(best), "within_tolerance": _replay_error(best) <= REPLAY_TOL,
-                   "tolerance": REPLAY_TOL, "feasible": rollouts.metrics.record(0)["feasible"]},
+        "replay": replay_summary(best["method_objective_mps"], rollouts.metrics.record(0)),
         "max_defect": best["max_defect"],
         "spread": _spread([r["record"]["objective_mps"] if _rank(r)[0] else None for r in runs]),
         "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SCREEN_RANK_VIOLATION else None
@@ -1399,10 +1423,7 @@ def _confirmations(runs: list[dict], tol: float) -> int:
 
 
 def _replay_error(run: dict) -> float:
-    replayed = run["record"]["objective_mps"]
-    if replayed is None:
-        return np.inf
-    return abs(replayed - run["method_objective_mps"]) / max(abs(run["method_objective_mps"]), 1e-12)
+    return replay_summary(run["method_objective_mps"], run["record"])["relative_error"]
 
 
 def reference(task: TossTask | None = None, settings: ReferenceSettings | None = None,

@@ -10,7 +10,7 @@ import pytest
 
 from agents.cli import main as predkin
 from envs.task import TossTask
-from optim.arm_collocation import MujocoDynamics, interval_excitations, solve_toss
+from optim.arm_collocation import MujocoDynamics, interval_excitations, replay, solve_toss
 from optim.collocation import Trajectory
 
 SHORT = TossTask(duration=0.2)
@@ -66,7 +66,6 @@ def test_short_toss_collocates_and_replays_close(short_task, scheme):
     own = -traj.objective
     assert own > 5.0  # a toss, not the start pose (the short reference (a) reaches 7.29 m/s)
     assert np.all((traj.controls >= -1e-8) & (traj.controls <= 1 + 1e-8))
-    from optim.arm_collocation import replay
     record = replay(short_task, excitations).metrics.record(0)
     assert record["feasible"]
     assert abs(record["objective_mps"] - own) / own < 0.05
