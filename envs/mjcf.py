@@ -19,9 +19,13 @@ import mujoco
 import numpy as np
 
 from envs.models import ArmDefinition, WrapObject, get_definition, xyz_body_rotation_matrix
+from envs import path_tables, thelen
 from envs.muscle import MIN_ACTIVATION, thelen_to_mujoco
 
 INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
+MUSCLE_MODELS = ("thelen", "rigid")
+"""``thelen``: OpenSim's Thelen 2003 muscle with its compliant tendon, natively (``envs.thelen``);
+``rigid``: MuJoCo's own muscle with a rigid tendon and curves fitted to Thelen's (``envs.muscle``)."""
 LOAD_KINDS = ("none", "mass", "ball", "free_weight", "inertial", "constant_force", "spring", "damper")
 
 
@@ -88,11 +92,22 @@ class ModelOptions:
     timestep: float = 0.001
     integrator: str = "Euler"
     tausmooth: float = 0.05
+    muscle: str = "rigid"
+    """One of :data:`MUSCLE_MODELS`."""
+    fiber_mode: str | None = None
+    """Thelen fibre integration (``envs.thelen.MODES``); None: ``continuous`` under RK4, else ``implicit``."""
+    path_tables: bool = True
+    """Thelen muscles follow OpenSim's own tabulated paths where the model has them
+    (``envs.path_tables``: the deltoids of Arm28); False: MuJoCo's wrap stand-ins."""
 
     def __post_init__(self):
         get_definition(self.model)
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
+        if self.muscle not in MUSCLE_MODELS:
+            raise ValueError(f"unknown muscle model {self.muscle!r}; choose one of {MUSCLE_MODELS}")
+        if self.fiber_mode is not None and self.fiber_mode not in thelen.MODES:
+            raise ValueError(f"unknown fibre integration mode {self.fiber_mode!r}; choose one of {sorted(thelen.MODES)}")
         if not (np.isfinite(self.timestep) and 0 < self.timestep <= 0.01):
             raise ValueError(f"timestep must be in (0, 0.01] s, got {self.timestep}")
         if self.gravity is not None:
@@ -204,7 +219,8 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
             lines.append(f"{indent}</body>")
         return "\n".join(line for line in lines if line)
 
-    tendons, actuators, sensors = [], [], []
+    tendons, actuators, sensors, numerics = [], [], [], []
+    tables = used_path_tables(definition, options)
     for muscle in definition.muscles:
         path = [f'<site site="{muscle.name}_p1"/>']
         wraps_after: dict[int, list[str]] = {}
@@ -217,17 +233,26 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
         for i in range(2, len(muscle.path) + 1):
             path += wraps_after.get(i - 1, [])
             path.append(f'<site site="{muscle.name}_p{i}"/>')
-        mj = thelen_to_mujoco(muscle, options.tausmooth)
-        # The tendon's spring (beyond a dead band) is the stiff part of the passive force-length.
-        tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1" '
-                       f'stiffness="{mj.tendon_stiffness:.10g}" springlength="0 {mj.tendon_springlength:.10g}">'
-                       + "".join(path) + "</spatial>")
-        actuators.append(
-            f'<general name="{muscle.name}" tendon="{muscle.name}" dyntype="muscle" gaintype="muscle" '
-            f'biastype="muscle" dynprm="{_vec(mj.dynprm)}" gainprm="{_vec(mj.gainprm)}" '
-            f'biasprm="{_vec(mj.biasprm)}" lengthrange="{_vec(mj.lengthrange)}" ctrllimited="true" '
-            f'ctrlrange="0 1" actlimited="true" actrange="{MIN_ACTIVATION} 1"/>'
-        )
+        if options.muscle == "thelen":
+            # A tabulated muscle's tendon is drawn only: its actuator acts on the table's joint.
+            tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1">'
+                           + "".join(path) + "</spatial>")
+            table = tables.get(muscle.name)
+            if table is not None:
+                numerics.append(f'<numeric name="{muscle.name}_path" data="{_vec17(table.data())}"/>')
+            actuators.append(_thelen_actuator_xml(muscle, options, table, len(numerics) - 1 if table else -1))
+        else:
+            mj = thelen_to_mujoco(muscle, options.tausmooth)
+            # The tendon's spring (beyond a dead band) is the stiff part of the passive force-length.
+            tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1" '
+                           f'stiffness="{mj.tendon_stiffness:.10g}" springlength="0 {mj.tendon_springlength:.10g}">'
+                           + "".join(path) + "</spatial>")
+            actuators.append(
+                f'<general name="{muscle.name}" tendon="{muscle.name}" dyntype="muscle" gaintype="muscle" '
+                f'biastype="muscle" dynprm="{_vec(mj.dynprm)}" gainprm="{_vec(mj.gainprm)}" '
+                f'biasprm="{_vec(mj.biasprm)}" lengthrange="{_vec(mj.lengthrange)}" ctrllimited="true" '
+                f'ctrlrange="0 1" actlimited="true" actrange="{MIN_ACTIVATION} 1"/>'
+            )
         sensors.append(f'<tendonpos name="{muscle.name}_length" tendon="{muscle.name}"/>')
         sensors.append(f'<actuatorfrc name="{muscle.name}_force" actuator="{muscle.name}"/>')
     if load.is_device:
@@ -262,6 +287,9 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
 {chr(10).join(ground)}
 {body_xml("ground", "    ")}
   </worldbody>
+  <custom>
+    {chr(10).join("    " + n for n in numerics).strip()}
+  </custom>
   <tendon>
     {chr(10).join("    " + t for t in tendons).strip()}
   </tendon>
@@ -273,6 +301,26 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
   </sensor>
 </mujoco>
 """
+
+
+def used_path_tables(definition: ArmDefinition, options: ModelOptions) -> dict:
+    """Muscle name -> the :class:`envs.path_tables.PathTable` its actuator follows in this model."""
+    if options.muscle != "thelen" or not options.path_tables:
+        return {}
+    return path_tables.tables(definition.name)
+
+
+def _vec17(v) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def _thelen_actuator_xml(muscle, options: ModelOptions, table, numeric: int) -> str:
+    mode = options.fiber_mode or ("continuous" if options.integrator == "RK4" else "implicit")
+    dyn, gain, bias = thelen.actuator_params(muscle, options.tausmooth, mode, numeric)
+    transmission = f'joint="{table.coordinate}"' if table is not None else f'tendon="{muscle.name}"'
+    return (f'<general name="{muscle.name}" {transmission} dyntype="user" actdim="2" '
+            f'gaintype="fixed" biastype="user" dynprm="{_vec(dyn)}" gainprm="{_vec(gain)}" '
+            f'biasprm="{_vec(bias)}" ctrllimited="true" ctrlrange="0 1" actlimited="false"/>')
 
 
 def _load_body_xml(load: HandLoad, at, indent: str) -> list[str]:
@@ -314,6 +362,8 @@ def build_model(options: ModelOptions | None = None) -> mujoco.MjModel:
     quantities of the compiled model: ``dof_invweight0`` and the hand's start position)."""
     options = options or ModelOptions()
     definition = get_definition(options.model)
+    if options.muscle == "thelen":
+        thelen.install()
     first = mujoco.MjModel.from_xml_string(arm_mjcf(definition, options))
     solref = {}
     for name, stop in (options.stops or {}).items():

@@ -217,6 +217,8 @@ class OpenSimRun:
     tendon_force: np.ndarray  # N
     wall_s: float
     """Wall time of the integration alone (not model building, initialisation or sampling)."""
+    moment_arm: np.ndarray | None = None
+    """(K, n_muscles, n_coordinates) m, when sampled (``moment_arms=True``)."""
 
 
 def _step_function(times: np.ndarray, values: np.ndarray) -> "opensim.PiecewiseConstantFunction":
@@ -229,15 +231,16 @@ def _step_function(times: np.ndarray, values: np.ndarray) -> "opensim.PiecewiseC
 
 
 def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain: float | None = None,
-                             stops: bool = True, accuracy: float = 1e-6) -> OpenSimRun:
+                             stops: bool = True, accuracy: float = 1e-6, moment_arms: bool = False,
+                             samples_per_interval: int = 1) -> OpenSimRun:
     """Simulate the task's toss in OpenSim with ``excitation`` (n_controls x n_muscles, held).
 
     Same start as the MuJoCo engine: the task's pose at rest with its static-pose activations, the
     fibre lengths equilibrated (``Model.equilibrateMuscles``). Excitations are clipped to [0, 1] as
     the engine clips them. ``tendon_strain``: see :func:`build_opensim_model`. ``stops``: the task's
     joint stops as CoordinateLimitForces (same place, stiffness and damping). ``accuracy``: the
-    integrator's. Samples at the task's control times. A task with a hand load raises ValueError
-    (the OpenSim model has none).
+    integrator's. Samples at the task's control times, or ``samples_per_interval`` times per
+    control interval, with every muscle's moment arms when ``moment_arms``. A task with a hand load raises ValueError (the OpenSim model has none).
     """
     import opensim
 
@@ -250,14 +253,16 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
                          f"got {np.shape(excitation)}")
     if not accuracy > 0:
         raise ValueError(f"accuracy must be positive, got {accuracy}")
+    if int(samples_per_interval) != samples_per_interval or samples_per_interval < 1:
+        raise ValueError(f"samples_per_interval must be a positive integer, got {samples_per_interval}")
     model = build_opensim_model(task.definition, stops=task_stops(task) if stops else None,
                                 gravity=task.task.gravity, tendon_strain=tendon_strain)
     controller = opensim.PrescribedController()
     controller.setName("excitations")
-    times = task.control_times
     for k, name in enumerate(task.muscles):
         controller.addActuator(model.getMuscles().get(name))
-        controller.prescribeControlForActuator(name, _step_function(times[:-1], exc[:, k]))
+        controller.prescribeControlForActuator(name, _step_function(task.control_times[:-1], exc[:, k]))
+    times = np.arange(task.n_controls * int(samples_per_interval) + 1) * (task.task.control_dt / samples_per_interval)
     model.addController(controller)
     state = model.initSystem()
     coordinates = [model.getCoordinateSet().get(c) for c in task.coordinates]
@@ -272,6 +277,7 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
     shape = (len(times), len(muscles))
     out = {k: np.empty(shape) for k in ("activation", "muscle_length", "fiber_length", "tendon_force")}
     q, qdot = np.empty((len(times), len(coordinates))), np.empty((len(times), len(coordinates)))
+    arms = np.empty((len(times), len(muscles), len(coordinates))) if moment_arms else None
 
     def sample(i: int, s) -> None:
         model.realizeDynamics(s)
@@ -282,6 +288,8 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
             out["muscle_length"][i, k] = m.getLength(s)
             out["fiber_length"][i, k] = m.getFiberLength(s)
             out["tendon_force"][i, k] = m.getTendonForce(s)
+            if arms is not None:
+                arms[i, k] = [m.computeMomentArm(s, c) for c in coordinates]
 
     sample(0, state)
     manager = opensim.Manager(model)
@@ -295,4 +303,4 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
         s = manager.integrate(float(t))
         wall += time.perf_counter() - start
         sample(i, s)
-    return OpenSimRun(times=times.copy(), q=q, qdot=qdot, wall_s=wall, **out)
+    return OpenSimRun(times=times.copy(), q=q, qdot=qdot, wall_s=wall, moment_arm=arms, **out)

@@ -28,7 +28,9 @@ def render_frames(task: CompiledTask, rollouts: Rollouts, i: int = 0, width: int
         for k in range(0, len(rollouts.times), every):
             data.qpos[:] = rollouts.q[i, k]
             data.qvel[:] = rollouts.qdot[i, k]
-            data.act[: task.n_muscles] = rollouts.activation[i, k]
+            data.act[task.activation_index] = rollouts.activation[i, k]
+            if rollouts.fiber_length is not None:
+                data.act[task.fiber_index] = rollouts.fiber_length[i, k]
             mujoco.mj_forward(model, data)
             renderer.update_scene(data, camera="side")
             _add_trail(renderer.scene, rollouts.hand_pos[i, : k + 1 : every])

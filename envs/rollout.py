@@ -67,6 +67,8 @@ class Rollouts:
     q: np.ndarray
     qdot: np.ndarray
     activation: np.ndarray
+    fiber_length: np.ndarray | None
+    """Normalised fibre lengths (compliant muscles); None for the rigid-tendon model."""
     tendon_length: np.ndarray
     muscle_force: np.ndarray  # N, tension (actuator plus tendon spring)
     hand_pos: np.ndarray
@@ -147,17 +149,25 @@ class RolloutEngine:
         idx = np.arange(t.n_controls + 1) * t.n_substeps
         at = sens[:, idx]
         act_rows = np.concatenate([state0[:, None, s["act"]], state[:, idx[1:] - 1, s["act"]]], axis=1)
-        # Muscle tension: the actuator's force plus the tendon spring's (the stiff passive part).
         length = at[:, :, self._length_sensors]
-        spring = self._spring_k * np.maximum(0.0, length - self._spring_start)
+        activation = act_rows[:, :, t.activation_index]
+        if t.compliant:
+            # The compliant muscles' path lengths (tabulated paths from the joint angles) and tension.
+            q_rows = np.concatenate([state0[:, None, s["qpos"]], state[:, idx[1:] - 1, s["qpos"]]], axis=1)
+            length = t.muscle_lengths(q_rows, length)
+            fiber = act_rows[:, :, t.fiber_index]
+            force = t.tendon_forces(activation, fiber, length)
+        else:
+            # Muscle tension: the actuator's force plus the tendon spring's (the stiff passive part).
+            fiber = None
+            force = -at[:, :, self._force_sensors] + self._spring_k * np.maximum(0.0, length - self._spring_start)
         point = "hand" if t.task.objective_point == "hand" else "wrist"
         metrics = t.metrics(q_path, at[:, -1, self._sensor[f"{point}_pos"]],
                             at[:, -1, self._sensor[f"{point}_vel"]], failure)
         return Rollouts(
             times=t.control_times.copy(), excitation=exc,
             q=at[:, :, self._joint_sensors], qdot=at[:, :, self._joint_vel_sensors],
-            activation=act_rows[:, :, : t.n_muscles],
-            tendon_length=length, muscle_force=-at[:, :, self._force_sensors] + spring,
+            activation=activation, fiber_length=fiber, tendon_length=length, muscle_force=force,
             hand_pos=at[:, :, self._sensor["hand_pos"]], hand_vel=at[:, :, self._sensor["hand_vel"]],
             wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
             metrics=metrics)

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from envs.mjcf import LOAD_KINDS, HandLoad
+from envs.mjcf import LOAD_KINDS, MUSCLE_MODELS, HandLoad
 from envs.models import MODELS
 
 
@@ -20,6 +20,39 @@ def add_task_arguments(parser):
     parser.add_argument("--load-force", type=float, default=0.0, help="constant_force in N (downward)")
     parser.add_argument("--load-stiffness", type=float, default=0.0, help="spring stiffness in N/m (vertical)")
     parser.add_argument("--load-damping", type=float, default=0.0, help="damper coefficient in N s/m (vertical)")
+    add_muscle_argument(parser)
+    add_start_arguments(parser)
+
+
+def add_start_arguments(parser):
+    """The start state and the constraints' margins (TossTask's start_activation, stop_margin,
+    angle_margin, position_margin), in the units a user thinks in."""
+    parser.add_argument("--start-activation", type=float, default=None, metavar="A",
+                        help="every muscle's start activation, in [0.01, 1] (default: the static-pose activations)")
+    parser.add_argument("--stop-margin", type=float, default=None, metavar="DEG",
+                        help="how far outside each joint range its passive stop sits, deg (default 5)")
+    parser.add_argument("--angle-margin", type=float, default=0.0, metavar="DEG",
+                        help="safety margin of every angle constraint, deg (default 0)")
+    parser.add_argument("--position-margin", type=float, default=0.0, metavar="M",
+                        help="safety margin of the hand-anterior constraint, m (default 0)")
+
+
+def start_options(args) -> dict:
+    """TossTask keyword arguments from :func:`add_start_arguments`'s options."""
+    options = {"start_activation": args.start_activation, "angle_margin": float(np.radians(args.angle_margin)),
+               "position_margin": args.position_margin}
+    if args.stop_margin is not None:
+        options["stop_margin"] = float(np.radians(args.stop_margin))
+    return options
+
+
+def add_muscle_argument(parser):
+    from envs.task import TossTask
+
+    default = TossTask.muscle
+    parser.add_argument("--muscle", choices=MUSCLE_MODELS, default=default,
+                        help=f"muscle model: thelen (OpenSim's Thelen 2003, compliant tendon) or rigid "
+                             f"(MuJoCo's muscle, rigid tendon) (default {default})")
 
 
 def task_from_args(args):
@@ -28,7 +61,7 @@ def task_from_args(args):
     load = HandLoad(kind=args.load, mass=args.load_mass, radius=args.load_radius, force=args.load_force,
                     stiffness=args.load_stiffness, damping=args.load_damping)
     gravity = None if args.gravity is None else (0.0, -args.gravity, 0.0)
-    return TossTask(model=args.model, gravity=gravity, hand_load=load)
+    return TossTask(model=args.model, gravity=gravity, hand_load=load, muscle=args.muscle, **start_options(args))
 
 
 def register(subparsers):

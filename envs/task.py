@@ -29,7 +29,8 @@ from dataclasses import asdict, dataclass, field
 import mujoco
 import numpy as np
 
-from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model
+from envs import thelen
+from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model, used_path_tables
 from envs.models import ArmDefinition, get_definition
 from envs.muscle import MIN_ACTIVATION
 
@@ -69,8 +70,20 @@ class TossTask:
     """How far (rad) outside each range its stop sits."""
     start_pose: dict[str, float] | None = None
     """Coordinate name -> start angle (rad); None: the model's default pose."""
+    start_activation: float | None = None
+    """Every muscle's activation at the start (in [0.01, 1], as the report's runs started at 0.05);
+    None: the static-pose activations that hold the start pose."""
+    angle_margin: float = 0.0
+    """Safety margin (rad) by which every angle constraint is tightened: the path ranges narrow by
+    it and the hyperextension limit rises by it (the stops stay where the ranges place them)."""
+    position_margin: float = 0.0
+    """Safety margin (m) by which the hand must clear ``anterior_limit`` at T."""
     tausmooth: float = 0.05
     """Width of the smooth switch between activation and deactivation time constants."""
+    muscle: str = "rigid"
+    """Muscle model (``envs.mjcf.MUSCLE_MODELS``): ``thelen``, OpenSim's Thelen 2003 muscle with its
+    compliant tendon (a fibre-length state per muscle), or ``rigid``, MuJoCo's muscle with a rigid
+    tendon and fitted curves."""
 
     def compile(self) -> "CompiledTask":
         return CompiledTask(self)
@@ -134,23 +147,43 @@ class CompiledTask:
         self.coordinates = definition.coordinate_names
         self.muscles = definition.muscle_names
         joints = {j.name: j for j in definition.joints}
-        self.ranges = {name: tuple(map(float, (task.ranges or {}).get(name, joints[name].range)))
-                       for name in self.coordinates}
+        ranges = {name: tuple(map(float, (task.ranges or {}).get(name, joints[name].range)))
+                  for name in self.coordinates}
+        self.ranges = {name: (lo + task.angle_margin, hi - task.angle_margin) for name, (lo, hi) in ranges.items()}
+        """The path constraints' ranges, narrowed by ``angle_margin``."""
+        self.hyperextension_limit = task.hyperextension_limit + task.angle_margin
+        self.anterior_limit = task.anterior_limit + task.position_margin
+        for name, (lo, hi) in self.ranges.items():
+            if lo >= hi:
+                raise ValueError(f"angle_margin {task.angle_margin} rad closes the range of {name}")
         stops = None
         if task.joint_stops:
             stops = {}
-            for name, (lo, hi) in self.ranges.items():
+            for name, (lo, hi) in ranges.items():
                 stops[name] = JointStop(lo - task.stop_margin, hi + task.stop_margin,
                                         stiffness=222.0 * 180.0 / np.pi, damping=0.83 * 180.0 / np.pi)
         self.model_options = ModelOptions(
             model=task.model, gravity=task.gravity, hand_load=task.hand_load, stops=stops,
-            timestep=task.timestep, integrator=task.integrator, tausmooth=task.tausmooth)
+            timestep=task.timestep, integrator=task.integrator, tausmooth=task.tausmooth, muscle=task.muscle)
         self.model = build_model(self.model_options)
         self.n_substeps = int(round(task.control_dt / task.timestep))
         self.n_controls = int(round(task.duration / task.control_dt))
         self.n_muscles = len(self.muscles)
+        self.compliant = task.muscle == "thelen"
+        self.activation_index = np.asarray(self.model.actuator_actadr[: self.n_muscles], dtype=int)
+        """Where each muscle's activation lies in ``act`` (the muscle's first activation state)."""
+        self.fiber_index = self.activation_index + 1 if self.compliant else np.zeros(0, dtype=int)
+        """Where each muscle's normalised fibre length lies in ``act`` (compliant muscles only)."""
+        self.thelen_params = ([thelen.model_params(self.model, i) for i in range(self.n_muscles)]
+                              if self.compliant else [])
+        """Each compliant muscle's parameter row for ``envs.thelen``'s functions."""
+        tables = used_path_tables(definition, self.model_options)
+        self.path_tables = {i: tables[m] for i, m in enumerate(self.muscles) if m in tables}
+        """Muscle index -> the OpenSim path table its actuator follows (``envs.path_tables``)."""
+        self._table_qadr = {i: int(self.model.joint(t.coordinate).qposadr[0]) for i, t in self.path_tables.items()}
         self.start_pose = np.array([(task.start_pose or {}).get(n, joints[n].default) for n in self.coordinates])
-        self.initial_activation = self._static_activations()
+        self.initial_activation = (self._static_activations() if task.start_activation is None
+                                   else np.full(self.n_muscles, float(task.start_activation)))
         self.initial_state = self._initial_state()
         self.control_times = np.arange(self.n_controls + 1) * task.control_dt
         elbow = self.coordinates.index("r_elbow_flex")
@@ -162,7 +195,7 @@ class CompiledTask:
     def _validate(self):
         t = self.task
         for name in ("duration", "control_dt", "timestep", "stop_margin", "hyperextension_limit",
-                     "anterior_limit", "tausmooth"):
+                     "anterior_limit", "tausmooth", "angle_margin", "position_margin"):
             if not np.isfinite(getattr(t, name)):
                 raise ValueError(f"task {name} must be finite, got {getattr(t, name)}")
         if t.duration <= 0 or t.control_dt <= 0:
@@ -175,8 +208,12 @@ class CompiledTask:
             raise ValueError(f"duration {t.duration} must be a whole multiple of control_dt {t.control_dt}")
         if t.objective_point not in OBJECTIVE_POINTS:
             raise ValueError(f"unknown objective_point {t.objective_point!r}; choose one of {OBJECTIVE_POINTS}")
-        if t.stop_margin < 0:
-            raise ValueError("stop_margin must be >= 0")
+        for name in ("stop_margin", "angle_margin", "position_margin"):
+            if getattr(t, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(t, name)}")
+        if t.start_activation is not None and not (np.isfinite(t.start_activation)
+                                                   and MIN_ACTIVATION <= t.start_activation <= 1.0):
+            raise ValueError(f"start_activation must be in [{MIN_ACTIVATION}, 1], got {t.start_activation}")
         names = set(self.definition.coordinate_names)
         for label, mapping in (("ranges", t.ranges), ("start_pose", t.start_pose)):
             unknown = set(mapping or {}) - names
@@ -188,30 +225,82 @@ class CompiledTask:
                 raise ValueError(f"task range of {name} must be finite with lower < upper, got {bounds}")
 
     # -- start state ----------------------------------------------------------------------------
-    def static_pose_problem(self, pose: np.ndarray | None = None):
+    def muscle_lengths(self, qpos: np.ndarray, tendon_length: np.ndarray) -> np.ndarray:
+        """The muscles' path lengths (..., n_muscles): the model's tendon lengths (``tendon_length``,
+        the ``<muscle>_length`` sensors), with the tabulated paths' lengths from ``qpos`` (..., nq)."""
+        out = np.array(tendon_length, dtype=float, copy=True)
+        for i, table in self.path_tables.items():
+            out[..., i] = table.evaluate(qpos[..., self._table_qadr[i]])[0]
+        return out
+
+    def tendon_forces(self, activation: np.ndarray, fiber_length: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """Compliant muscles' tendon forces (N) from activations, normalised fibre lengths and path
+        lengths (arrays (..., n_muscles))."""
+        out = np.empty(np.broadcast(activation, fiber_length, length).shape)
+        for i, params in enumerate(self.thelen_params):
+            out[..., i] = thelen.fiber_state(params, activation[..., i], fiber_length[..., i], length[..., i])[0]
+        return out
+
+    def _tendon_forces_of(self, data: mujoco.MjData) -> np.ndarray:
+        lengths = self.muscle_lengths(data.qpos, data.ten_length[: self.n_muscles])
+        return self.tendon_forces(data.act[self.activation_index], data.act[self.fiber_index], lengths)
+
+    def set_muscles_at_rest(self, data: mujoco.MjData, activation: np.ndarray) -> None:
+        """Set the muscles' activations and, for compliant muscles, their fibre lengths at rest
+        (zero fibre velocity) at ``data.qpos``; then ``mj_forward``."""
+        data.act[self.activation_index] = activation
+        if self.compliant:
+            mujoco.mj_fwdPosition(self.model, data)
+            lengths = self.muscle_lengths(data.qpos, data.ten_length[: self.n_muscles])
+            for i, params in enumerate(self.thelen_params):
+                data.act[self.fiber_index[i]] = thelen.equilibrium_fiber_length(params, activation[i], lengths[i])
+        mujoco.mj_forward(self.model, data)
+
+    def static_pose_problem(self, pose: np.ndarray | None = None, about: np.ndarray | None = None):
         """The static-optimization data at a pose: muscle moment arms, force capacities, targets.
 
         At rest, ``G a + tau_passive = qfrc_bias - qfrc_passive``: ``G`` (nv x nu) is the joint
         torque per unit activation (tendon moment arm times the force-length gain at the pose),
         ``tau_passive`` the torque of the muscles' passive forces and of any device load. Returns
-        ``optim.static.StaticModel`` with D = G / capacity and Fmax = capacity.
+        ``optim.static.StaticModel`` with D = G / capacity and Fmax = capacity. A compliant muscle's
+        force is not linear in its activation (its tendon stretches): the problem is then its
+        linearisation about the activations ``about`` (default ``MIN_ACTIVATION``), a central
+        difference in each activation with the fibres at rest.
         """
         from optim.static import StaticModel
 
         model, data = self.model, mujoco.MjData(self.model)
         data.qpos[:] = self.start_pose if pose is None else pose
-        data.act[:] = 0.0
-        mujoco.mj_forward(model, data)
-        passive_force = data.actuator_force[: self.n_muscles].copy()
-        tau_passive = data.qfrc_actuator.copy()
-        required = data.qfrc_bias - data.qfrc_passive - tau_passive
-        capacity, torque_per_activation = np.empty(self.n_muscles), np.empty((model.nv, self.n_muscles))
-        for i in range(self.n_muscles):
+        if self.compliant:
+            base = np.full(self.n_muscles, MIN_ACTIVATION) if about is None else np.asarray(about, dtype=float)
+            step = 1e-6
+            self.set_muscles_at_rest(data, base)
+            torque0 = data.qfrc_actuator.copy()
+            capacity, torque_per_activation = np.empty(self.n_muscles), np.empty((model.nv, self.n_muscles))
+            for i in range(self.n_muscles):
+                columns = []
+                for sign in (1.0, -1.0):
+                    a = base.copy()
+                    a[i] += sign * step
+                    self.set_muscles_at_rest(data, a)
+                    columns.append((self._tendon_forces_of(data)[i], data.qfrc_actuator.copy()))
+                capacity[i] = (columns[0][0] - columns[1][0]) / (2 * step)
+                torque_per_activation[:, i] = (columns[0][1] - columns[1][1]) / (2 * step)
+            self.set_muscles_at_rest(data, base)
+            tau_passive = torque0 - torque_per_activation @ base
+        else:
             data.act[:] = 0.0
-            data.act[i] = 1.0
             mujoco.mj_forward(model, data)
-            capacity[i] = -(data.actuator_force[i] - passive_force[i])
-            torque_per_activation[:, i] = data.qfrc_actuator - tau_passive
+            passive_force = data.actuator_force[: self.n_muscles].copy()
+            tau_passive = data.qfrc_actuator.copy()
+            capacity, torque_per_activation = np.empty(self.n_muscles), np.empty((model.nv, self.n_muscles))
+            for i in range(self.n_muscles):
+                data.act[:] = 0.0
+                data.act[i] = 1.0
+                mujoco.mj_forward(model, data)
+                capacity[i] = -(data.actuator_force[i] - passive_force[i])
+                torque_per_activation[:, i] = data.qfrc_actuator - tau_passive
+        required = data.qfrc_bias - data.qfrc_passive - tau_passive
         if np.any(capacity <= 0):
             weak = [m for m, c in zip(self.muscles, capacity) if c <= 0]
             raise ValueError(f"muscles {weak} produce no active force at the start pose")
@@ -219,11 +308,27 @@ class CompiledTask:
             name=f"{self.task.model} static pose", muscle_names=self.muscles, dof_names=self.coordinates,
             moment_arms=torque_per_activation / capacity, max_forces=capacity, targets=required)
 
+    STATIC_ITERATIONS = 30
+    """Linearisations of a compliant model's static problem before it counts as unsolved."""
+
     def _static_activations(self) -> np.ndarray:
+        a = self._static_solve(None)
+        if self.compliant:
+            # Newton on the nonlinear torque balance: re-solve about the last answer until it stays.
+            for _ in range(self.STATIC_ITERATIONS):
+                previous, a = a, self._static_solve(a)
+                if np.max(np.abs(a - previous)) < 1e-8:
+                    break
+            else:
+                raise ValueError("the muscles cannot hold the start pose statically (the compliant static "
+                                 f"problem did not settle in {self.STATIC_ITERATIONS} linearisations)")
+        return a
+
+    def _static_solve(self, about: np.ndarray | None) -> np.ndarray:
         from optim.static import solve_static
 
         try:
-            problem = self.static_pose_problem()
+            problem = self.static_pose_problem(about=about)
             result = solve_static(problem, criterion="activation", p=2.0,
                                   lower=np.full(self.n_muscles, MIN_ACTIVATION), upper=np.ones(self.n_muscles))
         except ValueError as err:
@@ -244,7 +349,7 @@ class CompiledTask:
         data = mujoco.MjData(self.model)
         data.qpos[:] = self.start_pose
         data.qvel[:] = 0.0
-        data.act[: self.n_muscles] = self.initial_activation
+        self.set_muscles_at_rest(data, self.initial_activation)
         state = np.empty(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
         mujoco.mj_getState(self.model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         return state
@@ -266,8 +371,8 @@ class CompiledTask:
         failure = list(failure) if failure is not None else [None] * batch
         failed = np.array([f is not None for f in failure])
         cons = {
-            "hand_anterior": point_pos_T[:, 0] - self.task.anterior_limit,
-            "elbow_hyperextension": q_path[:, :, self._elbow].min(axis=1) - self.task.hyperextension_limit,
+            "hand_anterior": point_pos_T[:, 0] - self.anterior_limit,
+            "elbow_hyperextension": q_path[:, :, self._elbow].min(axis=1) - self.hyperextension_limit,
         }
         qmin, qmax = q_path.min(axis=1), q_path.max(axis=1)
         for j, name in enumerate(self.coordinates):

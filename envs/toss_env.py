@@ -12,6 +12,7 @@ ValueError.
 | 0 .. nq-1 | joint angles r_shoulder_elev, r_elbow_flex | rad |
 | nq .. 2nq-1 | joint velocities | rad/s |
 | next n | muscle activations | - |
+| next n_f | normalised fibre lengths l_fibre / l_opt (compliant ``thelen`` muscles: n_f = n; rigid: 0) | - |
 | next 1 | time remaining T - t | s |
 | next 3 | hand position (forearm-hand mass centre), ground frame, y up | m |
 | next 3 | hand velocity | m/s |
@@ -115,7 +116,7 @@ class ArmTossEnv(gym.Env):
         t = self.task
         nq, n = self.model.nq, t.n_muscles
         self.action_space = gym.spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2 * nq + n + 7,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2 * nq + n + len(t.fiber_index) + 7,), dtype=np.float32)
         self._slices = state_slices(self.model)
         self._point = self.model.site("hand" if t.task.objective_point == "hand" else "wrist").id
         self._hand = self.model.site("hand").id
@@ -129,6 +130,7 @@ class ArmTossEnv(gym.Env):
         mujoco.mj_setState(self.model, d, t.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         if self.reset_noise_scale > 0:
             d.qpos[:] += self.np_random.uniform(-self.reset_noise_scale, self.reset_noise_scale, self.model.nq)
+            t.set_muscles_at_rest(d, t.initial_activation)  # compliant fibres at rest in the moved pose
         mujoco.mj_forward(self.model, d)
         self._step, self._failure = 0, None
         self._q_path[0, 0] = d.qpos
@@ -190,7 +192,7 @@ class ArmTossEnv(gym.Env):
         vel = np.empty(6)
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._hand, vel, 0)
         remaining = t.task.duration - self._step * t.task.control_dt
-        return np.concatenate([d.qpos, d.qvel, d.act[: t.n_muscles], [remaining],
+        return np.concatenate([d.qpos, d.qvel, d.act[t.activation_index], d.act[t.fiber_index], [remaining],
                                d.site_xpos[self._hand], vel[3:]]).astype(np.float32)
 
     def _metrics(self):

@@ -2,11 +2,12 @@
 
 A simulated toss is written as
 - ``<name>.csv``: time, joint angles (rad) and velocities, excitations, activations, tendon
-  lengths (m), muscle forces (N), hand and wrist position and velocity;
+  lengths (m), muscle forces (N), normalised fibre lengths (compliant muscles), hand and wrist
+  position and velocity;
 - ``<name>.mot``: OpenSim motion, joint angles in degrees with OpenSim's coordinate names;
 - ``<name>_controls.sto`` (excitations, OpenSim's controls format) and ``<name>_states.sto``
-  (activations, ``/forceset/<muscle>/activation``, and coordinate values and speeds in OpenSim 4's
-  state names), so that a biomechanist can replay it in the OpenSim GUI against the report's model;
+  (activations, ``/forceset/<muscle>/activation``, compliant fibre lengths in m,
+  ``/forceset/<muscle>/fiber_length``, and coordinate values and speeds in OpenSim 4's state names), so that a biomechanist can replay it in the OpenSim GUI against the report's model;
 - PNG plots: joint angles and velocities, excitations and activations, muscle lengths.
 
 Excitations are also read back from CSV (``time`` plus one column per muscle, OpenSim names) or
@@ -38,6 +39,9 @@ def trajectory_table(task: CompiledTask, rollouts: Rollouts, i: int = 0) -> tupl
     for k, m in enumerate(task.muscles):
         cols += [f"{m}_excitation", f"{m}_activation", f"{m}_length", f"{m}_force"]
         data += [exc[:, k], rollouts.activation[i, :, k], rollouts.tendon_length[i, :, k], rollouts.muscle_force[i, :, k]]
+        if rollouts.fiber_length is not None:
+            cols.append(f"{m}_norm_fiber_length")
+            data.append(rollouts.fiber_length[i, :, k])
     for point in ("hand", "wrist"):
         pos, vel = getattr(rollouts, f"{point}_pos")[i], getattr(rollouts, f"{point}_vel")[i]
         for a, axis in enumerate("xyz"):
@@ -76,8 +80,12 @@ def write_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str 
     state_cols += [f"/forceset/{m}/activation" for m in task.muscles]
     coords = np.column_stack([x for j in range(len(task.coordinates))
                               for x in (rollouts.q[i, :, j], rollouts.qdot[i, :, j])])
-    _write_opensim_table(paths["states"], "states", state_cols,
-                         np.column_stack([t, coords, rollouts.activation[i]]), in_degrees=False)
+    states = [t, coords, rollouts.activation[i]]
+    if rollouts.fiber_length is not None:  # OpenSim's fibre state is in metres
+        state_cols += [f"/forceset/{m}/fiber_length" for m in task.muscles]
+        lopt = np.array([task.definition.muscle(m).optimal_fiber_length for m in task.muscles])
+        states.append(rollouts.fiber_length[i] * lopt)
+    _write_opensim_table(paths["states"], "states", state_cols, np.column_stack(states), in_degrees=False)
     if plots:
         paths.update(plot_trajectory(task, rollouts, out, name, i))
     return paths

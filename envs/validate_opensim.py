@@ -27,8 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import thelen
 from envs.models import MODELS
+from envs.muscle import thelen_active_force_length, thelen_passive_force_length
 from envs.plotting import pyplot
+from envs.simulate_cli import add_muscle_argument, add_start_arguments, start_options
 
 DEFAULT_CASES = ("static", "const:0.05", "const:0.2", "const:0.5", "ramp:0.3", "ramp:0.8",
                  "random:0", "random:1", "random:2")
@@ -96,6 +99,11 @@ class CaseResult:
     final_q_deg_opensim: dict
     opensim_wall_s: float
     mujoco_wall_s: float
+    force_rms_pct: dict | None = None
+    """Per muscle: MuJoCo's tendon force at OpenSim's own states against OpenSim's, RMS error in %
+    of OpenSim's RMS force (compliant muscle model only; :func:`forces_along`)."""
+    torque_rms_pct: dict | None = None
+    """Per coordinate: the net muscle torque likewise, in % of OpenSim's RMS net muscle torque."""
 
     @property
     def within_goal(self) -> bool:
@@ -119,7 +127,12 @@ def compare_case(task, engine, case: Case, *, tendon_strain: float | None = None
     exc = case.excitations(task)
     mj = engine.simulate(exc[None])
     mujoco_wall = _best_time(lambda: engine.simulate(exc[None]), timing_repeats)
-    os_run = forward_simulate_opensim(task, exc, tendon_strain=tendon_strain, accuracy=accuracy)
+    if task.compliant:  # sampled at the physics steps for forces_along, then at the control times
+        fine = forward_simulate_opensim(task, exc, tendon_strain=tendon_strain, accuracy=accuracy,
+                                        moment_arms=True, samples_per_interval=task.n_substeps)
+        forces, os_run = forces_along(task, fine), _at_control_times(fine, task.n_substeps)
+    else:
+        forces, os_run = {}, forward_simulate_opensim(task, exc, tendon_strain=tendon_strain, accuracy=accuracy)
     dq = np.degrees(mj.q[0] - os_run.q)
     dv = np.degrees(mj.qdot[0] - os_run.qdot)
     dl = 1e3 * (mj.tendon_length[0] - os_run.muscle_length)
@@ -131,14 +144,51 @@ def compare_case(task, engine, case: Case, *, tendon_strain: float | None = None
         rms_length_mm=per(_rms(dl), muscles),
         final_q_deg_mujoco=per(np.degrees(mj.q[0, -1]), coords),
         final_q_deg_opensim=per(np.degrees(os_run.q[-1]), coords),
-        opensim_wall_s=os_run.wall_s, mujoco_wall_s=mujoco_wall)
+        opensim_wall_s=os_run.wall_s, mujoco_wall_s=mujoco_wall, **forces)
     return result, mj, os_run
+
+
+def _at_control_times(run, every: int):
+    from dataclasses import replace
+
+    return replace(run, **{f: getattr(run, f)[::every] for f in ("times", "q", "qdot", "activation", "muscle_length",
+                                                                 "fiber_length", "tendon_force", "moment_arm")})
+
+
+def forces_along(task, os_run) -> dict:
+    """MuJoCo's muscles along OpenSim's motion: an OpenSim run sampled at MuJoCo's physics steps
+    prescribes the joint angles, hence each muscle's MuJoCo path, and the activations, along which
+    the muscle's own fibre state is integrated as the actuator integrates it, from OpenSim's start;
+    its tendon forces and net muscle torques (MuJoCo moment arms times force) are compared with
+    OpenSim's (tendon force times ``computeMomentArm``). Errors in % of OpenSim's RMS, per muscle
+    and per coordinate. The muscle equations are OpenSim's own, so the difference is the path
+    geometry's and the fibre integration's."""
+    h = task.model.opt.timestep
+    if not np.allclose(np.diff(os_run.times), h):
+        raise ValueError("forces_along needs an OpenSim run sampled at the model's physics steps")
+    lengths, arms = _mujoco_lengths_and_moment_arms(task, os_run.q)
+    lopt = np.array([task.definition.muscle(n).optimal_fiber_length for n in task.muscles])
+    force = np.empty_like(os_run.tendon_force)
+    for i in range(task.n_muscles):
+        params = task.thelen_params[i]
+        a = os_run.activation[:, i]
+        y = thelen.replay_fiber(params, a, lengths[:, i], h, os_run.fiber_length[0, i] / lopt[i])
+        force[:, i] = thelen.fiber_state(params, a, y, lengths[:, i])[0]
+    torque = np.einsum("km,kmc->kc", force, arms)
+    torque_os = np.einsum("km,kmc->kc", os_run.tendon_force, os_run.moment_arm)
+
+    def pct(a, b):
+        return 100.0 * _rms(a - b) / np.maximum(_rms(b), 1e-12)
+
+    return {"force_rms_pct": per(pct(force, os_run.tendon_force), task.muscles),
+            "torque_rms_pct": per(pct(torque, torque_os), task.coordinates)}
 
 
 # -- static checks ------------------------------------------------------------------------------
 
 def _mujoco_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tendon lengths (P, n_muscles) and moment arms -dl/dq (P, n_muscles, nv) at ``poses``."""
+    """Muscle path lengths (P, n_muscles) and moment arms (P, n_muscles, nv) at ``poses``: -dl/dq of
+    each tendon, or a tabulated path's own (``envs.path_tables``)."""
     import mujoco
 
     m, d = task.model, mujoco.MjData(task.model)
@@ -152,6 +202,12 @@ def _mujoco_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray
         mujoco.mju_sparse2dense(jac, d.ten_J, m.ten_J_rownnz, m.ten_J_rowadr, m.ten_J_colind)
         lengths[p] = d.ten_length[index]
         arms[p] = -jac[index]
+    # Tabulated paths: the tables' lengths and moment arms (their tendons are drawn only).
+    lengths = task.muscle_lengths(poses, lengths)
+    for i, table in task.path_tables.items():
+        dof = m.joint(table.coordinate).dofadr[0]
+        arms[:, i, :] = 0.0
+        arms[:, i, dof] = -table.evaluate(poses[:, m.joint(table.coordinate).qposadr[0]])[1]
     return lengths, arms
 
 
@@ -206,8 +262,8 @@ def path_check(task, n_grid: int = 25) -> dict:
 def force_length_check(task) -> dict:
     """Each muscle's state at the static pose with the static activations, MuJoCo vs OpenSim.
 
-    MuJoCo: normalised length ``(l - l_slack) / l_opt`` (rigid tendon), its active and passive
-    curves, force. OpenSim: the equilibrated compliant-tendon fibre (normalised length, Thelen's
+    MuJoCo: normalised fibre length (the compliant muscle's state; rigid: ``(l - l_slack) / l_opt``),
+    its active and passive curves, force. OpenSim: the equilibrated compliant-tendon fibre (normalised length, Thelen's
     multipliers, tendon force). Net muscle torques are compared with the gravity torques.
     """
     import mujoco
@@ -216,8 +272,7 @@ def force_length_check(task) -> dict:
 
     m, d = task.model, mujoco.MjData(task.model)
     d.qpos[:] = task.start_pose
-    d.act[: task.n_muscles] = task.initial_activation
-    mujoco.mj_forward(m, d)
+    task.set_muscles_at_rest(d, task.initial_activation)
     model = build_opensim_model(task.definition)
     state = model.initSystem()
     for name, q in zip(task.coordinates, task.start_pose):
@@ -234,16 +289,20 @@ def force_length_check(task) -> dict:
         actuator = m.actuator(name)
         gain, bias = actuator.gainprm, actuator.biasprm
         length = d.actuator_length[actuator.id]
-        lr = m.actuator_lengthrange[actuator.id]
         force_mj = -float(d.actuator_force[actuator.id])
-        acc0 = m.actuator_acc0[actuator.id]
-        passive_mj = -mujoco.mju_muscleBias(length, lr, acc0, bias[:9]) / gain[2]
-        active_mj = -mujoco.mju_muscleGain(length, 0.0, lr, acc0, gain[:9]) / gain[2]
+        if task.compliant:
+            norm_length = float(d.act[task.fiber_index[k]])
+            active_mj, passive_mj = thelen_active_force_length(norm_length), thelen_passive_force_length(norm_length)
+        else:
+            lr, acc0 = m.actuator_lengthrange[actuator.id], m.actuator_acc0[actuator.id]
+            norm_length = float((length - spec.tendon_slack_length) / spec.optimal_fiber_length)
+            passive_mj = -mujoco.mju_muscleBias(length, lr, acc0, bias[:9]) / gain[2]
+            active_mj = -mujoco.mju_muscleGain(length, 0.0, lr, acc0, gain[:9]) / gain[2]
         force_os = muscle.getTendonForce(state)
         tau_os += force_os * np.array([muscle.computeMomentArm(state, c) for c in coordinates])
         rows[name] = {
             "activation": float(task.initial_activation[k]),
-            "norm_length_mujoco": float((length - spec.tendon_slack_length) / spec.optimal_fiber_length),
+            "norm_length_mujoco": norm_length,
             "norm_fiber_length_opensim": float(muscle.getNormalizedFiberLength(state)),
             "active_fl_mujoco": float(active_mj), "active_fl_opensim": float(muscle.getActiveForceLengthMultiplier(state)),
             "passive_fl_mujoco": float(passive_mj), "passive_fl_opensim": float(muscle.getPassiveForceMultiplier(state)),
@@ -319,6 +378,8 @@ def register(subparsers):
     p.add_argument("--accuracy", type=float, default=1e-6, help="OpenSim integrator accuracy (default 1e-6)")
     p.add_argument("--tendon-strain", type=float, default=None,
                    help="diagnostic: every OpenSim muscle's FmaxTendonStrain (default: the model's 0.033)")
+    add_muscle_argument(p)
+    add_start_arguments(p)
     p.add_argument("--grid", type=int, default=25, help="values per coordinate in the static path check (default 25)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--out", default="runs/validate_opensim", help="output folder (default runs/validate_opensim)")
@@ -360,7 +421,7 @@ def run(args) -> int:
     models = sorted(MODELS) if args.model == "all" else [args.model]
     results, static = [], {}
     for name in models:
-        task = TossTask(model=name).compile()
+        task = TossTask(model=name, muscle=args.muscle, **start_options(args)).compile()
         engine = RolloutEngine(task, nthread=1)
         static[name] = {"paths": path_check(task, args.grid), "static_pose": force_length_check(task)}
         for case in cases:
@@ -370,7 +431,10 @@ def run(args) -> int:
             if not args.no_plots:
                 plot_case(task, case.name, mj, os_run, out)
             worst = ", ".join(f"{c} {v:.2f}" for c, v in result.rms_deg.items())
-            print(f"{name:6s} {case.name:12s} RMS joint-angle error (deg): {worst}; "
+            forces = "" if result.force_rms_pct is None else (
+                f"; force error max {max(result.force_rms_pct.values()):.2f} %, torque "
+                + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct.values()) + " %")
+            print(f"{name:6s} {case.name:12s} RMS joint-angle error (deg): {worst}{forces}; "
                   f"OpenSim {result.opensim_wall_s:.2f} s, MuJoCo {1e3 * result.mujoco_wall_s:.1f} ms")
         engine.close()
     rows = _summary_rows(results)
@@ -381,7 +445,8 @@ def run(args) -> int:
     write_json(out / "summary.json", {
         "goal_rms_deg": GOAL_RMS_DEG, "all_within_goal": all(r.within_goal for r in results),
         "settings": {"opensim_accuracy": args.accuracy, "opensim_integrator": "RungeKuttaMerson",
-                     "tendon_strain": args.tendon_strain, "mujoco": "the task's defaults (Euler, 1 ms, 10-ms hold)"},
+                     "tendon_strain": args.tendon_strain, "muscle": args.muscle,
+                     "mujoco": "the task's defaults (Euler, 1 ms, 10-ms hold)"},
         "cases": [asdict(r) | {"within_goal": r.within_goal} for r in results],
         "static": static, "versions": machine_info() | {"opensim": opensim.__version__},
     })

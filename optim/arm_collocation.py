@@ -10,7 +10,7 @@ States x = (qpos, qvel, act) of the task's model, controls u = the muscles' exci
 nodes over the toss. xdot = (qvel, qacc, act_dot) from ``mj_forward`` (joint stops and muscles
 as the engine has them), its Jacobian by forward differences batched over the points
 (``optim.collocation.row_jacobian``). Bounds: the coordinates' ranges (elbow above its
-hyperextension limit), activations within MuJoCo's activation range, excitations in [0, 1];
+hyperextension limit), activations in [0.01, 1] (compliant fibre lengths free), excitations in [0, 1];
 the start is the task's static pose; the hand in front of the torso at T; maximise the
 objective point's vertical velocity at T. The replay holds, on each 10-ms control interval, the
 mean of the collocated excitations over it (the trapezoid rule's own reading of the interval).
@@ -22,6 +22,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from envs import thelen
+from envs.muscle import MIN_ACTIVATION
 from envs.plotting import pyplot
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
@@ -42,6 +44,8 @@ class MujocoDynamics:
         if task.model.nq != task.model.nv:
             raise ValueError("collocation of the arm needs nq == nv (hinge and slide joints only)")
         m = without_sensors(task.model)
+        # Compliant muscles give their fibres' continuous rates, not the engine's implicit steps.
+        m.actuator_dynprm[thelen.is_thelen(m), thelen.MODE_SLOT] = thelen.MODES["continuous"]
         self.model, self.data, self.task = m, mujoco.MjData(m), task
         self.nq, self.nv, self.na, self.nm = m.nq, m.nv, m.na, task.n_muscles
         self.nx = self.nq + self.nv + self.na
@@ -65,7 +69,8 @@ def toss_problem(task: CompiledTask, scales: ShootingScales = ShootingScales()) 
     dynamics = MujocoDynamics(task)
     nq, nv, na, nm = dynamics.nq, dynamics.nv, dynamics.na, dynamics.nm
     q_lo, q_hi = angle_bounds(task)
-    act_lo, act_hi = m.actuator_actrange[:nm].T
+    act_lo, act_hi = np.full(na, -np.inf), np.full(na, np.inf)
+    act_lo[task.activation_index], act_hi[task.activation_index] = MIN_ACTIVATION, 1.0
     lower = np.concatenate([q_lo, np.full(nv, -np.inf), act_lo])
     upper = np.concatenate([q_hi, np.full(nv, np.inf), act_hi])
     end = Endpoint(task)
@@ -78,7 +83,7 @@ def toss_problem(task: CompiledTask, scales: ShootingScales = ShootingScales()) 
         n_states=dynamics.nx, n_controls=nm, duration=t.duration, dynamics=PointFunction(dynamics.value),
         endpoint_cost=EndpointFunction(lambda x0, xT: -hand(xT)[1:]),
         endpoint_constraints=EndpointFunction(lambda x0, xT: hand(xT)[:1]),
-        endpoint_bounds=(t.anterior_limit, np.inf),
+        endpoint_bounds=(task.anterior_limit, np.inf),
         state_bounds=(lower, upper), control_bounds=(0.0, 1.0), initial_state=start,
         state_scale=np.concatenate([np.full(nq, scales.qpos), np.full(nv, scales.qvel), np.full(na, scales.act)]),
         control_scale=scales.control, objective_scale=scales.objective,

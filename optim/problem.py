@@ -183,7 +183,7 @@ class ShootingProblem:
         self._point_vel = self._sensor(f"{point}_vel")
         lower = np.array([task.ranges[c][0] for c in task.coordinates])
         lower[task.coordinates.index("r_elbow_flex")] = max(lower[task.coordinates.index("r_elbow_flex")],
-                                                            task.task.hyperextension_limit)
+                                                            task.hyperextension_limit)
         self._lower = lower
         self._upper = np.array([task.ranges[c][1] for c in task.coordinates])
         self.constraint_names = self._row_names()
@@ -313,7 +313,7 @@ class ShootingProblem:
     def _rows(self, q_path: np.ndarray, hand_x: np.ndarray) -> np.ndarray:
         """(B, m) constraint rows from the path (B, steps + 1, nq) and the hand's x at T."""
         o, batch = self.options, q_path.shape[0]
-        hand = (hand_x - self.task.task.anterior_limit) / o.position_scale
+        hand = (hand_x - self.task.anterior_limit) / o.position_scale
         if o.constraints == "sampled":
             per_interval = q_path[:, 1:].reshape(batch, self.task.n_controls, self.task.n_substeps, -1)
             low = per_interval.min(axis=2) - self._lower  # (B, N, nq)

@@ -170,7 +170,7 @@ def angle_bounds(task: CompiledTask, margin: float = 0.0) -> tuple[np.ndarray, n
     lo[qadr] = [task.ranges[c][0] + margin for c in task.coordinates]
     hi[qadr] = [task.ranges[c][1] - margin for c in task.coordinates]
     elbow = qadr[task.coordinates.index("r_elbow_flex")]
-    lo[elbow] = max(lo[elbow], task.task.hyperextension_limit + margin)
+    lo[elbow] = max(lo[elbow], task.hyperextension_limit + margin)
     return lo, hi
 
 
@@ -590,7 +590,7 @@ class MultipleShooting:
         path_hi[:nodes, 2 * nq:] = np.tile(node_hi[0, :nq], self.n_sub)
         lb = np.concatenate([node_lo.ravel(), c_lo])
         ub = np.concatenate([node_hi.ravel(), c_hi])
-        cl = np.concatenate([np.zeros(self.n_def), path_lo[self._path_keep], [t.task.anterior_limit + mg]])
+        cl = np.concatenate([np.zeros(self.n_def), path_lo[self._path_keep], [t.anterior_limit + mg]])
         cu = np.concatenate([np.zeros(self.n_def), path_hi[self._path_keep], [np.inf]])
         return lb / self.scale, ub / self.scale, cl, cu
 

@@ -1,0 +1,143 @@
+"""The native Thelen 2003 muscle (envs/native/thelen.c through envs.thelen).
+
+Expected values come from OpenSim 4.6's own Thelen2003Muscle (the same equations, evaluated by
+OpenSim at the same states), from central differences of the library's own functions, and from a
+ten-times finer physics step of the same model.
+"""
+import ctypes
+
+import mujoco
+import numpy as np
+import opensim
+import pytest
+
+from envs import thelen
+from envs.bench import smooth_random_excitations
+from envs.models import ARM26, ARM28
+from envs.opensim_model import build_opensim_model
+from envs.rollout import RolloutEngine
+from envs.task import TossTask
+
+
+@pytest.fixture(scope="module")
+def arm28_thelen():
+    return TossTask(model="arm28", muscle="thelen").compile()
+
+
+@pytest.mark.opensim
+@pytest.mark.parametrize("definition", [ARM28, ARM26], ids=["arm28", "arm26"])
+def test_tendon_force_and_fibre_velocity_are_opensims(definition):
+    """At random states (pose, activation, fibre length), OpenSim's tendon force and fibre velocity
+    and the library's agree to round-off (measured: 2e-13 and 1e-12 relative)."""
+    opensim.Logger.setLevelString("warn")
+    task = TossTask(model=definition.name, muscle="thelen").compile()
+    model = build_opensim_model(definition)
+    state = model.initSystem()
+    coordinates = [model.getCoordinateSet().get(c) for c in definition.coordinate_names]
+    muscles = [opensim.Thelen2003Muscle.safeDownCast(model.getMuscles().get(n)) for n in definition.muscle_names]
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        for c, lo, hi in zip(coordinates, (0.0, 0.2), (1.2, 1.8)):
+            c.setValue(state, rng.uniform(lo, hi), False)
+        model.realizePosition(state)
+        for m in muscles:
+            m.setActivation(state, rng.uniform(0.02, 1.0))
+            fibre = m.getLength(state) - m.getTendonSlackLength() * rng.uniform(1.0, 1.03)
+            m.setFiberLength(state, max(fibre, 0.3 * m.getOptimalFiberLength()))
+        model.realizeDynamics(state)
+        for k, m in enumerate(muscles):
+            lopt = m.getOptimalFiberLength()
+            force, rate, _ = thelen.fiber_state(thelen.model_params(task.model, k), m.getActivation(state),
+                                                m.getFiberLength(state) / lopt, m.getLength(state))
+            assert force == pytest.approx(m.getTendonForce(state), rel=1e-10, abs=1e-9)
+            assert rate == pytest.approx(m.getFiberVelocity(state) / lopt, rel=1e-9, abs=1e-9)
+
+
+def test_fibre_rate_slope_is_its_derivative(arm28_thelen):
+    """The analytic slope that drives the implicit step's Newton iteration, against central
+    differences (measured: within 3e-6 relative, the differences' own error at the curves' kinks)."""
+    rng = np.random.default_rng(1)
+    for k, name in enumerate(arm28_thelen.muscles):
+        spec = arm28_thelen.definition.muscle(name)
+        params = thelen.model_params(arm28_thelen.model, k)
+        a = rng.uniform(0.01, 1.0, 200)
+        y = rng.uniform(0.5, 1.5, 200)
+        lmt = spec.tendon_slack_length + spec.optimal_fiber_length * rng.uniform(0.6, 1.5, 200)
+        _, _, slope = thelen.fiber_state(params, a, y, lmt)
+        step = 1e-6
+        fd = (thelen.fiber_state(params, a, y + step, lmt)[1] - thelen.fiber_state(params, a, y - step, lmt)[1]) / (2 * step)
+        np.testing.assert_allclose(slope, fd, rtol=1e-4, atol=1e-3)
+
+
+def test_start_state_is_at_rest(arm28_thelen):
+    """The static-pose activations with the fibres at rest: no joint acceleration, fibre rates at the
+    level of the equilibrium's bisection (1e-15 in fibre length times slopes up to 1e6 / s; measured
+    1.3e-9 / s), and the static excitations keep the arm still (measured: 1e-10 deg over 2 s)."""
+    task = arm28_thelen
+    data = mujoco.MjData(task.model)
+    mujoco.mj_setState(task.model, data, task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    data.ctrl[: task.n_muscles] = task.initial_activation
+    mujoco.mj_forward(task.model, data)
+    assert np.abs(data.qacc).max() < 1e-8
+    assert np.abs(data.act_dot[task.fiber_index]).max() < 1e-8
+    with RolloutEngine(task, nthread=1) as engine:
+        rollout = engine.simulate(task.static_excitations())
+    assert np.degrees(np.abs(rollout.q[0] - rollout.q[0, 0]).max()) < 1e-6
+
+
+def test_implicit_fibre_step_converges_with_the_step(arm28_thelen):
+    """The task's 1-ms step against 0.1 ms on random excitations (the whole step: arm, activation and
+    the implicit fibre): no rollout fails where the stiff fibre would defeat an explicit step, RMS
+    joint angles agree within 0.5 deg, tendon forces within 2 % of their RMS and the objective
+    within 0.002 m/s (measured: 0.26 deg, 1.4 % and 3.5e-4 m/s)."""
+    fine = TossTask(model="arm28", muscle="thelen", timestep=0.0001).compile()
+    exc = smooth_random_excitations(arm28_thelen, 3, seed=4)
+    with RolloutEngine(arm28_thelen) as coarse_engine, RolloutEngine(fine) as fine_engine:
+        coarse, ref = coarse_engine.simulate(exc), fine_engine.simulate(exc)
+    assert not coarse.metrics.failed.any() and not ref.metrics.failed.any()
+    assert np.degrees(np.sqrt(np.mean((coarse.q - ref.q) ** 2, axis=1))).max() < 0.5
+    rms = np.sqrt(np.mean(ref.muscle_force ** 2, axis=1))
+    assert (np.sqrt(np.mean((coarse.muscle_force - ref.muscle_force) ** 2, axis=1)) / rms).max() < 0.02
+    np.testing.assert_allclose(coarse.metrics.objective, ref.metrics.objective, atol=0.002)
+
+
+def test_activation_dynamics_are_the_rigid_models():
+    """Activation does not depend on the muscle model: from the same start activations the same
+    excitations give the rigid MuJoCo muscle's activations (measured: equal to 1e-16)."""
+    rigid = TossTask(model="arm28", muscle="rigid", start_activation=0.05).compile()
+    compliant = TossTask(model="arm28", muscle="thelen", start_activation=0.05).compile()
+    exc = smooth_random_excitations(rigid, 2, seed=3)
+    with RolloutEngine(rigid, nthread=1) as r, RolloutEngine(compliant, nthread=1) as c:
+        np.testing.assert_allclose(c.simulate(exc).activation, r.simulate(exc).activation, rtol=0, atol=1e-12)
+
+
+def test_callbacks_leave_other_user_actuators_alone():
+    """Our callbacks only act on tagged actuators: an untagged user actuator gets no force and no
+    activation rate from them."""
+    thelen.install()
+    xml = """<mujoco><worldbody><body><joint name="j" type="hinge"/><geom size="0.1" mass="1"/></body></worldbody>
+      <actuator><general joint="j" dyntype="user" gaintype="fixed" gainprm="0" biastype="user"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    data.ctrl[0], data.act[0] = 0.7, 0.3
+    mujoco.mj_forward(model, data)
+    assert data.actuator_force[0] == 0.0 and data.act_dot[0] == 0.0
+
+
+def test_install_refuses_a_foreign_python_callback():
+    thelen.install()
+    mujoco.set_mjcb_act_dyn(lambda m, d, i: 0.0)
+    try:
+        with pytest.raises(RuntimeError, match="mjcb_act_dyn already holds a Python callback"):
+            thelen.install()
+    finally:
+        mujoco.set_mjcb_act_dyn(None)
+        thelen.install()
+    assert isinstance(mujoco.get_mjcb_act_dyn(), ctypes._CFuncPtr)
+
+
+def test_parameter_rows_are_checked():
+    with pytest.raises(ValueError, match=r"Thelen parameters must be a \(30,\) row"):
+        thelen.fiber_state(np.zeros(29), 0.5, 1.0, 0.3)
+    with pytest.raises(ValueError, match="unknown fibre integration mode 'rk'"):
+        thelen.actuator_params(ARM28.muscles[0], 0.05, mode="rk")
