@@ -23,6 +23,7 @@ COMMANDS = (
     "agents.render_cli",
     "agents.compare",
     "optim.sweep",
+    "agents.attribution_cli",
 )
 
 
