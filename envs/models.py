@@ -134,6 +134,24 @@ class CoordinateStop:
 
 
 @dataclass(frozen=True)
+class PathLimit:
+    """A coordinate bound beyond which a muscle's OpenSim path is not a valid state of the model.
+
+    Past ``lower`` (or ``upper``), rad, OpenSim's path of ``muscle`` changes discontinuously (e.g.
+    a path point enters a wrap object and OpenSim stops wrapping): lengths and moment arms there
+    are not the muscle's, and the MuJoCo stand-in does not follow the jump. Code that takes poses
+    should refuse or flag those beyond a limit. The bound is the model's, independent of the
+    other coordinates unless ``note`` says otherwise.
+    """
+
+    coordinate: str
+    muscle: str
+    lower: float = -np.inf
+    upper: float = np.inf
+    note: str = ""
+
+
+@dataclass(frozen=True)
 class ArmDefinition:
     name: str
     bodies: tuple[Body, ...]
@@ -144,6 +162,14 @@ class ArmDefinition:
     stops: tuple[CoordinateStop, ...] = field(default_factory=tuple)
     """The passive joint stops of the report's later ``Arm28_OptimizeForceCoords.osim``."""
     hand_body: str = "r_ulna_radius_hand"
+    path_limits: tuple[PathLimit, ...] = ()
+    """Where muscle paths stop being valid (:class:`PathLimit`); none: valid over the model ranges."""
+
+    def path_valid_range(self, coordinate: str) -> tuple[float, float]:
+        """The interval (rad) of ``coordinate`` within every path limit of the definition (the
+        other coordinates anywhere); (-inf, inf) if none names it."""
+        limits = [p for p in self.path_limits if p.coordinate == coordinate]
+        return (max((p.lower for p in limits), default=-np.inf), min((p.upper for p in limits), default=np.inf))
 
     @property
     def joints(self) -> tuple[Joint, ...]:
@@ -241,23 +267,36 @@ def _muscles_arm26(root: str, bra_fmax: float, min_control: float) -> tuple[Musc
 
 # ---------------------------------------------------------------------------------------------
 # Arm28 (the report's model): no Arm26 wraps; deltoids wrap over ellipsoids fixed to the ground.
-# Stand-ins: cylinders along ground z (the ellipsoids' long axes after their 1.57-rad rotation
-# about x) whose centre, radius and side were fitted (differential evolution, then Nelder-Mead)
-# to OpenSim 4.6's DeltAnt and DeltPost path lengths of Arm28_Optimize over the shoulder range at
-# elbow 20 deg. They sit at the humeral head, not where the ellipsoids are: a cylinder there
-# reproduces the path; one in the ellipsoid's place does not (40 to 48 mm errors in a probe).
+# Stand-ins: cylinders with a tilted axis, fitted (envs.wrap_fit: differential evolution from
+# three seeds, then least squares) to OpenSim 4.6's DeltAnt and DeltPost path lengths AND shoulder
+# moment arms (weighted 30:1) over the shoulder's model range, -69.9..159.9 deg in 1-deg steps;
+# the elbow does not enter these paths (measured), and the fit also penalises any jump of the
+# MuJoCo path between steps. The tilt is what lets a circular cylinder follow an ellipsoid: the
+# arm's plane cuts a tilted cylinder in an ellipse, and MuJoCo wraps in the projection normal to
+# the axis, which maps that ellipse's tangents to the circle's (an untilted cylinder or a sphere
+# leaves 3 to 4 % moment-arm RMS: docs/decisions.md, "Wrap stand-ins"). The stand-ins sit at the
+# humeral head, not where the ellipsoids are: the path wraps round the ellipsoids' ends there.
+# The largest errors are at the ends of the range, where OpenSim's moment arm turns up as the
+# insertion nears the ellipsoid (below -70.9 / above 161.0 deg it is inside it: ``path_limits``).
+# Each note: errors over the fit's sweep, then over the 25 x 25 grid of both model ranges that
+# the tests use (its 25 shoulder values weigh the range ends more).
 
 ARM28_WRAPS = (
     WrapObject(
         "DeltAntWrap", "ground", "WrapEllipsoid", (1.57, 0.0, 0.0), (-0.13, 0.0, 0.14), "y", (0.15, 0.5, 0.05),
-        mujoco=MjWrap("cylinder", center=(-0.004020, -0.000273, 0.14), radius=0.023383, side=(0.042150, 0.007171, 0.14),
-                      note="path length vs OpenSim 4.6, shoulder -70..160 deg: RMS 0.12 mm, max 0.68 mm"),
+        mujoco=MjWrap("cylinder", center=(-0.012668, -0.022565, 0.14), radius=0.04776,
+                      side=(0.045803, -0.064854, 0.202583), axis=(-0.53054, 0.384453, 0.755462),
+                      note="vs OpenSim 4.6, shoulder -69.9..159.9 deg (1-deg sweep): length RMS 0.15 mm, "
+                           "max 0.33 mm; moment arm RMS 0.43 mm (0.9 % of its RMS), max 3.9 mm. 25 x 25 "
+                           "grid: length 0.15 / 0.33 mm, moment arm 0.85 / 3.9 mm (1.7 %)"),
     ),
     WrapObject(
         "DeltPostWrap", "ground", "WrapEllipsoid", (1.57, 0.0, 0.0), (-0.017545, 0.1, 0.152), "y", (0.05, 0.2, 0.15),
-        mujoco=MjWrap("cylinder", center=(-0.017068, -0.023169, 0.152), radius=0.025736,
-                      side=(-0.011573, -0.074346, 0.152),
-                      note="path length vs OpenSim 4.6, shoulder -70..160 deg: RMS 0.23 mm, max 1.37 mm"),
+        mujoco=MjWrap("cylinder", center=(0.003208, -0.006525, 0.152), radius=0.051687,
+                      side=(0.06452, -0.055011, 0.219646), axis=(-0.420208, 0.512963, 0.748527),
+                      note="vs OpenSim 4.6, shoulder -69.9..159.9 deg (1-deg sweep): length RMS 0.15 mm, "
+                           "max 1.2 mm; moment arm RMS 0.58 mm (1.2 % of its RMS), max 5.1 mm. 25 x 25 "
+                           "grid: length 0.25 / 1.2 mm, moment arm 1.1 / 5.1 mm (2.3 %)"),
     ),
 )
 
@@ -273,13 +312,32 @@ ARM28 = ArmDefinition(
     wrap_objects=ARM28_WRAPS,
     markers=_markers("ground"),
     stops=(CoordinateStop("r_elbow_flex", 0.0, 160.0), CoordinateStop("r_shoulder_elev", -70.0, 160.0)),
+    # Where a deltoid's insertion (its humerus point) enters its wrap ellipsoid, OpenSim stops
+    # wrapping: the path drops to the straight line through the ellipsoid (DeltAnt 0.247 -> 0.134 m,
+    # moment arm +33 -> -63 mm; DeltPost 0.274 -> 0.145 m) and a muscle force there is not the
+    # model's. Located by bisection of OpenSim 4.6's path length (generated model and the report's
+    # Arm28_Optimize.osim alike, at any elbow angle): DeltAnt -70.8865 deg, DeltPost 161.0274 deg,
+    # each the insertion's ellipsoid level 1.000. Stored rounded inward (the last valid 1e-6 rad).
+    path_limits=(
+        PathLimit("r_shoulder_elev", "DeltAnt", lower=-1.237203,
+                  note="insertion inside DeltAntWrap below -1.2372032 rad (-70.8865 deg)"),
+        PathLimit("r_shoulder_elev", "DeltPost", upper=2.810457,
+                  note="insertion inside DeltPostWrap above 2.8104580 rad (161.0274 deg)"),
+    ),
 )
 
 
 # ---------------------------------------------------------------------------------------------
 # Arm26 (OpenSim's model, with its wrap surfaces). The humeral-head ellipsoids are replaced by
-# cylinders along the humerus z axis, fitted like Arm28's to OpenSim 4.6's arm26.osim path lengths
-# (elbow 0.5 rad); the cylinders TRI and TRIlongglen are kept as they are.
+# cylinders on the humerus; the cylinders TRI and TRIlongglen are kept as they are.
+# BIClonghh's is fitted as Arm28's are (envs.wrap_fit; shoulder -90..180 deg in 1-deg steps,
+# elbow 0): it wraps from OpenSim's -79 deg onwards and leaves the bone where OpenSim does, near
+# 31 deg, where OpenSim's own path drops 2.3 mm and MuJoCo's 1.1 mm. TRIlonghh's is fitted to
+# lengths only (at elbow 0.5 rad): OpenSim's TRIlong path over TRIlonghh, TRIlongglen and TRI
+# jumps by 1 to 8 mm at about 41, 71, 112 to 118 and 145 deg, and between about 40 and 145 deg its
+# computeMomentArm departs from -dL/dq by up to 8 mm, so no continuous path matches both; the
+# fit to both trades length for moment arm (docs/decisions.md, "Wrap stand-ins"). It also has a
+# 0.9-mm jump of its own at 110 deg. Each note: errors over the 25 x 25 grid of both model ranges.
 
 ARM26_WRAPS = (
     WrapObject(
@@ -291,14 +349,17 @@ ARM26_WRAPS = (
         (0.035, 0.02, 0.02),
         mujoco=MjWrap("cylinder", center=(-0.006436, -0.021530, -0.0014), radius=0.029819,
                       side=(-0.020252, -0.079545, -0.0014),
-                      note="TRIlong length vs OpenSim 4.6, shoulder -90..180 deg: RMS 0.93 mm, max 4.7 mm"),
+                      note="TRIlong vs OpenSim 4.6, 25 x 25 grid: length RMS 0.80 mm, max 2.8 mm; shoulder "
+                           "moment arm RMS 5.6 mm (23 % of its RMS), max 12.9 mm; a 0.88-mm jump at 110 deg"),
     ),
     WrapObject(
         "BIClonghh", "r_humerus", "WrapEllipsoid", (-2.00434, -1.00164, 0.975465), (0.0033, 0.0073, 0.0003), "-y",
         (0.025, 0.02, 0.02),
-        mujoco=MjWrap("cylinder", center=(0.002596, 0.025789, 0.0003), radius=0.002491,
-                      side=(0.002907, 0.030761, 0.0003),
-                      note="BIClong length vs OpenSim 4.6, shoulder -90..180 deg: RMS 0.65 mm, max 3.1 mm"),
+        mujoco=MjWrap("cylinder", center=(0.00355, 0.007344, 0.0003), radius=0.019517,
+                      side=(0.039176, 0.023254, 0.001451), axis=(-0.123336, 0.205963, 0.970756),
+                      note="BIClong vs OpenSim 4.6, shoulder -90..180 deg (1-deg sweep): length RMS 0.21 mm, "
+                           "max 0.55 mm; moment arm RMS 0.12 mm (0.7 % of its RMS), max 0.90 mm. 25 x 25 grid: "
+                           "length 0.20 / 0.49 mm, moment arm 0.11 / 0.46 mm (0.7 %); a 1.1-mm jump at 31 deg"),
     ),
     WrapObject(
         "TRI", "r_humerus", "WrapCylinder", (-0.14015, -0.00628319, 0.154985), (0.0028, -0.2919, -0.0069), "all",
