@@ -24,6 +24,7 @@ COMMANDS = (
     "agents.compare",
     "optim.sweep",
     "agents.attribution_cli",
+    "agents.osim_cli",
 )
 
 

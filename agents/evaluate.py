@@ -1,6 +1,7 @@
 """``predkin evaluate``: a controller rolled out through the rollout engine, in the one result record.
 
     predkin evaluate runs/ppo --episodes 3 --out runs/ppo/evaluate
+    predkin evaluate runs/cmaes --simulator opensim       # OpenSim as a second judge
 
 A controller is anything that yields 10-ms excitation series for a task. A *loader* turns a path
 into a :class:`Controller`; loaders sit in a registry (:data:`LOADERS`) and :func:`find_loader`
@@ -152,22 +153,70 @@ def evaluate_controller(controller: Controller, episodes: int = 1, seed: int = 0
     return Evaluation(result, rollouts, task, worst)
 
 
+SIMULATORS = ("mujoco", "opensim")
+"""Who replays the excitations: predkin's engine, or OpenSim 4.6 on the OpenSim model generated
+from the same definition (``envs.opensim_model``: compliant Thelen tendons, the original wrap
+ellipsoids, the task's stops as CoordinateLimitForces)."""
+
+
+def evaluate_in_opensim(controller: Controller, seed: int = 0) -> Evaluation:
+    """Replay one excitation series of ``controller`` open loop in OpenSim: the same result record
+    (objective, every constraint, feasible), with predkin's own replay and the joint-angle
+    difference against it in ``extra``."""
+    from envs.opensim_model import opensim_rollouts
+    from envs.rollout import RolloutEngine
+    from optim.record import RunResult
+
+    try:
+        import opensim
+    except ImportError:
+        raise ValueError("--simulator opensim needs the optional opensim package (pip install predkin[opensim])") from None
+    task = controller.task.compile()
+    excitations = controller.excitations(1, seed)
+    engine = RolloutEngine(task)
+    try:
+        ours = engine.simulate(excitations)
+    finally:
+        engine.close()
+    replay, wall = opensim_rollouts(task, excitations[0])
+    dq = np.degrees(replay.q[0] - ours.q[0])
+    mine = ours.metrics.record(0)
+    extra = {"kind": controller.kind, "source": controller.source, "simulator": "opensim",
+             "opensim": opensim.__version__, "opensim_wall_s": wall, "eval_seed": seed,
+             "predkin_objective_mps": mine["objective_mps"], "predkin_feasible": mine["feasible"],
+             "predkin_muscle": task.task.muscle,
+             "joint_angle_rms_deg_vs_predkin": dict(zip(task.coordinates, map(float, np.sqrt(np.mean(dq ** 2, axis=0))))),
+             "joint_angle_max_deg_vs_predkin": dict(zip(task.coordinates, map(float, np.abs(dq).max(axis=0)))),
+             **controller.extra}
+    result = RunResult.from_rollout(controller.method, task, replay, seed=controller.seed,
+                                    n_rollouts=controller.n_rollouts, wall_s=controller.wall_s,
+                                    status="evaluated in opensim", extra=extra)
+    return Evaluation(result, replay, task, 0)
+
+
 def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
-             kind: str | None = None) -> "RunResult":
-    """Load, evaluate and write ``result.json``, the trajectory and plots into ``out`` -> RunResult."""
+             kind: str | None = None, simulator: str = "mujoco") -> "RunResult":
+    """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
+    ``out`` -> RunResult."""
     from optim.record import write_config, write_run
 
+    if simulator not in SIMULATORS:
+        raise ValueError(f"unknown simulator {simulator!r}; choose one of {SIMULATORS}")
+    if simulator == "opensim" and episodes != 1:
+        raise ValueError("--simulator opensim replays one episode; drop --episodes")
     controller = load_controller(path, kind)
-    evaluation = evaluate_controller(controller, episodes, seed)
-    out = Path(out) if out is not None else default_out(Path(path))
+    evaluation = evaluate_in_opensim(controller, seed) if simulator == "opensim" else \
+        evaluate_controller(controller, episodes, seed)
+    out = Path(out) if out is not None else default_out(Path(path), simulator)
     write_config(out, "evaluate", evaluation.task, {"source": str(path), "kind": controller.kind,
-                                                     "episodes": episodes, "seed": seed})
+                                                     "episodes": episodes, "seed": seed, "simulator": simulator})
     write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
     return evaluation.result
 
 
-def default_out(path: Path) -> Path:
-    return path / "evaluate" if path.is_dir() else path.parent / f"{path.stem}_evaluate"
+def default_out(path: Path, simulator: str = "mujoco") -> Path:
+    name = "evaluate" if simulator == "mujoco" else f"evaluate_{simulator}"
+    return path / name if path.is_dir() else path.parent / f"{path.stem}_{name}"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -237,16 +286,24 @@ def register(subparsers):
     p.add_argument("--episodes", type=int, default=1, help="deterministic episodes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluation (default 0)")
     p.add_argument("--kind", default=None, help=f"controller kind (default: detected; known: {', '.join(LOADERS)})")
-    p.add_argument("--out", default=None, help="output folder (default RUN/evaluate or <model>_evaluate)")
+    p.add_argument("--simulator", choices=SIMULATORS, default="mujoco",
+                   help="replay in predkin's engine (default) or open loop in OpenSim 4.6 (needs opensim)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default RUN/evaluate[_opensim] or <model>_evaluate[_opensim])")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind)
-    out = args.out or default_out(Path(args.controller))
+    result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind,
+                      simulator=args.simulator)
+    out = args.out or default_out(Path(args.controller), args.simulator)
     violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
     print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "
           f"feasible {result.feasible}" + (f" (violated: {', '.join(violated)})" if violated else ""))
+    if args.simulator == "opensim":
+        rms = ", ".join(f"{c} {v:.2f}" for c, v in result.extra["joint_angle_rms_deg_vs_predkin"].items())
+        print(f"  in OpenSim; predkin replays it to {result.extra['predkin_objective_mps']} m/s, feasible "
+              f"{result.extra['predkin_feasible']}; joint angles apart by RMS {rms} deg")
     print(f"  made with {result.n_rollouts} rollouts/episodes in {result.wall_s:.0f} s; "
           f"wrote {out}/result.json, trajectory, plots")
     return 0

@@ -16,9 +16,11 @@ the final deterministic objective (``agents.bench_rl``; ``--timesteps``, ``--ref
 Suite ``engine`` (default): 2-s toss rollouts per second through the engine on all cores; the same
 model stepped by bare ``mujoco.rollout`` with precomputed controls into preallocated buffers (the
 limit on this machine); their ratio; environment steps per second; and, where opensim is
-installed, OpenSim's 2-s forward simulation of the same model and the speed ratio. Every figure is
-the best of ``--repeats`` runs inside one process, so ratios compare like with like on a shared
-machine.
+installed, OpenSim's 2-s forward simulation of the same model and the speed ratio; and the other
+muscle model (compliant ``thelen`` or ``rigid``) on the same excitations, with the ratio of their
+wall times. Engine, bare and other-model runs are interleaved (A B C A B C ...): figures are the
+best of ``--repeats`` (at least 3), the ratios of medians are reported beside the ratios of bests,
+so ratios compare like with like on a shared machine.
 """
 from __future__ import annotations
 
@@ -62,6 +64,17 @@ def smooth_random_excitations(task, batch: int, seed: int = 0) -> np.ndarray:
     return np.clip(spline(task.control_times[:-1]), 0.0, 1.0)
 
 
+def _interleaved(fns: dict, repeats: int) -> dict:
+    """Wall times of each callable, run in turn (A B A B ...) ``repeats`` times: name -> (min, median)."""
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: (float(np.min(t)), float(np.median(t))) for name, t in times.items()}
+
+
 def _best_time(fn, repeats: int) -> float:
     best = np.inf
     for _ in range(repeats):
@@ -85,7 +98,8 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
     task = TossTask(model=model).compile()
     engine = RolloutEngine(task, nthread=threads)
     exc = smooth_random_excitations(task, batch)
-    engine_s = _best_time(lambda: engine.simulate(exc), repeats)
+    other = "rigid" if task.task.muscle == "thelen" else "thelen"
+    other_engine = RolloutEngine(TossTask(model=model, muscle=other).compile(), nthread=threads)
 
     # Bare mujoco.rollout: controls precomputed, outputs preallocated, no checks, no metrics.
     ctrl = engine.controls(exc)
@@ -98,7 +112,10 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
         engine._pool.rollout(models, engine._datas, state0, ctrl, state=state, sensordata=sensordata,
                              skip_checks=True, nstep=engine.n_steps, initial_warmstart=None)
 
-    bare_s = _best_time(bare, repeats)
+    timed = _interleaved({"engine": lambda: engine.simulate(exc), "bare": bare,
+                          "other": lambda: other_engine.simulate(exc)}, max(repeats, 3))
+    engine_s, bare_s = timed["engine"][0], timed["bare"][0]
+    other_engine.close()
 
     env = gym.make(f"{model.capitalize()}Toss-v0")
     env.reset(seed=0)
@@ -114,8 +131,14 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
         "suite": "engine", "model": model, "batch": batch, "threads": engine.nthread,
         "physics_steps_per_rollout": engine.n_steps, "timestep_s": task.model.opt.timestep,
         "integrator": task.task.integrator,
+        "muscle": task.task.muscle,
         "engine_rollouts_per_s": batch / engine_s, "bare_rollouts_per_s": batch / bare_s,
-        "engine_vs_bare_ratio": bare_s / engine_s, "env_steps_per_s": len(actions) / env_s,
+        "engine_vs_bare_ratio": bare_s / engine_s,
+        "engine_vs_bare_ratio_median": timed["bare"][1] / timed["engine"][1],
+        f"{other}_rollouts_per_s": batch / timed["other"][0],
+        "compliant_vs_rigid_time_ratio": (timed["engine"][1] / timed["other"][1] if other == "rigid"
+                                          else timed["other"][1] / timed["engine"][1]),
+        "env_steps_per_s": len(actions) / env_s,
         "env_physics_steps_per_s": len(actions) * task.n_substeps / env_s,
         "cores": os.cpu_count(), "mujoco": mujoco.__version__, "numpy": np.__version__,
         "opensim_rollout_s": None, "speedup_vs_opensim": None,

@@ -219,6 +219,9 @@ class OpenSimRun:
     """Wall time of the integration alone (not model building, initialisation or sampling)."""
     moment_arm: np.ndarray | None = None
     """(K, n_muscles, n_coordinates) m, when sampled (``moment_arms=True``)."""
+    points: dict | None = None
+    """``{"hand_pos", "hand_vel", "wrist_pos", "wrist_vel"}``: (K, 3) ground-frame positions (m) and
+    velocities (m/s) of the forearm-hand mass centre and the wrist marker."""
 
 
 def _step_function(times: np.ndarray, values: np.ndarray) -> "opensim.PiecewiseConstantFunction":
@@ -278,6 +281,11 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
     out = {k: np.empty(shape) for k in ("activation", "muscle_length", "fiber_length", "tendon_force")}
     q, qdot = np.empty((len(times), len(coordinates))), np.empty((len(times), len(coordinates)))
     arms = np.empty((len(times), len(muscles), len(coordinates))) if moment_arms else None
+    hand_body = model.getBodySet().get(task.definition.hand_body)
+    wrist = task.definition.marker("r_radius_styloid")
+    wrist_body = model.getBodySet().get(wrist.body)
+    stations = {"hand": (hand_body, _vec3(task.definition.hand_com())), "wrist": (wrist_body, _vec3(wrist.location))}
+    points = {f"{name}_{kind}": np.empty((len(times), 3)) for name in stations for kind in ("pos", "vel")}
 
     def sample(i: int, s) -> None:
         model.realizeDynamics(s)
@@ -290,6 +298,9 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
             out["tendon_force"][i, k] = m.getTendonForce(s)
             if arms is not None:
                 arms[i, k] = [m.computeMomentArm(s, c) for c in coordinates]
+        for name, (body, station) in stations.items():
+            points[f"{name}_pos"][i] = body.findStationLocationInGround(s, station).to_numpy()
+            points[f"{name}_vel"][i] = body.findStationVelocityInGround(s, station).to_numpy()
 
     sample(0, state)
     manager = opensim.Manager(model)
@@ -303,4 +314,39 @@ def forward_simulate_opensim(task: "CompiledTask", excitation, *, tendon_strain:
         s = manager.integrate(float(t))
         wall += time.perf_counter() - start
         sample(i, s)
-    return OpenSimRun(times=times.copy(), q=q, qdot=qdot, wall_s=wall, moment_arm=arms, **out)
+    return OpenSimRun(times=times.copy(), q=q, qdot=qdot, wall_s=wall, moment_arm=arms, points=points, **out)
+
+
+def opensim_rollouts(task: "CompiledTask", excitation, *, accuracy: float = 1e-6):
+    """The toss of ``excitation`` (n_controls x n_muscles, held) replayed open loop in OpenSim, as a
+    one-rollout :class:`envs.rollout.Rollouts` with the task's metrics: OpenSim as a second judge of
+    any result. The joint angles are sampled at every physics step of the task for the path
+    constraints, like the engine's."""
+    from envs.rollout import Rollouts, validate_excitations
+
+    exc = validate_excitations(excitation, task.n_controls, task.n_muscles)[0]
+    run = forward_simulate_opensim(task, exc, accuracy=accuracy, samples_per_interval=task.n_substeps)
+    every = task.n_substeps
+    at = slice(None, None, every)
+    metrics = task.metrics(run.q[None], run.points[f"{task.task.objective_point}_pos"][None, -1],
+                           run.points[f"{task.task.objective_point}_vel"][None, -1])
+    lopt = np.array([task.definition.muscle(m).optimal_fiber_length for m in task.muscles])
+    return Rollouts(times=run.times[at], excitation=exc[None], q=run.q[None, at], qdot=run.qdot[None, at],
+                    activation=run.activation[None, at], fiber_length=run.fiber_length[None, at] / lopt,
+                    tendon_length=run.muscle_length[None, at], muscle_force=run.tendon_force[None, at],
+                    hand_pos=run.points["hand_pos"][None, at], hand_vel=run.points["hand_vel"][None, at],
+                    wrist_pos=run.points["wrist_pos"][None, at], wrist_vel=run.points["wrist_vel"][None, at],
+                    metrics=metrics), run.wall_s
+
+
+def write_osim(task: "CompiledTask", path) -> "Path":
+    """The task's OpenSim model (the definition with the task's gravity and its joint stops as
+    CoordinateLimitForces) written as an .osim file, to open predkin's .mot and .sto files against."""
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = build_opensim_model(task.definition, stops=task_stops(task), gravity=task.task.gravity)
+    model.initSystem()
+    model.printToXML(str(path))
+    return path

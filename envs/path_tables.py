@@ -3,7 +3,7 @@
 MuJoCo wraps tendons over spheres and cylinders only; the report's deltoids wrap over ellipsoids.
 A muscle that crosses one joint has a path of that joint's coordinate alone, so OpenSim's path
 can be carried into MuJoCo exactly as a table on a uniform grid of ``q``: its length (with the
-slope of a central difference of OpenSim's length) and OpenSim's moment arm
+slope of a central difference of OpenSim's length, ``SLOPE_STEP``) and OpenSim's moment arm
 (``computeMomentArm``, with Catmull-Rom slopes), read by the native muscle (``envs.thelen``) as
 cubic Hermite interpolations, C1 in ``q``, linear beyond the table's ends. OpenSim applies the
 tension, and takes the lengthening speed, through its moment arm, which near a wrap's release
@@ -30,6 +30,9 @@ TABULATED = {"arm28": (("DeltAnt", "r_shoulder_elev"), ("DeltPost", "r_shoulder_
 """Per model, the (muscle, coordinate) paths that are tabulated."""
 STEP_DEG = 0.2
 """Grid spacing of the tables (interpolation error: docs/decisions.md#path-tables)."""
+SLOPE_STEP = 1e-4
+"""rad: the central difference of OpenSim's path length for the table's slopes (OpenSim's iterative
+ellipsoid wrap leaves noise in the length that a smaller step would amplify)."""
 SCAN_BEYOND_DEG = 10.0
 """How far beyond the coordinate's range a table reaches (or to where the path jumps)."""
 
@@ -152,12 +155,12 @@ def tabulate(model_name: str, step_deg: float = STEP_DEG) -> dict:
             # the path must not depend on the other coordinates
             if abs(path_at(q, 0.3) - path_at(q, 1.5)) > 1e-12:
                 raise ValueError(f"{muscle_name}'s path depends on more than {coordinate_name}; it cannot be tabulated")
-            slope[k] = (path_at(q + 1e-6, 0.3) - path_at(q - 1e-6, 0.3)) / 2e-6
+            slope[k] = (path_at(q + SLOPE_STEP, 0.3) - path_at(q - SLOPE_STEP, 0.3)) / (2 * SLOPE_STEP)
             length[k] = path_at(q, 0.3)
             arm[k] = muscle.computeMomentArm(state, coordinate)
         rows.append({"muscle": muscle_name, "coordinate": coordinate_name, "start": float(start), "step": step,
                      "length": length.tolist(), "slope": slope.tolist(), "moment_arm": arm.tolist(),
                      "valid": [float(valid_lo), float(valid_hi)]})
     return {"source": f"OpenSim {opensim.__version__}, build_opensim_model({model_name!r}), "
-                      f"getLength (slopes by central differences of 1e-6 rad) and computeMomentArm "
+                      f"getLength (slopes by central differences of {SLOPE_STEP:g} rad) and computeMomentArm "
                       f"every {step_deg:g} deg", "tables": rows}

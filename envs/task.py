@@ -264,8 +264,8 @@ class CompiledTask:
         ``tau_passive`` the torque of the muscles' passive forces and of any device load. Returns
         ``optim.static.StaticModel`` with D = G / capacity and Fmax = capacity. A compliant muscle's
         force is not linear in its activation (its tendon stretches): the problem is then its
-        linearisation about the activations ``about`` (default ``MIN_ACTIVATION``), a central
-        difference in each activation with the fibres at rest.
+        linearisation about the activations ``about`` (default ``MIN_ACTIVATION``), a difference in
+        each activation with the fibres at rest (central, one-sided at the activation floor).
         """
         from optim.static import StaticModel
 
@@ -278,14 +278,17 @@ class CompiledTask:
             torque0 = data.qfrc_actuator.copy()
             capacity, torque_per_activation = np.empty(self.n_muscles), np.empty((model.nv, self.n_muscles))
             for i in range(self.n_muscles):
+                # Central where it can be; one-sided above the activation floor (the muscle clamps below it).
+                ends = (base[i] + step, max(base[i] - step, MIN_ACTIVATION))
                 columns = []
-                for sign in (1.0, -1.0):
+                for end in ends:
                     a = base.copy()
-                    a[i] += sign * step
+                    a[i] = end
                     self.set_muscles_at_rest(data, a)
                     columns.append((self._tendon_forces_of(data)[i], data.qfrc_actuator.copy()))
-                capacity[i] = (columns[0][0] - columns[1][0]) / (2 * step)
-                torque_per_activation[:, i] = (columns[0][1] - columns[1][1]) / (2 * step)
+                width = ends[0] - ends[1]
+                capacity[i] = (columns[0][0] - columns[1][0]) / width
+                torque_per_activation[:, i] = (columns[0][1] - columns[1][1]) / width
             self.set_muscles_at_rest(data, base)
             tau_passive = torque0 - torque_per_activation @ base
         else:

@@ -8,7 +8,9 @@ MuJoCo's global ``mjcb_act_dyn`` and ``mjcb_act_bias`` callbacks, so they run in
 ``mujoco.rollout``'s threads with no Python per step. The equations are OpenSim 4.6's
 ``Thelen2003Muscle`` (exact tendon toe constants, Gaussian active and exponential passive
 force-length, Thelen's force-velocity inverse with its linear extrapolation, the fixed-width
-pennation model and its minimum fibre length). Activation follows MuJoCo's own muscle activation
+pennation model and its minimum fibre length), except within ``FV_BLEND`` of isometric, where the
+slope of Thelen's force-velocity inverse halves abruptly and two quintic-blended branches keep the
+dynamics smooth for finite differences and IPOPT. Activation follows MuJoCo's own muscle activation
 dynamics (the same time constants as OpenSim's, blended over ``tausmooth``), clamped to
 [``MIN_ACTIVATION``, 1].
 
@@ -40,6 +42,9 @@ FV_EXTRAPOLATION_THRESHOLD = 0.95
 """OpenSim's default ``fv_linear_extrap_threshold``."""
 MAX_PENNATION = float(np.arccos(0.1))
 """OpenSim's default ``maximum_pennation_angle``."""
+FV_BLEND = 0.01
+"""Half-width, as a fraction of the isometric active force, of the smooth blend of Thelen's
+concentric and eccentric force-velocity branches (``envs/native/thelen.c``; docs/decisions.md)."""
 MODES = {"continuous": 0.0, "implicit": 1.0}
 MODE_SLOT = 4
 """The ``dynprm`` entry that holds the mode."""
@@ -116,7 +121,7 @@ def actuator_params(muscle: Muscle, tausmooth: float, mode: str = "implicit",
     dyn[TABLE_SLOT] = float(table)
     dyn[9] = tag()
     gain = [0.0] * mujoco.mjNGAIN
-    gain[1:4] = (muscle.flen, FV_EXTRAPOLATION_THRESHOLD, MAX_PENNATION)
+    gain[1:5] = (muscle.flen, FV_EXTRAPOLATION_THRESHOLD, MAX_PENNATION, FV_BLEND)
     bias = (muscle.max_isometric_force, muscle.optimal_fiber_length, muscle.tendon_slack_length,
             muscle.pennation_angle, muscle.max_contraction_velocity, muscle.fmax_tendon_strain,
             muscle.fmax_muscle_strain, muscle.kshape_active, muscle.kshape_passive, muscle.af)

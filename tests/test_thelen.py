@@ -28,7 +28,8 @@ def arm28_thelen():
 @pytest.mark.parametrize("definition", [ARM28, ARM26], ids=["arm28", "arm26"])
 def test_tendon_force_and_fibre_velocity_are_opensims(definition):
     """At random states (pose, activation, fibre length), OpenSim's tendon force and fibre velocity
-    and the library's agree to round-off (measured: 2e-13 and 1e-12 relative)."""
+    and the library's agree to round-off (measured: 2e-13 and 1e-12 relative), but for the fibre
+    velocity within ``FV_BLEND`` of isometric, where the library blends Thelen's two branches."""
     opensim.Logger.setLevelString("warn")
     task = TossTask(model=definition.name, muscle="thelen").compile()
     model = build_opensim_model(definition)
@@ -50,7 +51,11 @@ def test_tendon_force_and_fibre_velocity_are_opensims(definition):
             force, rate, _ = thelen.fiber_state(thelen.model_params(task.model, k), m.getActivation(state),
                                                 m.getFiberLength(state) / lopt, m.getLength(state))
             assert force == pytest.approx(m.getTendonForce(state), rel=1e-10, abs=1e-9)
-            assert rate == pytest.approx(m.getFiberVelocity(state) / lopt, rel=1e-9, abs=1e-9)
+            expected = m.getFiberVelocity(state) / lopt
+            if abs(m.getForceVelocityMultiplier(state) - 1.0) > thelen.FV_BLEND:
+                assert rate == pytest.approx(expected, rel=1e-9, abs=1e-9)
+            else:  # the smooth blend of Thelen's two branches around isometric
+                assert abs(rate - expected) < 1e-2 * m.getMaxContractionVelocity() * thelen.FV_BLEND
 
 
 def test_fibre_rate_slope_is_its_derivative(arm28_thelen):

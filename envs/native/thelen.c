@@ -10,7 +10,8 @@
  *   dynprm:  0 tau_act, 1 tau_deact, 2 tausmooth, 3 minimum activation, 4 mode, 5 path table
  *            (the index of a custom numeric, or -1: the transmission's own tendon), 9 tag
  *   gainprm: 0 zero (the fixed gain: the force is all bias), 1 Flen, 2 fv extrapolation
- *            threshold, 3 maximum pennation angle
+ *            threshold, 3 maximum pennation angle, 4 half-width of the force-velocity blend at
+ *            isometric (fraction of the isometric active force)
  *   biasprm: 0 Fmax, 1 optimal fibre length, 2 tendon slack length, 3 pennation at optimal,
  *            4 vmax (optimal lengths / s), 5 FmaxTendonStrain, 6 FmaxMuscleStrain,
  *            7 KshapeActive, 8 KshapePassive, 9 Af
@@ -41,7 +42,7 @@ static mjfAct previous_dyn = 0, previous_bias = 0;
 
 typedef struct {
   double tau_act, tau_deact, tausmooth, min_act;
-  double flen, fv_thresh, max_pennation;
+  double flen, fv_thresh, max_pennation, fv_blend;
   double fmax, lopt, lslack, pennation, vmax, e0_tendon, e0_muscle, k_active, k_passive, af;
   /* derived: MuscleFixedWidthPennationModel's parallelogram, and the curves' constants */
   double height, max_sin, min_fiber, e_toe, k_lin, toe_scale, passive_scale;
@@ -49,7 +50,7 @@ typedef struct {
 
 static void unpack(const double* dyn, const double* gain, const double* bias, Thelen* p) {
   p->tau_act = dyn[0]; p->tau_deact = dyn[1]; p->tausmooth = dyn[2]; p->min_act = dyn[3];
-  p->flen = gain[1]; p->fv_thresh = gain[2]; p->max_pennation = gain[3];
+  p->flen = gain[1]; p->fv_thresh = gain[2]; p->max_pennation = gain[3]; p->fv_blend = gain[4];
   p->fmax = bias[0]; p->lopt = bias[1]; p->lslack = bias[2]; p->pennation = bias[3];
   p->vmax = bias[4]; p->e0_tendon = bias[5]; p->e0_muscle = bias[6]; p->k_active = bias[7];
   p->k_passive = bias[8]; p->af = bias[9];
@@ -93,18 +94,37 @@ static double passive_fl(const Thelen* p, double l, double* slope) {
   return p->passive_scale * (e - 1.0);
 }
 
+/* Thelen's curve (calcdlceN) and its partial derivatives in fm and afl, on one branch: concentric
+ * (fm <= afl in OpenSim) or eccentric, each as a formula valid on both sides of isometric. */
+static double fv_branch(const Thelen* p, double c, double afl, double fm, int eccentric, double* d_fm, double* d_afl) {
+  double k = 2.0 + 2.0 / p->af, b, db_fm, db_afl;
+  if (!eccentric) { b = afl + fm / p->af; db_fm = 1.0 / p->af; db_afl = 1.0; }
+  else { b = k * (afl * p->flen - fm) / (p->flen - 1.0); db_fm = -k / (p->flen - 1.0); db_afl = k * p->flen / (p->flen - 1.0); }
+  double v = c * (fm - afl) / b;
+  *d_fm = c / b - v / b * db_fm;
+  *d_afl = -c / b - v / b * db_afl;
+  return v;
+}
+
 /* Normalised fibre velocity (per vmax) from the active fibre force fm = a*fal*fv (calcdlceN),
- * with its partial derivatives in fm and in afl = a*fal (calcDdlceDaFalFv and its twin). */
+ * with its partial derivatives in fm and in afl = a*fal (calcDdlceDaFalFv and its twin). Thelen's
+ * slope dv/dfm halves across isometric (fm = afl); within fv_blend * afl of it the two branches
+ * are blended by a quintic smoothstep, so that the fibre dynamics are smooth for finite
+ * differences and IPOPT (docs/decisions.md). */
 static double fiber_velocity(const Thelen* p, double a, double afl, double fm, double* d_fm, double* d_afl) {
   double c = 0.25 + 0.75 * a, k = 2.0 + 2.0 / p->af, asy_e = afl * p->flen;
   double b, db_fm, db_afl;
   if (fm > 0.0 && fm < asy_e * p->fv_thresh) {
-    if (fm <= afl) { b = afl + fm / p->af; db_fm = 1.0 / p->af; db_afl = 1.0; }
-    else { b = k * (asy_e - fm) / (p->flen - 1.0); db_fm = -k / (p->flen - 1.0); db_afl = k * p->flen / (p->flen - 1.0); }
-    double v = c * (fm - afl) / b;
-    *d_fm = c / b - v / b * db_fm;
-    *d_afl = -c / b - v / b * db_afl;
-    return v;
+    double w = p->fv_blend * afl, x = w > 0.0 ? (fm - afl) / w : (fm > afl ? 1.0 : -1.0);
+    if (x <= -1.0 || x >= 1.0) return fv_branch(p, c, afl, fm, fm > afl, d_fm, d_afl);
+    double vc_fm, vc_afl, ve_fm, ve_afl;
+    double vc = fv_branch(p, c, afl, fm, 0, &vc_fm, &vc_afl), ve = fv_branch(p, c, afl, fm, 1, &ve_fm, &ve_afl);
+    double u = 0.5 * (x + 1.0), s = u * u * u * (u * (6.0 * u - 15.0) + 10.0);
+    double ds_dx = 0.5 * 30.0 * u * u * (u - 1.0) * (u - 1.0);
+    double dx_fm = 1.0 / w, dx_afl = -fm / (p->fv_blend * afl * afl);
+    *d_fm = (1.0 - s) * vc_fm + s * ve_fm + ds_dx * dx_fm * (ve - vc);
+    *d_afl = (1.0 - s) * vc_afl + s * ve_afl + ds_dx * dx_afl * (ve - vc);
+    return (1.0 - s) * vc + s * ve;
   }
   /* linear extrapolation from the last point fm0 of Thelen's curve */
   double fm0, dfm0_afl;

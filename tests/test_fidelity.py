@@ -1,0 +1,81 @@
+"""The compliant Arm28 against OpenSim 4.6 on the same definition: the fidelity targets.
+
+Targets (the judge is OpenSim): tendon force per muscle within 2 % of its RMS and net joint muscle
+torques within 3 % along OpenSim's own motion (``forces_along``), joint angles within 3 deg RMS
+over the 2-s toss, and the static-pose activations hold the start pose in OpenSim (drift below
+1 deg over 0.5 s). Measured values are stated per test.
+"""
+import numpy as np
+import opensim  # noqa: F401  (CI installs it: a missing judge must fail, not skip)
+import pytest
+
+from envs.opensim_model import forward_simulate_opensim
+from envs.rollout import RolloutEngine
+from envs.task import TossTask
+from envs.validate_opensim import Case, compare_case
+
+pytestmark = pytest.mark.opensim
+
+
+@pytest.fixture(scope="module")
+def compliant28():
+    task = TossTask(model="arm28", muscle="thelen").compile()
+    with RolloutEngine(task, nthread=1) as engine:
+        yield task, engine
+
+
+@pytest.mark.parametrize("case", ["const:0.5", "random:1"])
+def test_forces_torques_and_angles_follow_opensim(compliant28, case):
+    """Measured: const:0.5 forces 0.03 %, torques 0.68 / 0.01 %, angles 0.02 deg; random:1 forces
+    0.04 %, torques 0.6 / 0.01 %, angles 1.0 deg."""
+    task, engine = compliant28
+    result, _, _ = compare_case(task, engine, Case.parse(case), timing_repeats=1)
+    assert max(result.force_rms_pct.values()) < 2.0
+    assert max(result.torque_rms_pct.values()) < 3.0
+    assert max(result.rms_deg.values()) < 3.0
+
+
+@pytest.mark.parametrize("model", ["arm28", "arm26"])
+def test_static_pose_holds_in_opensim(model):
+    """predkin's static-pose activations, held in OpenSim for 0.5 s, keep the pose (measured: Arm28
+    1.1e-5 deg, its deltoids on OpenSim's own paths; Arm26 0.08 deg, its wraps on MuJoCo's
+    stand-ins)."""
+    task = TossTask(model=model, muscle="thelen", duration=0.5).compile()
+    run = forward_simulate_opensim(task, task.static_excitations())
+    assert np.degrees(np.abs(run.q - run.q[0]).max()) < 1.0
+
+
+def test_a_run_is_judged_by_opensim_too(tmp_path):
+    """``evaluate --simulator opensim`` replays a run in OpenSim and writes the same record, with
+    predkin's objective and the joint-angle difference beside it; a CMA-ES toss on the compliant
+    model keeps its feasibility and its objective within 3 % (measured on a 600-rollout run: 4.395
+    m/s in predkin, 4.351 in OpenSim, 0.6 / 0.7 deg RMS apart)."""
+    import json
+
+    from agents.cli import main
+
+    run = tmp_path / "cmaes"
+    assert main(["optimize", "--method", "cmaes", "--max-rollouts", "600", "--muscle", "thelen", "--seed", "0",
+                 "--out", str(run)]) == 0
+    assert main(["evaluate", str(run), "--simulator", "opensim"]) == 0
+    record = json.loads((run / "evaluate_opensim" / "result.json").read_text())
+    extra = record["extra"]
+    assert extra["simulator"] == "opensim" and extra["predkin_muscle"] == "thelen"
+    assert record["feasible"] == extra["predkin_feasible"]
+    assert abs(record["objective_mps"] - extra["predkin_objective_mps"]) <= 0.03 * abs(extra["predkin_objective_mps"])
+    assert max(extra["joint_angle_rms_deg_vs_predkin"].values()) < 3.0
+    assert (run / "evaluate_opensim" / "trajectory.mot").exists()
+
+
+def test_export_osim_writes_the_tasks_model(tmp_path):
+    from agents.cli import main
+
+    path = tmp_path / "arm28.osim"
+    assert main(["export-osim", "--stop-margin", "3", "--out", str(path)]) == 0
+    model = opensim.Model(str(path))
+    model.initSystem()
+    stops = [model.getForceSet().get(i) for i in range(model.getForceSet().getSize())
+             if model.getForceSet().get(i).getConcreteClassName() == "CoordinateLimitForce"]
+    assert len(stops) == 2 and model.getMuscles().getSize() == 8
+    elbow = opensim.CoordinateLimitForce.safeDownCast(model.getForceSet().get("r_elbow_flex_stop"))
+    assert elbow.get_lower_limit() == pytest.approx(-3.0)
