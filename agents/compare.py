@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -180,6 +181,9 @@ class CompareOptions:
     methods, whose environments are registered on the default toss."""
     budget_override: Budget | None = None
     """A budget other than the quick and full ones (tests)."""
+    opensim: bool = False
+    """Replay each method's best toss open loop in OpenSim too (``envs.opensim_model.opensim_rollouts``,
+    one process per core): the table's OpenSim objective and feasibility columns."""
 
     def __post_init__(self):
         from envs.task import TossTask
@@ -250,6 +254,12 @@ def compare(options: CompareOptions) -> dict:
     if note:
         print(f"[compare] note: {note}", flush=True)
     rows = table_rows(runs, reference_mps)
+    if options.opensim:
+        judged = opensim_judgements(best_runs(runs), compiled)
+        for row in rows:
+            row.update(judged.get(row["method"], {}))
+        print(f"[compare] OpenSim replays of {len(judged)} best tosses: "
+              f"{max((j['opensim_wall_s'] for j in judged.values()), default=0):.0f} s the longest", flush=True)
     paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning or note),
              "table_csv": write_table_csv(out / "table.csv", rows),
              "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
@@ -296,6 +306,26 @@ def unconfirmed_note(runs: list[MethodRun]) -> str | None:
 
 def budget_name(options: CompareOptions) -> str:
     return "custom" if options.budget_override else "quick" if options.quick else "full"
+
+
+def _judge_in_opensim(args) -> dict:
+    task, excitation = args
+    from envs.opensim_model import opensim_rollouts
+
+    replay, wall = opensim_rollouts(task.compile(), excitation)
+    record = replay.metrics.record(0)
+    return {"opensim_objective_mps": record["objective_mps"], "opensim_feasible": record["feasible"],
+            "opensim_wall_s": wall}
+
+
+def opensim_judgements(runs: list[MethodRun], compiled) -> dict:
+    """method -> OpenSim's objective and feasibility of its best toss, replayed open loop; the
+    replays run in a process pool over the cores (OpenSim itself is single-threaded)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(compiled.task, r.rollouts.excitation[0]) for r in runs]
+    with ProcessPoolExecutor(max_workers=min(len(jobs), os.cpu_count() or 1)) as pool:
+        return dict(zip((r.method for r in runs), pool.map(_judge_in_opensim, jobs)))
 
 
 def best_runs(runs: list[MethodRun]) -> list[MethodRun]:
@@ -367,16 +397,21 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              + f"stochastic methods over {budget.seeds} seed(s). "
              f"Reused: taken from the reference cache or an earlier run, with the wall time it took then. "
              f"Whole comparison: {wall_s:.0f} s.", "",
-             "| method | runs | objective median (min - max) | fraction of (b) | feasible | rollouts | wall s |",
-             "|---|---:|---|---:|---:|---:|---:|"]
+             *([f"OpenSim: each method's best toss replayed open loop in OpenSim 4.6 (the OpenSim model of the "
+                f"same definition, compliant Thelen tendons, ellipsoid wraps).", ""] if options.opensim else []),
+             "| method | runs | objective median (min - max) | fraction of (b) | feasible | rollouts | wall s |"
+             + (" OpenSim m/s | OpenSim feasible |" if options.opensim else ""),
+             "|---|---:|---|---:|---:|---:|---:|" + ("---:|---:|" if options.opensim else "")]
     for r in rows:
         spread = (f"{_fmt(r['objective_median_mps'])} ({_fmt(r['objective_min_mps'])} - "
                   f"{_fmt(r['objective_max_mps'])})" if r["runs"] > 1 else _fmt(r["objective_median_mps"]))
         share = r["fraction_of_spline_reference"]
         fraction = "-" if share is None else f"{100 * share:.1f}%"
         note = " (reused)" if r["reused"] else ""
+        judged = (f" {_fmt(r.get('opensim_objective_mps'))} | {r.get('opensim_feasible', '-')} |"
+                  if options.opensim else "")
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
-                     f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |")
+                     f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |" + judged)
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -492,15 +527,24 @@ def register(subparsers):
     p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
     p.add_argument("--no-render", action="store_true", help="skip the video")
+    p.add_argument("--no-opensim", action="store_true",
+                   help="skip the OpenSim replays of the best tosses (done by default where opensim is installed)")
     p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
     p.set_defaults(func=run)
+
+
+def _opensim_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("opensim") is not None
 
 
 def run(args) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
     options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
-                             learned_runs=learned, cache=args.cache, resume=args.resume, render=not args.no_render)
+                             learned_runs=learned, cache=args.cache, resume=args.resume, render=not args.no_render,
+                             opensim=not args.no_opensim and _opensim_installed())
     summary = compare(options)
     print(Path(summary["files"]["table_md"]).read_text())
     print(f"wrote {args.out}/table.md, table.csv, result.json, " + ", ".join(

@@ -76,7 +76,8 @@ def _reject(model: str, args: argparse.Namespace, names: tuple[str, ...]) -> Non
 def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, solve_pendulum
 
-    _reject("pendulum", args, ("spline", "guesses", "recompute", "muscle", "start_activation"))
+    _reject("pendulum", args, ("spline", "guesses", "recompute", "muscle", "start_activation", "angle_margin",
+                               "position_margin"))
     if args.scheme == "multiple-shooting":
         raise ValueError("the pendulum is solved by collocation; multiple-shooting is for arm28 and arm26")
     duration = 1.0 if args.duration is None else args.duration
@@ -105,7 +106,7 @@ def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
     from optim.hs051 import REPORT_ITERATIONS, solve_hs051
 
     _reject("hs051", args, ("duration", "nodes", "scheme", "derivatives", "spline", "guesses", "recompute",
-                            "muscle", "start_activation"))
+                            "muscle", "start_activation", "angle_margin", "position_margin"))
     result = solve_hs051()
     print(f"HS051: {result.status_name}, {result.n_iter} iterations (report: {REPORT_ITERATIONS}), "
           f"f = {result.objective:.3e}")
@@ -126,8 +127,10 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
         if args.derivatives not in (None, "numeric"):
             raise ValueError(f"{model}: only numeric derivatives (MuJoCo's) are offered")
         task = TossTask(model=model, duration=2.0 if args.duration is None else args.duration,
-                        **{k: v for k, v in (("muscle", args.muscle), ("start_activation", args.start_activation))
-                           if v is not None})
+                        **{k: v for k, v in (("muscle", args.muscle), ("start_activation", args.start_activation),
+                                             ("angle_margin", None if args.angle_margin is None
+                                              else float(np.radians(args.angle_margin))),
+                                             ("position_margin", args.position_margin)) if v is not None})
         compiled = task.compile()
         if args.scheme in ("trapezoid", "hermite-simpson"):
             return _collocate_arm(model, compiled, args, out)
@@ -227,6 +230,10 @@ def register(subparsers) -> None:
                         help="arm: muscle model, thelen (compliant, OpenSim's) or rigid (default: the task's)")
     parser.add_argument("--start-activation", type=float, default=None, metavar="A",
                         help="arm: every muscle's start activation (default: the static-pose activations)")
+    parser.add_argument("--angle-margin", type=float, default=None, metavar="DEG",
+                        help="arm: safety margin of every angle constraint, deg (default 0)")
+    parser.add_argument("--position-margin", type=float, default=None, metavar="M",
+                        help="arm: safety margin of the hand-anterior constraint, m (default 0)")
     parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                         help="arm: reference cache folder (default runs/reference)")
     parser.add_argument("--out", required=True, type=Path, help="output folder")

@@ -66,7 +66,7 @@ not solves: two solves whose guesses share an origin count once. result.json rec
 all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
-model, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
+model, the start state, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
 :func:`reference` returns it without recomputing.
 """
 from __future__ import annotations
@@ -1228,10 +1228,13 @@ def model_digest(model: mujoco.MjModel) -> str:
 
 
 def cache_key(task: TossTask, settings: ReferenceSettings, compiled: CompiledTask | None = None) -> str:
-    """``<model>-<free|spline>-<12 hex of sha256(task dict, compiled model, settings, VERSION)>``;
-    ``compiled``: the caller's compilation of ``task``, if it has one."""
-    model = (task.compile() if compiled is None else compiled).model
-    blob = json.dumps({"task": task.to_dict(), "model_digest": model_digest(model),
+    """``<model>-<free|spline>-<12 hex of sha256(task dict, compiled model, start state, settings,
+    VERSION)>``; ``compiled``: the caller's compilation of ``task``, if it has one. The start state
+    is in the key because the open-loop toss is unstable: a start moved at the 1e-8 level (another
+    static-pose solve) no longer replays a reference's objective."""
+    compiled = task.compile() if compiled is None else compiled
+    start = hashlib.sha256(np.ascontiguousarray(compiled.initial_state).tobytes()).hexdigest()
+    blob = json.dumps({"task": task.to_dict(), "model_digest": model_digest(compiled.model), "start_digest": start,
                        "settings": asdict(settings), "version": VERSION}, sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()[:12]
     return f"{task.model}-{'spline' if settings.spline else 'free'}-{digest}"

@@ -158,3 +158,22 @@ def test_an_unconfirmed_reference_gets_a_caveat():
     assert unconfirmed_note([run(True)]) is None
     note = unconfirmed_note([run(False)])
     assert "one of its 10 guesses" in note and "1.800 to 2.260" in note and "upper bounds" in note
+
+
+@pytest.mark.opensim
+def test_opensim_judges_each_best_toss(tmp_path):
+    """With ``opensim`` each method's best toss is replayed in OpenSim: two columns in the table,
+    the same metrics as the engine's (measured on the compliant model: 0.171 m/s in predkin, 0.161 in
+    OpenSim; the rigid model's run was 0.33 m/s away)."""
+    import opensim  # noqa: F401  (CI installs it: fail, do not skip)
+
+    task = TossTask(duration=0.2, muscle="thelen")
+    summary = compare(CompareOptions(out=str(tmp_path), methods=("cmaes",), task=task, cache=None,
+                                     budget_override=Budget(seeds=1, max_rollouts=60, timesteps={}),
+                                     render=False, opensim=True))
+    row = summary["table"][0]
+    assert isinstance(row["opensim_feasible"], bool) and np.isfinite(row["opensim_objective_mps"])
+    assert abs(row["opensim_objective_mps"] - row["objective_median_mps"]) < 0.05
+    assert "OpenSim m/s | OpenSim feasible" in (tmp_path / "table.md").read_text()
+    with open(tmp_path / "table.csv") as f:
+        assert "opensim_objective_mps" in next(csv.reader(f))
