@@ -267,36 +267,27 @@ def _muscles_arm26(root: str, bra_fmax: float, min_control: float) -> tuple[Musc
 
 # ---------------------------------------------------------------------------------------------
 # Arm28 (the report's model): no Arm26 wraps; deltoids wrap over ellipsoids fixed to the ground.
-# Stand-ins: cylinders with a tilted axis, fitted (envs.wrap_fit: differential evolution from
-# three seeds, then least squares) to OpenSim 4.6's DeltAnt and DeltPost path lengths AND shoulder
-# moment arms (weighted 30:1) over the shoulder's model range, -69.9..159.9 deg in 1-deg steps;
-# the elbow does not enter these paths (measured), and the fit also penalises any jump of the
-# MuJoCo path between steps. The tilt is what lets a circular cylinder follow an ellipsoid: the
-# arm's plane cuts a tilted cylinder in an ellipse, and MuJoCo wraps in the projection normal to
-# the axis, which maps that ellipse's tangents to the circle's (an untilted cylinder or a sphere
-# leaves 3 to 4 % moment-arm RMS: docs/decisions.md, "Wrap stand-ins"). The stand-ins sit at the
-# humeral head, not where the ellipsoids are: the path wraps round the ellipsoids' ends there.
-# The largest errors are at the ends of the range, where OpenSim's moment arm turns up as the
-# insertion nears the ellipsoid (below -70.9 / above 161.0 deg it is inside it: ``path_limits``).
-# Each note: errors over the fit's sweep, then over the 25 x 25 grid of both model ranges that
-# the tests use (its 25 shoulder values weigh the range ends more).
+# The compliant muscle model follows OpenSim's own deltoid paths (envs.path_tables); these
+# stand-ins serve the rigid model and the drawing. Cylinders along ground z (the ellipsoids' long
+# axes after their 1.57-rad rotation about x) whose centre, radius and side were fitted
+# (differential evolution, then Nelder-Mead) to OpenSim 4.6's DeltAnt and DeltPost path lengths of
+# Arm28_Optimize over the shoulder range at elbow 20 deg. They sit at the humeral head, not where
+# the ellipsoids are: a cylinder there reproduces the path; one in the ellipsoid's place does not
+# (40 to 48 mm errors in a probe). Tilted cylinders fitted to the moment arms too (envs.wrap_fit)
+# halve the moment-arm error but roughen the rigid model's transition derivatives: not shipped
+# (docs/decisions.md, "Wrap stand-ins").
 
 ARM28_WRAPS = (
     WrapObject(
         "DeltAntWrap", "ground", "WrapEllipsoid", (1.57, 0.0, 0.0), (-0.13, 0.0, 0.14), "y", (0.15, 0.5, 0.05),
-        mujoco=MjWrap("cylinder", center=(-0.012668, -0.022565, 0.14), radius=0.04776,
-                      side=(0.045803, -0.064854, 0.202583), axis=(-0.53054, 0.384453, 0.755462),
-                      note="vs OpenSim 4.6, shoulder -69.9..159.9 deg (1-deg sweep): length RMS 0.15 mm, "
-                           "max 0.33 mm; moment arm RMS 0.43 mm (0.9 % of its RMS), max 3.9 mm. 25 x 25 "
-                           "grid: length 0.15 / 0.33 mm, moment arm 0.85 / 3.9 mm (1.7 %)"),
+        mujoco=MjWrap("cylinder", center=(-0.004020, -0.000273, 0.14), radius=0.023383, side=(0.042150, 0.007171, 0.14),
+                      note="path length vs OpenSim 4.6, shoulder -70..160 deg: RMS 0.12 mm, max 0.68 mm"),
     ),
     WrapObject(
         "DeltPostWrap", "ground", "WrapEllipsoid", (1.57, 0.0, 0.0), (-0.017545, 0.1, 0.152), "y", (0.05, 0.2, 0.15),
-        mujoco=MjWrap("cylinder", center=(0.003208, -0.006525, 0.152), radius=0.051687,
-                      side=(0.06452, -0.055011, 0.219646), axis=(-0.420208, 0.512963, 0.748527),
-                      note="vs OpenSim 4.6, shoulder -69.9..159.9 deg (1-deg sweep): length RMS 0.15 mm, "
-                           "max 1.2 mm; moment arm RMS 0.58 mm (1.2 % of its RMS), max 5.1 mm. 25 x 25 "
-                           "grid: length 0.25 / 1.2 mm, moment arm 1.1 / 5.1 mm (2.3 %)"),
+        mujoco=MjWrap("cylinder", center=(-0.017068, -0.023169, 0.152), radius=0.025736,
+                      side=(-0.011573, -0.074346, 0.152),
+                      note="path length vs OpenSim 4.6, shoulder -70..160 deg: RMS 0.23 mm, max 1.37 mm"),
     ),
 )
 

@@ -18,19 +18,20 @@ opensim_test = pytest.mark.opensim
 # ranges (mm). Muscles without wraps are the same polyline in both (measured < 1e-12 mm). With
 # wraps the MuJoCo stand-ins replace OpenSim's ellipsoids (fitted by envs.wrap_fit; the TRI
 # cylinder is kept). Bounds: about 10 % above the measured values given per muscle.
-# Length max, measured: Arm28 DeltAnt 0.327, DeltPost 1.164; Arm26 TRIlong 2.760, BIClong 0.487,
-# BRA 0.0237, TRIlat/TRImed 0.00214.
+# Length max, measured: Arm28 DeltAnt 0.861, DeltPost 1.708 (the rigid model's length-fitted
+# cylinders; the compliant model's tables: tests/test_path_tables.py); Arm26 TRIlong 2.760, BIClong
+# 0.487, BRA 0.0237, TRIlat/TRImed 0.00214.
 PATH_TOLERANCE_MM = {
-    "arm28": {"DeltAnt": 0.36, "DeltPost": 1.28},
+    "arm28": {"DeltAnt": 0.95, "DeltPost": 1.9},
     "arm26": {"TRIlong": 3.0, "BIClong": 0.54, "BRA": 0.026, "TRIlat": 0.0024, "TRImed": 0.0024},
 }
-# Moment arm (RMS, max) per coordinate, measured: Arm28 shoulder DeltAnt 0.846, 3.874 (1.7 % of its
-# RMS), DeltPost 1.113, 5.086 (2.3 %); Arm26 shoulder TRIlong 5.644, 12.95 (23 %: its stand-in is
+# Moment arm (RMS, max) per coordinate, measured: Arm28 shoulder DeltAnt 2.303, 11.24 (4.7 % of its
+# RMS), DeltPost 2.773, 13.42 (5.8 %); Arm26 shoulder TRIlong 5.644, 12.95 (23 %: its stand-in is
 # fitted to lengths, see envs.models), BIClong 0.112, 0.464 (0.7 %); Arm26 elbow BRA 0.0691, 0.2145,
 # TRIlat/TRImed 0.00787, 0.0229, TRIlong 0.00043, 0.00104 (the kept TRI cylinder's small error);
 # every other (muscle, coordinate) < 1e-9.
 MOMENT_ARM_TOLERANCE_MM = {
-    "arm28": {("DeltAnt", "r_shoulder_elev"): (0.93, 4.3), ("DeltPost", "r_shoulder_elev"): (1.23, 5.6)},
+    "arm28": {("DeltAnt", "r_shoulder_elev"): (2.55, 12.4), ("DeltPost", "r_shoulder_elev"): (3.05, 14.8)},
     "arm26": {("TRIlong", "r_shoulder_elev"): (6.2, 14.2), ("BIClong", "r_shoulder_elev"): (0.125, 0.52),
               ("BRA", "r_elbow_flex"): (0.076, 0.236), ("TRIlong", "r_elbow_flex"): (0.0005, 0.0012),
               ("TRIlat", "r_elbow_flex"): (0.0087, 0.025), ("TRImed", "r_elbow_flex"): (0.0087, 0.025)},
