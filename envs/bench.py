@@ -146,6 +146,8 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
     engine.close()
     if opensim:
         result.update(_bench_opensim(task, exc[0], result["engine_rollouts_per_s"]))
+        if result.get("opensim_rollout_s"):
+            result[f"{other}_speedup_vs_opensim"] = result["opensim_rollout_s"] * result[f"{other}_rollouts_per_s"]
     return result
 
 
