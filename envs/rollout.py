@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from envs import thelen
 from envs.task import CompiledTask, TaskMetrics
 
 MAX_JOINT_SPEED = 500.0
@@ -92,6 +93,7 @@ class RolloutEngine:
             raise ValueError(f"nthread must be >= 1, got {nthread}")
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        thelen.install_for(self.model)
         self._slices = state_slices(self.model)
         m = self.model
         self._sensor = {name: slice(m.sensor(name).adr[0], m.sensor(name).adr[0] + m.sensor(name).dim[0])

@@ -109,6 +109,13 @@ def install() -> None:
     _installed = True
 
 
+def install_for(model: mujoco.MjModel) -> None:
+    """:func:`install` if ``model`` has predkin's Thelen muscles: for code that receives a compiled
+    model rather than building it (a model unpickled in a worker process has no callbacks yet)."""
+    if model.nu and is_thelen(model).any():
+        install()
+
+
 def actuator_params(muscle: Muscle, tausmooth: float, mode: str = "implicit",
                     table: int = -1) -> tuple[tuple, tuple, tuple]:
     """(dynprm, gainprm, biasprm) of the MuJoCo actuator for ``muscle`` (layout: envs/native/thelen.c);

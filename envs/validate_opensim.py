@@ -32,6 +32,7 @@ from envs.models import MODELS
 from envs.muscle import thelen_active_force_length, thelen_passive_force_length
 from envs.plotting import pyplot
 from envs.simulate_cli import add_muscle_argument, add_start_arguments, start_options
+from envs.wrap_fit import mujoco_paths, opensim_paths
 
 DEFAULT_CASES = ("static", "const:0.05", "const:0.2", "const:0.5", "ramp:0.3", "ramp:0.8",
                  "random:0", "random:1", "random:2")
@@ -189,19 +190,9 @@ def forces_along(task, os_run) -> dict:
 def _mujoco_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Muscle path lengths (P, n_muscles) and moment arms (P, n_muscles, nv) at ``poses``: -dl/dq of
     each tendon, or a tabulated path's own (``envs.path_tables``)."""
-    import mujoco
-
-    m, d = task.model, mujoco.MjData(task.model)
-    lengths = np.empty((len(poses), task.n_muscles))
-    arms = np.empty((len(poses), task.n_muscles, m.nv))
-    jac = np.empty((m.ntendon, m.nv))
-    index = [m.tendon(name).id for name in task.muscles]
-    for p, q in enumerate(poses):
-        d.qpos[:] = q
-        mujoco.mj_fwdPosition(m, d)
-        mujoco.mju_sparse2dense(jac, d.ten_J, m.ten_J_rownnz, m.ten_J_rowadr, m.ten_J_colind)
-        lengths[p] = d.ten_length[index]
-        arms[p] = -jac[index]
+    m = task.model
+    paths = mujoco_paths(m, poses, task.muscles)
+    lengths, arms = paths.lengths, paths.moment_arms
     # Tabulated paths: the tables' lengths and moment arms (their tendons are drawn only).
     lengths = task.muscle_lengths(poses, lengths)
     for i, table in task.path_tables.items():
@@ -212,22 +203,8 @@ def _mujoco_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray
 
 
 def _opensim_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from envs.opensim_model import build_opensim_model
-
-    model = build_opensim_model(task.definition)
-    state = model.initSystem()
-    coordinates = [model.getCoordinateSet().get(c) for c in task.coordinates]
-    muscles = [model.getMuscles().get(n) for n in task.muscles]
-    lengths = np.empty((len(poses), len(muscles)))
-    arms = np.empty((len(poses), len(muscles), len(coordinates)))
-    for p, q in enumerate(poses):
-        for c, value in zip(coordinates, q):
-            c.setValue(state, float(value), False)
-        model.realizePosition(state)
-        for k, muscle in enumerate(muscles):
-            lengths[p, k] = muscle.getLength(state)
-            arms[p, k] = [muscle.computeMomentArm(state, c) for c in coordinates]
-    return lengths, arms
+    paths = opensim_paths(task.definition, poses, task.muscles)
+    return paths.lengths, paths.moment_arms
 
 
 def path_check(task, n_grid: int = 25) -> dict:

@@ -88,6 +88,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from envs import thelen
 from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask, TossTask
 from optim.collocation import coo_sum_index
@@ -192,6 +193,7 @@ class Segments:
         self.model = without_sensors(task.model)
         self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        thelen.install_for(self.model)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         s = state_slices(self.model)
         self.state_index = node_state_index(self.model)

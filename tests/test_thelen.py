@@ -146,3 +146,18 @@ def test_parameter_rows_are_checked():
         thelen.fiber_state(np.zeros(29), 0.5, 1.0, 0.3)
     with pytest.raises(ValueError, match="unknown fibre integration mode 'rk'"):
         thelen.actuator_params(ARM28.muscles[0], 0.05, mode="rk")
+
+
+def _static_drift_in_worker(task) -> float:
+    with RolloutEngine(task, nthread=1) as engine:
+        rollout = engine.simulate(task.static_excitations())
+    return float(np.degrees(np.abs(rollout.q[0] - rollout.q[0, 0]).max()))
+
+
+def test_a_compiled_task_shipped_to_a_fresh_process_has_its_muscles(arm28_thelen):
+    """A spawned worker that receives a compiled task (no model build of its own) gets the native
+    callbacks from the engine: the static start holds there too (without them the arm falls)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        assert pool.apply(_static_drift_in_worker, (arm28_thelen,)) < 1e-6
