@@ -135,7 +135,7 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
         "engine_rollouts_per_s": batch / engine_s, "bare_rollouts_per_s": batch / bare_s,
         "engine_vs_bare_ratio": bare_s / engine_s,
         "engine_vs_bare_ratio_median": timed["bare"][1] / timed["engine"][1],
-        f"{other}_rollouts_per_s": batch / timed["other"][0],
+        f"{task.task.muscle}_rollouts_per_s": batch / engine_s, f"{other}_rollouts_per_s": batch / timed["other"][0],
         "compliant_vs_rigid_time_ratio": (timed["engine"][1] / timed["other"][1] if other == "rigid"
                                           else timed["other"][1] / timed["engine"][1]),
         "env_steps_per_s": len(actions) / env_s,
@@ -147,7 +147,10 @@ def bench_engine(model: str = "arm28", batch: int = 64, repeats: int = 3, thread
     if opensim:
         result.update(_bench_opensim(task, exc[0], result["engine_rollouts_per_s"]))
         if result.get("opensim_rollout_s"):
-            result[f"{other}_speedup_vs_opensim"] = result["opensim_rollout_s"] * result[f"{other}_rollouts_per_s"]
+            from envs.mjcf import MUSCLE_MODELS
+
+            for muscle in MUSCLE_MODELS:
+                result[f"{muscle}_speedup_vs_opensim"] = result["opensim_rollout_s"] * result[f"{muscle}_rollouts_per_s"]
     return result
 
 

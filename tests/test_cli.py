@@ -61,7 +61,7 @@ def test_bench_writes_its_figures(tmp_path):
     assert main(["bench", "--batch", "4", "--repeats", "1", "--no-opensim", "--out", str(tmp_path)]) == 0
     bench = json.loads((tmp_path / "bench.json").read_text())
     for key in ("engine_rollouts_per_s", "bare_rollouts_per_s", "engine_vs_bare_ratio", "env_steps_per_s",
-                "opensim_rollout_s", "speedup_vs_opensim", "cores", "mujoco", "muscle", "thelen_rollouts_per_s",
+                "opensim_rollout_s", "speedup_vs_opensim", "cores", "mujoco", "muscle", "thelen_rollouts_per_s", "rigid_rollouts_per_s",
                 "compliant_vs_rigid_time_ratio", "engine_vs_bare_ratio_median"):
         assert key in bench, key
     assert np.isfinite(bench["compliant_vs_rigid_time_ratio"]) and bench["compliant_vs_rigid_time_ratio"] > 0
