@@ -155,8 +155,7 @@ class RolloutEngine:
         activation = act_rows[:, :, t.activation_index]
         if t.compliant:
             # The compliant muscles' path lengths (tabulated paths from the joint angles) and tension.
-            q_rows = np.concatenate([state0[:, None, s["qpos"]], state[:, idx[1:] - 1, s["qpos"]]], axis=1)
-            length = t.muscle_lengths(q_rows, length)
+            length = t.muscle_lengths(q_path[:, idx], length)
             fiber = act_rows[:, :, t.fiber_index]
             force = t.tendon_forces(activation, fiber, length)
         else:

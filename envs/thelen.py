@@ -36,8 +36,8 @@ import mujoco
 import numpy as np
 
 from envs.models import Muscle
+from envs.muscle import MIN_ACTIVATION
 
-MIN_ACTIVATION = 0.01
 FV_EXTRAPOLATION_THRESHOLD = 0.95
 """OpenSim's default ``fv_linear_extrap_threshold``."""
 MAX_PENNATION = float(np.arccos(0.1))
