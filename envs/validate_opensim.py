@@ -152,8 +152,9 @@ def compare_case(task, engine, case: Case, *, tendon_strain: float | None = None
 def _at_control_times(run, every: int):
     from dataclasses import replace
 
-    return replace(run, **{f: getattr(run, f)[::every] for f in ("times", "q", "qdot", "activation", "muscle_length",
-                                                                 "fiber_length", "tendon_force", "moment_arm")})
+    fields = {f: getattr(run, f)[::every] for f in ("times", "q", "qdot", "activation", "muscle_length",
+                                                    "fiber_length", "tendon_force", "moment_arm")}
+    return replace(run, points={k: v[::every] for k, v in run.points.items()}, **fields)
 
 
 def forces_along(task, os_run) -> dict:
