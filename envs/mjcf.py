@@ -92,7 +92,7 @@ class ModelOptions:
     timestep: float = 0.001
     integrator: str = "Euler"
     tausmooth: float = 0.05
-    muscle: str = "rigid"
+    muscle: str = "thelen"
     """One of :data:`MUSCLE_MODELS`."""
     fiber_mode: str | None = None
     """Thelen fibre integration (``envs.thelen.MODES``); None: ``continuous`` under RK4, else ``implicit``."""

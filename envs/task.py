@@ -80,7 +80,7 @@ class TossTask:
     """Safety margin (m) by which the hand must clear ``anterior_limit`` at T."""
     tausmooth: float = 0.05
     """Width of the smooth switch between activation and deactivation time constants."""
-    muscle: str = "rigid"
+    muscle: str = "thelen"
     """Muscle model (``envs.mjcf.MUSCLE_MODELS``): ``thelen``, OpenSim's Thelen 2003 muscle with its
     compliant tendon (a fibre-length state per muscle), or ``rigid``, MuJoCo's muscle with a rigid
     tendon and fitted curves."""

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.mjcf import LOAD_KINDS, HandLoad
+from envs.mjcf import LOAD_KINDS, MUSCLE_MODELS, HandLoad
 from envs.models import MODELS
 from envs.plotting import pyplot
 
@@ -169,11 +169,11 @@ class Condition:
         gravity = f"{place} ({self.gravity:g})" if place else f"g = {self.gravity:g}"
         return gravity if self.load.kind == "none" else f"{gravity}, {self.load.kind} {self.magnitude}"
 
-    def task(self, model: str = "arm28", duration: float = 2.0):
+    def task(self, model: str = "arm28", duration: float = 2.0, muscle: str | None = None):
         from envs.task import TossTask
 
         return TossTask(model=model, duration=duration, gravity=(0.0, -self.gravity if self.gravity else 0.0, 0.0),
-                        hand_load=self.load)
+                        hand_load=self.load, **({} if muscle is None else {"muscle": muscle}))
 
 
 def conditions(gravities: list[float], loads: list[HandLoad], product: bool = False) -> list[Condition]:
@@ -193,6 +193,8 @@ class SweepSettings:
 
     model: str = "arm28"
     duration: float = 2.0
+    muscle: str | None = None
+    """The task's muscle model (``envs.mjcf.MUSCLE_MODELS``); None: the task's default."""
     reference: object = None
     """``optim.reference.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
     cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
@@ -219,7 +221,8 @@ class SweepSettings:
         self.resolved_reference()
         from envs.task import TossTask
 
-        TossTask(model=self.model, duration=self.duration).compile()  # the task's own checks of the duration
+        TossTask(model=self.model, duration=self.duration,  # the task's own checks of the duration and muscle
+                 **({} if self.muscle is None else {"muscle": self.muscle})).compile()
 
 
 @dataclass
@@ -256,10 +259,11 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     from optim.reference import reference, write_reference_run
 
     folder.mkdir(parents=True, exist_ok=True)
-    row = {"condition": condition.name, "label": condition.label, "gravity_mps2": condition.gravity,
-           "load": condition.load.kind, "load_magnitude": condition.magnitude, "feasible": False}
+    task = condition.task(settings.model, settings.duration, settings.muscle)
+    row = {"condition": condition.name, "label": condition.label, "muscle": task.muscle,
+           "gravity_mps2": condition.gravity, "load": condition.load.kind, "load_magnitude": condition.magnitude,
+           "feasible": False}
     solved, errors = Solved(row), []
-    task = condition.task(settings.model, settings.duration)
     try:
         compiled = task.compile()  # e.g. a load too heavy for the muscles to hold the start pose
     except ValueError as err:
@@ -308,7 +312,7 @@ def judge(row: dict) -> dict:
 
 
 # ---- outputs ------------------------------------------------------------------------------------
-COLUMNS = ("condition", "label", "gravity_mps2", "load", "load_magnitude", "feasible", "reference_mps",
+COLUMNS = ("condition", "label", "muscle", "gravity_mps2", "load", "load_magnitude", "feasible", "reference_mps",
            "reference_feasible", "reference_confirmed", "reference_status", "reference_wall_s", "reference_from_cache",
            "cmaes_mps", "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
            "shoulder_T_deg", "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m",
@@ -474,6 +478,8 @@ def register(subparsers) -> None:
                    help=f"reference with 2 guesses (500 iterations), CMA-ES {QUICK_CMAES_ROLLOUTS} rollouts")
     p.add_argument("--model", choices=sorted(MODELS), default="arm28", help="arm model (default arm28)")
     p.add_argument("--duration", type=float, default=2.0, help="movement time T in s (default 2)")
+    p.add_argument("--muscle", choices=MUSCLE_MODELS, default=None,
+                   help="muscle model (default: the task's, thelen: compliant tendon; rigid: MuJoCo's muscle)")
     p.add_argument("--cmaes-rollouts", type=int, default=None,
                    help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
@@ -491,7 +497,8 @@ def run(args: argparse.Namespace) -> int:
     if budget is None:
         budget = QUICK_CMAES_ROLLOUTS if args.quick else FULL_CMAES_ROLLOUTS
     reference = quick_reference_settings() if args.quick else ReferenceSettings(spline=True)
-    settings = SweepSettings(model=args.model, duration=args.duration, reference=replace(reference, seed=args.seed),
+    settings = SweepSettings(model=args.model, duration=args.duration, muscle=args.muscle,
+                             reference=replace(reference, seed=args.seed),
                              cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
     rows = sweep(condition_list, args.out, settings)
     return 0 if all(row["feasible"] for row in rows) else 1

@@ -2,6 +2,7 @@
 ``predkin collocate arm28 --scheme trapezoid|hermite-simpson``, on a 0.2-s toss."""
 from __future__ import annotations
 
+import copy
 import json
 
 import mujoco
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from agents.cli import main as predkin
+from envs import thelen
 from envs.task import TossTask
 from optim.arm_collocation import MujocoDynamics, interval_excitations, replay, solve_toss
 from optim.collocation import Trajectory
@@ -21,26 +23,38 @@ def short_task():
     return SHORT.compile()
 
 
-def test_dynamics_are_the_derivative_of_mujocos_step(short_task):
+@pytest.mark.parametrize("muscle", ["thelen", "rigid"])
+def test_dynamics_are_the_derivative_of_mujocos_step(muscle):
     """xdot of a state is the limit of MuJoCo's Euler step from it: (step(x) - x) / h for the
-    velocities and activations, and qpos_dot = qvel (semi-implicit Euler moves qpos by h qvel')."""
-    m, d = short_task.model, mujoco.MjData(short_task.model)
-    dyn = MujocoDynamics(short_task)
+    velocities and activations, and qpos_dot = qvel (semi-implicit Euler moves qpos by h qvel').
+    The compliant fibres' rate is the continuous one: the engine's implicit fibre step is compared
+    in the continuous mode, whose Euler step is that rate."""
+    task = TossTask(duration=0.2, muscle=muscle).compile()
+    m = task.model
+    if task.compliant:
+        m = copy.deepcopy(m)
+        m.actuator_dynprm[thelen.is_thelen(m), thelen.MODE_SLOT] = thelen.MODES["continuous"]
+        thelen.install_for(m)
+    d = mujoco.MjData(m)
+    dyn = MujocoDynamics(task)
     rng = np.random.default_rng(0)
     nq, nv = m.nq, m.nv
     for _ in range(5):
-        mujoco.mj_setState(m, d, short_task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_setState(m, d, task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         d.qvel[:] = rng.uniform(-2, 2, nv)
-        d.act[:] = rng.uniform(0.05, 0.95, m.na)
-        u = rng.uniform(0, 1, short_task.n_muscles)
+        d.act[task.activation_index] = rng.uniform(0.05, 0.95, task.n_muscles)
+        d.act[task.fiber_index] *= rng.uniform(0.95, 1.05, task.fiber_index.size)
+        u = rng.uniform(0, 1, task.n_muscles)
         x = np.concatenate([d.qpos, d.qvel, d.act])
         xdot = dyn.value(x[None], u[None])[0]
-        d.ctrl[: short_task.n_muscles] = u
+        d.ctrl[: task.n_muscles] = u
         mujoco.mj_step(m, d)
         h = m.opt.timestep
         assert np.allclose((d.qvel - x[nq: nq + nv]) / h, xdot[nq: nq + nv], rtol=1e-9, atol=1e-9)
         assert np.allclose((d.act - x[nq + nv:]) / h, xdot[nq + nv:], rtol=1e-9, atol=1e-9)
         assert np.allclose(xdot[:nq], x[nq: nq + nv])
+        if task.compliant:
+            assert np.abs(xdot[nq + nv:][task.fiber_index]).max() > 0.1  # the fibres move
 
 
 def test_interval_excitations_are_the_means_of_the_collocated_controls(short_task):

@@ -2,6 +2,7 @@
 import inspect
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -39,8 +40,10 @@ def test_gymnasium_and_sb3_checks(env_id):
     check_env(e.unwrapped, skip_render_check=False)
     sb3_check_env(e.unwrapped, warn=False)
     n = 8 if env_id.startswith("Arm28") else 6
-    assert e.action_space.shape == (n,) and e.observation_space.shape == (2 * 2 + n + 7,)
-    assert e.unwrapped.model.nu == e.unwrapped.model.na == n
+    compliant = e.unwrapped.task.compliant  # the default muscle: activation and fibre length each
+    assert compliant
+    assert e.action_space.shape == (n,) and e.observation_space.shape == (2 * 2 + 2 * n + 7,)
+    assert e.unwrapped.model.nu == n and e.unwrapped.model.na == 2 * n
     e.close()
 
 
@@ -50,7 +53,8 @@ def test_env_and_engine_give_the_same_trajectory(env):
     qpos, act, _, _, _, info = _episode(env, actions)
     r = RolloutEngine(task).simulate(actions)
     np.testing.assert_allclose(qpos, r.q[0], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(act[:, : task.n_muscles], r.activation[0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(act[:, task.activation_index], r.activation[0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(act[:, task.fiber_index], r.fiber_length[0], rtol=0, atol=1e-10)
     assert info["objective_mps"] == pytest.approx(r.metrics.objective[0], abs=1e-10)
     assert info["violation"] == pytest.approx(r.metrics.violation[0], abs=1e-10)
 
@@ -96,8 +100,13 @@ def test_observation_layout(env):
     task = env.unwrapped.task
     np.testing.assert_allclose(obs[:2], task.start_pose, atol=1e-6)
     np.testing.assert_allclose(obs[4:12], task.initial_activation, atol=1e-6)
-    assert obs[12] == pytest.approx(2.0)
-    np.testing.assert_allclose(obs[16:19], 0.0, atol=1e-6)
+    start = mujoco.MjData(task.model)
+    mujoco.mj_setState(task.model, start, task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    fibres = start.act[task.fiber_index]  # at rest: the fibre-tendon equilibrium of the static start
+    assert np.all((fibres > 0.5) & (fibres < 1.5))
+    np.testing.assert_allclose(obs[12:20], fibres, atol=1e-6)
+    assert obs[20] == pytest.approx(2.0)
+    np.testing.assert_allclose(obs[24:27], 0.0, atol=1e-6)
     assert obs.dtype == np.float32
 
 

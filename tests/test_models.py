@@ -3,6 +3,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from envs import thelen
 from envs.mjcf import HandLoad, JointStop, ModelOptions, build_model
 from envs.models import ARM26, ARM28, get_definition
 from envs.muscle import (ACTIVE_LMAX, ACTIVE_LMIN, series_passive_force_length, thelen_active_force_length,
@@ -10,10 +11,12 @@ from envs.muscle import (ACTIVE_LMAX, ACTIVE_LMIN, series_passive_force_length, 
 from envs.task import TossTask
 
 
+@pytest.mark.parametrize("muscle, states", [("thelen", 2), ("rigid", 1)])
 @pytest.mark.parametrize("definition, n", [(ARM28, 8), (ARM26, 6)])
-def test_model_counts_and_names(definition, n):
-    m = build_model(ModelOptions(model=definition.name))
-    assert (m.nq, m.nv, m.nu, m.na, m.ntendon) == (2, 2, n, n, n)
+def test_model_counts_and_names(definition, n, muscle, states):
+    """A compliant muscle has two states (activation, fibre length), a rigid one its activation."""
+    m = build_model(ModelOptions(model=definition.name, muscle=muscle))
+    assert (m.nq, m.nv, m.nu, m.na, m.ntendon) == (2, 2, n, states * n, n)
     assert [m.actuator(i).name for i in range(m.nu)] == list(definition.muscle_names)
     assert [m.joint(i).name for i in range(m.njnt)] == ["r_shoulder_elev", "r_elbow_flex"]
     for name in ("hand_pos", "hand_vel", "wrist_pos", "wrist_vel"):
@@ -47,8 +50,9 @@ def test_thelen_mapping():
 
 
 def _mujoco_curves(name, L):
-    """MuJoCo's active and passive (muscle bias plus tendon spring) curves of one muscle, in F0."""
-    m = build_model()
+    """MuJoCo's active and passive (muscle bias plus tendon spring) curves of one rigid-tendon
+    muscle, in F0."""
+    m = build_model(ModelOptions(muscle="rigid"))
     i = m.actuator(name).id
     muscle = ARM28.muscle(name)
     lengths = muscle.tendon_slack_length + muscle.optimal_fiber_length * np.asarray(L)
@@ -79,18 +83,28 @@ def test_force_length_curves_follow_thelen(name):
 
 
 def _moment_arms(task, q):
+    """d(path length)/dq per muscle and coordinate: negative for a muscle that flexes the joint
+    when it shortens. A tabulated muscle's actuator acts on its table's coordinate with gear 1,
+    its path's slope is the table's (OpenSim's moment arm, negated)."""
     m = task.model
     d = mujoco.MjData(m)
     d.qpos[:] = q
     mujoco.mj_fwdPosition(m, d)
     moment = np.zeros((m.nu, m.nv))
     mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
-    return moment  # d(length)/dq: negative for a muscle that flexes the joint when it shortens
+    for i, table in task.path_tables.items():
+        j = m.joint(table.coordinate).qposadr[0]
+        slope = thelen.table_path(table.data(), np.array([q[j]]))[1][0]
+        assert moment[i, j] == 1.0 and slope != 0.0
+        moment[i, j] = slope
+    return moment
 
 
+@pytest.mark.parametrize("muscle", ["thelen", "rigid"])
 @pytest.mark.parametrize("model", ["arm28", "arm26"])
-def test_moment_arms_have_anatomical_signs(model):
-    task = TossTask(model=model).compile()
+def test_moment_arms_have_anatomical_signs(model, muscle):
+    task = TossTask(model=model, muscle=muscle).compile()
+    assert bool(task.path_tables) == (model == "arm28" and muscle == "thelen")
     shoulder, elbow = 0, 1
     flexors, extensors = ("BIClong", "BICshort", "BRA"), ("TRIlong", "TRIlat", "TRImed")
     lo_s, hi_s = task.ranges["r_shoulder_elev"]
@@ -120,7 +134,8 @@ def test_bra_moment_arm_near_extension(arm28):
 def test_joint_stop_has_the_reports_stiffness():
     k = 222.0 * 180.0 / np.pi  # N m / rad
     lower = np.radians(-5.0)
-    m = build_model(ModelOptions(gravity=(0.0, 0.0, 0.0), stops={"r_elbow_flex": JointStop(lower, 2.4, k, 47.6)}))
+    m = build_model(ModelOptions(gravity=(0.0, 0.0, 0.0), muscle="rigid",  # act[:] = 0.01 is every muscle's activation
+                                 stops={"r_elbow_flex": JointStop(lower, 2.4, k, 47.6)}))
 
     def penetration(torque):
         d = mujoco.MjData(m)
@@ -153,7 +168,7 @@ def test_bad_hand_loads_are_rejected(bad):
 
 
 def _hand_torques(load: HandLoad, qvel=(0.0, 0.0)):
-    m = build_model(ModelOptions(hand_load=load))
+    m = build_model(ModelOptions(hand_load=load, muscle="rigid"))  # act[:] = 0: no muscle force at all
     d = mujoco.MjData(m)
     d.qpos[:] = [np.pi / 2, 0.0]
     d.qvel[:] = qvel

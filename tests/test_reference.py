@@ -2,7 +2,10 @@
 the spline reference's parameters, the cache, derivatives, the command and bad input.
 
 The default checks use a 0.2-s toss (20 control intervals, two guesses), which has the full
-problem's structure at a tenth of its cost; the full Arm28 references are marked slow.
+problem's structure at a tenth of its cost; the full Arm28 references are marked slow. The
+machinery (guesses, screens, polishes, the cache, the closed-form muscle rows) is checked on the
+rigid-tendon muscle, whose solves are five times cheaper and whose rows are closed form; the
+default compliant muscle has its own checks below (short references, segment Jacobians).
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleSh
 from optim.spline import SplineParameterization
 from test_collocation import _dense_jacobian, _sparse_to_dense
 
-SHORT = TossTask(duration=0.2)
+SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
 
 
@@ -249,12 +252,12 @@ def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch
 
 def test_cache_key_follows_task_and_settings():
     key = cache_key(SHORT, FAST)
-    assert key == cache_key(TossTask(duration=0.2), ReferenceSettings(n_guesses=2, extra_guesses=0))
+    assert key == cache_key(TossTask(muscle="rigid", duration=0.2), ReferenceSettings(n_guesses=2, extra_guesses=0))
     assert key.startswith("arm28-free-")
     assert cache_key(SHORT, replace(FAST, spline=True)).startswith("arm28-spline-")
     others = {cache_key(SHORT, replace(FAST, spline=True)), cache_key(SHORT, replace(FAST, seed=1)),
-              cache_key(TossTask(duration=0.2, gravity=(0.0, -1.62, 0.0)), FAST),
-              cache_key(TossTask(duration=0.2, model="arm26"), FAST)}
+              cache_key(TossTask(muscle="rigid", duration=0.2, gravity=(0.0, -1.62, 0.0)), FAST),
+              cache_key(TossTask(muscle="rigid", duration=0.2, model="arm26"), FAST)}
     assert key not in others and len(others) == 4
 
 
@@ -281,7 +284,7 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
     cache, spline, _ = short
     out = tmp_path / "b"
     code = predkin(["collocate", "arm28", "--spline", "--duration", "0.2", "--guesses", "2", "--extra-guesses", "0",
-                    "--cache", str(cache), "--out", str(out)])
+                    "--muscle", "rigid", "--cache", str(cache), "--out", str(out)])
     assert code == 0
     assert "(cached)" in capsys.readouterr().out
     record = json.loads((out / "result.json").read_text())
@@ -327,7 +330,7 @@ def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences,
     """On a 70-ms toss away from the joint stops and the activation clamp (kinks); its last two
     segments bound their inner steps by the smooth max and min, the first five step by step. A mild
     rho spreads the smooth max over many steps (and keeps the second differences of the check accurate)."""
-    task = TossTask(duration=0.07).compile()
+    task = TossTask(muscle="rigid", duration=0.07).compile()
     sp = SplineParameterization(task) if spline else None
     problem = MultipleShooting(task, spline=sp, hessian="finite-difference", differences=differences,
                                path_sharpness=100.0)
@@ -383,7 +386,7 @@ def test_the_excitation_columns_are_mujocos_own(options):
     (so ``Segments.linearize`` may skip the 2 nu control columns and difference only the joint rows)."""
     import mujoco
 
-    task = TossTask(duration=0.1, **options).compile()
+    task = TossTask(muscle="rigid", duration=0.1, **options).compile()
     m, nm = task.model, task.n_muscles
     seg = Segments(task, block=10, nthread=1)
     assert seg.closed_form_muscles
@@ -415,7 +418,7 @@ def test_without_the_closed_form_the_control_columns_are_mujocos_differences():
     """With actearly the excitation moves this step's force too: the closed form no longer holds, and
     the Jacobians come from ``mjd_transitionFD`` alone (checked against differences of the segment
     map). RK4, which MuJoCo's transition derivatives do not support, is a clear error."""
-    task = TossTask(duration=0.04).compile()
+    task = TossTask(muscle="rigid", duration=0.04).compile()
     task.model.actuator_actearly[:] = 1
     seg = Segments(task, block=4, nthread=1)
     assert not seg.closed_form_muscles
@@ -430,7 +433,7 @@ def test_without_the_closed_form_the_control_columns_are_mujocos_differences():
         assert np.abs(numeric[: seg.nq + seg.nv]).max() > 0  # the excitation reaches the joints
         np.testing.assert_allclose(D[0, :, seg.nx + 2 * n + j], numeric, rtol=0, atol=1e-5 * np.abs(numeric).max())
     seg.close()
-    rk4 = TossTask(duration=0.04, integrator="RK4").compile()
+    rk4 = TossTask(muscle="rigid", duration=0.04, integrator="RK4").compile()
     seg = Segments(rk4, block=4, nthread=1)
     with pytest.raises(ValueError, match="RK4"):
         seg.linearize(rk4.initial_state[seg.state_index][None], u)
@@ -442,7 +445,7 @@ def test_interpolated_transition_derivatives_cost_a_fraction():
     interpolates them in between: the same outputs, exact after the first step, close to every step's
     (within 10% while the muscles activate from rest) but not equal; a segment that reaches a joint
     stop (the first: the elbow at step 39) is differenced at every step."""
-    task = TossTask(duration=0.04).compile()
+    task = TossTask(muscle="rigid", duration=0.04).compile()
     seg = Segments(task, block=4, nthread=1)
     rng = np.random.default_rng(4)
     x = np.tile(task.initial_state[seg.state_index], (3, 1))
@@ -526,6 +529,50 @@ def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
     assert run["iterations"] > 10 and run["record"]["feasible"]
 
 
+# ---- the compliant muscle (the default) -----------------------------------------------------
+def test_short_compliant_references_replay_their_objective_and_are_feasible(reference_cache):
+    task = TossTask(duration=0.2)
+    assert task.muscle == "thelen"
+    settings = replace(FAST, fit_free_round=False)  # two guesses each, confirmed or not
+    spline = reference(task, replace(settings, spline=True), reference_cache, workers=1)
+    free = reference(task, settings, reference_cache, workers=1)
+    for ref in (spline, free):
+        _check_replay(ref)
+        assert ref.result.extra["spread"]["n"] == 2 + (ref is free)
+        assert ref.result.objective_mps > 5.0
+        assert ref.result.extra["max_defect"] <= ITERATE_TOL
+        assert ref.rollouts.fiber_length.shape[-1] == task.compile().n_muscles
+    assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
+
+
+@pytest.mark.parametrize("differences, tol", [("central", 1e-2), ("forward", 0.2)])
+def test_compliant_segment_jacobians_against_differences_of_the_segment_map(differences, tol):
+    """The compliant fibre's step is stiff and curved (Thelen's force-velocity slope halves within
+    FV_BLEND of isometric): the chained one-step derivatives of a 10-ms segment agree with central
+    differences of the whole segment to 0.4 % with central transition differences, but only to
+    4 to 14 % with forward ones (docs/decisions.md: the references converge either way)."""
+    task = TossTask(duration=0.07).compile()
+    engine = RolloutEngine(task)
+    rng = np.random.default_rng(3)
+    exc = rng.uniform(0.1, 0.4, (task.n_controls, task.n_muscles))
+    _, state, _ = engine.raw(exc[None])
+    seg = Segments(task, block=1, nthread=1, centered=differences == "central")
+    assert not seg.closed_form_muscles
+    errors = []
+    for k in (19, 29, 49):
+        x = state[0, k][seg.state_index][None]
+        u = exc[(k + 1) // 10][None, None]
+        D = seg.linearize(x, u)[2][0, :, : seg.nx]
+        numeric = np.stack([(seg.run(x + e, u)[0] - seg.run(x - e, u)[0])[0] / 2e-6
+                            for e in 1e-6 * np.eye(seg.nx)], axis=1)
+        errors.append(np.abs(D - numeric).max() / np.abs(numeric).max())
+    assert max(errors) < tol
+    if differences == "forward":
+        assert max(errors) > 1e-2  # so that the central check above is the stronger claim
+    seg.close()
+    engine.close()
+
+
 # ---- the full references --------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("spline", [True, False])
@@ -580,7 +627,7 @@ def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
     from optim.reference import START_WINDOW_S
 
     for model, relaxed in (("arm26", True), ("arm28", False)):
-        task = TossTask(model=model, duration=0.2).compile()
+        task = TossTask(model=model, muscle="rigid", duration=0.2).compile()
         elbow = task.model.joint("r_elbow_flex").qposadr[0]
         nodes = round(START_WINDOW_S / task.task.control_dt)
         start = 0.0 if relaxed else 1e-6
@@ -608,7 +655,7 @@ def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
 def test_the_smooth_path_bounds_are_conservative_and_tight():
     """The smooth max of a segment's angles is >= their max (a feasible row keeps every step in
     range) and at most log(n_sub) / rho above it; likewise the smooth min below the min."""
-    task = TossTask(duration=0.2).compile()
+    task = TossTask(muscle="rigid", duration=0.2).compile()
     problem = MultipleShooting(task, block=4)
     q = np.random.default_rng(1).uniform(-1.0, 2.0, (problem.N, problem.n_sub, problem.nq))
     values, _ = problem._path(q)
@@ -623,7 +670,7 @@ def test_the_smooth_path_bounds_are_conservative_and_tight():
 def test_only_the_node_angles_are_bounded():
     """Node velocities and activations are free variables (the simulator clamps the activations at
     the first step); the angles keep their ranges at every node."""
-    task = TossTask(duration=0.2).compile()
+    task = TossTask(muscle="rigid", duration=0.2).compile()
     problem = MultipleShooting(task, block=4)
     lb, ub, _, _ = problem.bounds()
     lo = (lb[: problem.off_c] * problem.scale[: problem.off_c]).reshape(problem.N, problem.nx)

@@ -86,22 +86,27 @@ def test_rollout_gradient_matches_central_with_tiny_step(short_task):
     coarse.close(), fine.close()
 
 
+@pytest.mark.parametrize("muscle, tol, rollouts", [("rigid", 1e-5, 26), ("thelen", 2e-3, 58)])
 @pytest.mark.parametrize("form", ["sampled", "smooth", "minmax"])
-def test_transition_derivatives_match_central_differences(form, short_task):
+def test_transition_derivatives_match_central_differences(form, muscle, tol, rollouts):
     """Chained one-step derivatives against central differences of whole rollouts with a tiny step, at a
-    point where one muscle's spline dips below 0 and is clipped (its slope there must be 0)."""
-    exact = ShootingProblem(short_task, ProblemOptions(constraints=form, difference="transition"))
-    fine = ShootingProblem(short_task, ProblemOptions(constraints=form, difference="central", step=1e-6))
+    point where one muscle's spline dips below 0 and is clipped (its slope there must be 0). The
+    rigid muscle's rows are closed form (1 + 2 nx rollouts' worth of steps); the compliant
+    fibre's are MuJoCo's central differences of its stiff implicit step (1 + 2 (nx + nu); measured
+    1.2e-3 apart)."""
+    task = TossTask(duration=0.5, muscle=muscle).compile()
+    exact = ShootingProblem(task, ProblemOptions(constraints=form, difference="transition"))
+    fine = ShootingProblem(task, ProblemOptions(constraints=form, difference="central", step=1e-6))
     x = np.clip(exact.spline.static_params() + np.random.default_rng(3).uniform(0.0, 0.3, exact.n), 0, 1)
     x[:4] = [0.6, 0.0, 0.0, 0.5]  # muscle 0 undershoots between its zero knots
     assert (exact.spline.basis @ exact.spline.knots(x)[0])[:, 0].min() < -0.01
     g, ref = exact.gradient(x), fine.gradient(x)
-    assert np.linalg.norm(g - ref) <= 1e-5 * np.linalg.norm(ref)
+    assert np.linalg.norm(g - ref) <= tol * np.linalg.norm(ref)
     J, Jref = exact.jacobian(x), fine.jacobian(x)
-    assert np.linalg.norm(J - Jref) <= 1e-5 * np.linalg.norm(Jref)
-    # the values are the engine's; the derivatives cost 1 + 2 nx rollouts' worth of steps (closed-form excitation columns), counted
+    assert np.linalg.norm(J - Jref) <= tol * np.linalg.norm(Jref)
+    # the values are the engine's; the derivatives' steps are counted in rollouts
     assert exact.objective(x) == fine.objective(x)
-    assert exact.n_rollouts == 1 + exact._transition.rollouts_per_call == 26 and exact.n_engine_calls == 1
+    assert exact.n_rollouts == 1 + exact._transition.rollouts_per_call == rollouts and exact.n_engine_calls == 1
     exact.close(), fine.close()
 
 

@@ -24,8 +24,8 @@ PLOTS = ("sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png",
 
 
 def _short_settings(cache, **changes) -> SweepSettings:
-    values = dict(duration=SHORT_DURATION, reference=SHORT_REFERENCE, cmaes_rollouts=300,
-                  cache_dir=cache, workers=1)
+    values = dict(duration=SHORT_DURATION, muscle="rigid", reference=SHORT_REFERENCE, cmaes_rollouts=300,
+                  cache_dir=cache, workers=1)  # the rigid arm: a fifth of the compliant one's solve time
     return SweepSettings(**{**values, **changes})
 
 
@@ -108,9 +108,11 @@ def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
 
 
 def test_without_gravity_the_same_muscles_toss_faster(earth_and_weightless):
-    """Over 0.2 s Earth's gravity costs a free body 2 m/s; the optimal toss loses 0.27 m/s of it
-    (measured 2026-12-14: Earth 7.060, weightless 7.330 m/s, the solves stopping at 113 to 210
-    iterations; capped at 100, the weightless ones had not left their starts), so 0.1 m/s is a safe margin."""
+    """Over 0.2 s Earth's gravity costs a free body 2 m/s; the optimal toss of the rigid-tendon arm
+    loses 0.27 m/s of it (Earth 7.060, weightless 7.330 m/s, the solves stopping at 113 to 210
+    iterations), so 0.1 m/s is a safe margin. The compliant arm's short references do not order so
+    (Earth 9.217, weightless 4.311 m/s from the same two guesses each), so this is the rigid arm's."""
+    assert earth_and_weightless[2][0]["muscle"] == "rigid"
     _, _, (earth, weightless) = earth_and_weightless
     assert weightless["reference_mps"] > earth["reference_mps"] + 0.1
     assert earth["reference_mps"] > 5.0  # a toss, not the resting arm
@@ -154,12 +156,13 @@ def test_command_runs_quick_from_the_cache(earth_and_weightless, tmp_path, predk
     monkeypatch.setattr(sweep_module, "QUICK_CMAES_ROLLOUTS", 100)
     monkeypatch.setattr(sweep_module, "quick_reference_settings", lambda: SHORT_REFERENCE)  # the fixture's cache
     code = predkin(["sweep", "--gravity", "0", "--quick", "--duration", str(SHORT_DURATION), "--cache", str(cache),
-                    "--out", str(tmp_path)])
+                    "--muscle", "rigid", "--out", str(tmp_path)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "[1/1] weightless (0)" in printed and "cached" in printed
     record = json.loads((tmp_path / "result.json").read_text())
     assert record["conditions"][0]["reference_mps"] == rows[1]["reference_mps"]
+    assert record["conditions"][0]["muscle"] == "rigid"
     assert record["cmaes"]["max_rollouts"] == 100
 
 

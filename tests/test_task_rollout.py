@@ -1,7 +1,9 @@
 """The toss task and the rollout engine: static start, physics sanity, metrics, failures, bad input."""
+import mujoco
 import numpy as np
 import pytest
 
+from envs import thelen
 from envs.mjcf import HandLoad
 from envs.rollout import RolloutEngine, state_slices
 from envs.task import TossTask
@@ -16,12 +18,26 @@ def test_static_activations_hold_the_pose(arm28, engine28):
     np.testing.assert_allclose(arm28.start_pose, [0.0, np.radians(20.0)])
 
 
-def test_static_activations_come_from_static_optimization(arm28):
-    """They satisfy the equilibrium: muscle torques equal the gravity torques at the pose."""
-    problem = arm28.static_pose_problem()
-    torque = problem.moment_arms @ (problem.max_forces * arm28.initial_activation)
-    np.testing.assert_allclose(torque, problem.targets, atol=1e-6)
-    assert np.all(arm28.initial_activation >= 0.01 - 1e-12)
+@pytest.mark.parametrize("muscle", ["thelen", "rigid"])
+def test_static_activations_come_from_static_optimization(muscle):
+    """They hold the pose: at the start state with the static excitations the joints do not
+    accelerate and neither activations nor fibres move. For the rigid muscle the torques are linear
+    in the activations, and the static problem's equilibrium is exact; the compliant one's fibres
+    rest at their tendon equilibrium."""
+    task = TossTask(muscle=muscle).compile()
+    m, d = task.model, mujoco.MjData(task.model)
+    thelen.install_for(m)
+    mujoco.mj_setState(m, d, task.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d.ctrl[: task.n_muscles] = task.static_excitations()[0]
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.qacc, 0.0, atol=1e-9)
+    np.testing.assert_allclose(d.act_dot, 0.0, atol=1e-7)
+    assert np.all(task.initial_activation >= 0.01 - 1e-12)
+    assert task.initial_activation.max() > 0.02  # some muscles hold the arm against gravity
+    if muscle == "rigid":
+        problem = task.static_pose_problem()
+        torque = problem.moment_arms @ (problem.max_forces * task.initial_activation)
+        np.testing.assert_allclose(torque, problem.targets, atol=1e-6)
 
 
 def test_zero_excitation_from_a_raised_arm_falls_under_gravity():
