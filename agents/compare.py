@@ -106,7 +106,8 @@ def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, ou
     return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
 
 
-def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
+def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path, resume: bool,
+                 overwrite: bool = False) -> MethodRun:
     from optim.optimize_cli import CHECKPOINT, run_method
 
     name, _, popsize = method.partition("-")
@@ -114,7 +115,7 @@ def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path,
     if popsize:
         options["popsize"] = int(popsize)
     continuing = resume and (folder / CHECKPOINT).exists()
-    result, rollouts, history = run_method(name, compiled, options, folder, resume=continuing)
+    result, rollouts, history = run_method(name, compiled, options, folder, resume=continuing, overwrite=overwrite)
     return MethodRun(method, seed if method in STOCHASTIC else None, result, rollouts, history, folder)
 
 
@@ -175,6 +176,8 @@ class CompareOptions:
     """method -> finished ``predkin train`` folder to evaluate instead of training."""
     cache: str | None = "runs/reference"
     resume: bool = False
+    overwrite: bool = False
+    """Replace a shooting method's run folder that holds a run of other options (else it is refused)."""
     render: bool = True
     task: "TossTask | None" = None
     """None: the model's default toss. Another task (tests use a short one) excludes the learned
@@ -236,7 +239,7 @@ def compare(options: CompareOptions) -> dict:
             elif options.resume and (folder / "result.json").exists():
                 run = load_run(method, folder, reused=True)
             elif method in SHOOTING:
-                run = run_shooting(method, compiled, budget, seed, folder, options.resume)
+                run = run_shooting(method, compiled, budget, seed, folder, options.resume, options.overwrite)
             else:
                 run = run_learned(method, task, budget, seed, folder, options.resume)
             runs.append(run)
@@ -526,6 +529,8 @@ def register(subparsers):
     p.add_argument("--sac", default=None, help="a finished `predkin train --algo sac` folder to evaluate, not train")
     p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace method run folders in --out that hold runs of other options (refused without it)")
     p.add_argument("--no-render", action="store_true", help="skip the video")
     p.add_argument("--no-opensim", action="store_true",
                    help="skip the OpenSim replays of the best tosses (done by default where opensim is installed)")
@@ -543,7 +548,8 @@ def run(args) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
     options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
-                             learned_runs=learned, cache=args.cache, resume=args.resume, render=not args.no_render,
+                             learned_runs=learned, cache=args.cache, resume=args.resume, overwrite=args.overwrite,
+                             render=not args.no_render,
                              opensim=not args.no_opensim and _opensim_installed())
     summary = compare(options)
     print(Path(summary["files"]["table_md"]).read_text())

@@ -1,5 +1,7 @@
 """Controller kinds beyond learned policies, for ``predkin evaluate``, ``render`` and ``compare``.
 
+A run folder is read only once its run completed (``envs.records.require_complete``).
+
 - ``params``: a run folder (or its ``result.json``) whose record holds a spline parameter vector
   (IPOPT, SLSQP, CMA-ES, PSO, the spline-constrained collocation reference); the task comes from
   the folder's ``config.json``, the number of knots from the vector's length.
@@ -10,13 +12,13 @@
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from agents.evaluate import Controller, Loader, register_loader
 from envs.models import MODELS
+from envs.records import read_json, require_complete
 from envs.task import TossTask
 
 
@@ -28,14 +30,17 @@ def _task_of(folder: Path) -> TossTask:
     config = folder / "config.json"
     if not config.exists():
         raise FileNotFoundError(f"{folder}: no config.json to say which task this run solved")
-    return TossTask.from_dict(json.loads(config.read_text())["task"])
+    task = read_json(config).get("task")
+    if not isinstance(task, dict):
+        raise ValueError(f"{config} has no 'task' object to say which task this run solved")
+    return TossTask.from_dict(task)
 
 
 def _has_params(path: Path) -> bool:
     record = _record_path(path)
     if record.name != "result.json" or not record.exists():
         return False
-    return json.loads(record.read_text()).get("params") is not None
+    return read_json(record).get("params") is not None
 
 
 def _tiled(excitations: np.ndarray):
@@ -46,7 +51,10 @@ def _load_params(path: Path) -> Controller:
     from optim.spline import SplineParameterization
 
     record_path = _record_path(path)
-    record = json.loads(record_path.read_text())
+    require_complete(record_path.parent)
+    record = read_json(record_path)
+    if not isinstance(record.get("method"), str):
+        raise ValueError(f"{record_path} has no 'method' naming what made it")
     task = _task_of(record_path.parent)
     compiled = task.compile()
     params = np.asarray(record["params"], dtype=float)
@@ -64,6 +72,7 @@ def _is_trajectory_run(path: Path) -> bool:
 
 
 def _load_trajectory(path: Path) -> Controller:
+    require_complete(path)
     task = _task_of(path)
     compiled = task.compile()
     with open(path / "trajectory.csv") as f:
@@ -75,7 +84,7 @@ def _load_trajectory(path: Path) -> Controller:
         raise ValueError(f"{path}/trajectory.csv has no excitation column for every muscle") from None
     if table.shape[0] != compiled.n_controls + 1:
         raise ValueError(f"{path}/trajectory.csv has {table.shape[0]} rows, the task {compiled.n_controls + 1}")
-    record = json.loads((path / "result.json").read_text()) if (path / "result.json").exists() else {}
+    record = read_json(path / "result.json") if (path / "result.json").exists() else {}
     return Controller(kind="trajectory", method=record.get("method", path.name), task=task, source=str(path),
                       excitations=_tiled(table[:-1, columns]), seed=record.get("seed"),
                       n_rollouts=int(record.get("n_rollouts") or 0), wall_s=float(record.get("wall_s") or 0.0))

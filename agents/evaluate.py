@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from envs.records import require_complete
 from envs.task import TossTask
 
 if TYPE_CHECKING:
@@ -114,6 +115,8 @@ def find_loader(path: str | Path, kind: str | None = None) -> Loader:
     for loader in LOADERS.values():
         if loader.matches(path):
             return loader
+    if path.is_dir():
+        require_complete(path)  # a killed run's folder: say so rather than that it is no controller
     raise ValueError(f"{path} is not a controller of any known kind ({known})")
 
 
@@ -195,22 +198,32 @@ def evaluate_in_opensim(controller: Controller, seed: int = 0) -> Evaluation:
 
 
 def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
-             kind: str | None = None, simulator: str = "mujoco") -> "RunResult":
+             kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False) -> "RunResult":
     """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
-    ``out`` -> RunResult."""
-    from optim.record import write_config, write_run
+    the run folder ``out`` (``envs.records.start_run``: one holding another evaluation is refused
+    unless ``overwrite``) -> RunResult."""
+    from envs.records import check_output_folder, finish_run, interrupt_run, start_run
+    from optim.record import run_config, write_run
 
     if simulator not in SIMULATORS:
         raise ValueError(f"unknown simulator {simulator!r}; choose one of {SIMULATORS}")
     if simulator == "opensim" and episodes != 1:
         raise ValueError("--simulator opensim replays one episode; drop --episodes")
+    out = check_output_folder(default_out(Path(path), simulator) if out is None else out)
+    source = Path(path).resolve()
+    if source == out.resolve() or out.resolve() in source.parents:
+        raise ValueError(f"--out {out} holds the controller {path} itself; choose a folder outside it")
     controller = load_controller(path, kind)
-    evaluation = evaluate_in_opensim(controller, seed) if simulator == "opensim" else \
-        evaluate_controller(controller, episodes, seed)
-    out = Path(out) if out is not None else default_out(Path(path), simulator)
-    write_config(out, "evaluate", evaluation.task, {"source": str(path), "kind": controller.kind,
-                                                     "episodes": episodes, "seed": seed, "simulator": simulator})
-    write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
+    options = {"source": str(path), "kind": controller.kind, "episodes": episodes, "seed": seed, "simulator": simulator}
+    digest = start_run(out, run_config("evaluate", controller.task, options), overwrite)
+    try:
+        evaluation = evaluate_in_opensim(controller, seed) if simulator == "opensim" else \
+            evaluate_controller(controller, episodes, seed)
+        write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
+        finish_run(out, digest)
+    except BaseException as err:
+        interrupt_run(out, digest, err)
+        raise
     return evaluation.result
 
 
@@ -290,12 +303,14 @@ def register(subparsers):
                    help="replay in predkin's engine (default) or open loop in OpenSim 4.6 (needs opensim)")
     p.add_argument("--out", default=None,
                    help="output folder (default RUN/evaluate[_opensim] or <model>_evaluate[_opensim])")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run that --out holds (a folder holding another run is refused without it)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind,
-                      simulator=args.simulator)
+                      simulator=args.simulator, overwrite=args.overwrite)
     out = args.out or default_out(Path(args.controller), args.simulator)
     violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
     print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "

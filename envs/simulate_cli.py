@@ -74,14 +74,17 @@ def register(subparsers):
                         help="CSV (time + one column per muscle, OpenSim names) or OpenSim controls .sto")
     add_task_arguments(p)
     p.add_argument("--out", default="runs/simulate", help="output folder (default runs/simulate)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run that --out holds (a folder holding another run is refused without it)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from envs.records import write_json
+    from envs.records import check_output_folder, finish_run, interrupt_run, start_run, write_json
     from envs.rollout import RolloutEngine
     from envs.trajectory import read_excitations, write_trajectory
 
+    out = check_output_folder(args.out)
     task = task_from_args(args).compile()
     if args.constant is not None:
         if not (np.isfinite(args.constant) and 0.0 <= args.constant <= 1.0):
@@ -91,15 +94,21 @@ def run(args) -> int:
         excitations, source = read_excitations(args.excitations, task), str(args.excitations)
     else:
         excitations, source = task.static_excitations(), "static-pose activations (holds the start pose)"
-    write_json(f"{args.out}/config.json", {"command": "simulate", "excitations": source, "task": task.task.to_dict()})
-    engine = RolloutEngine(task)
-    start = time.perf_counter()
-    rollouts = engine.simulate(excitations)
-    wall = time.perf_counter() - start
-    paths = write_trajectory(task, rollouts, args.out)
-    record = {"method": "simulate", "model": task.task.model, "excitations": source,
-              **rollouts.metrics.record(0), "n_rollouts": 1, "wall_s": wall}
-    write_json(f"{args.out}/result.json", record)
+    digest = start_run(out, {"command": "simulate", "excitations": source, "task": task.task.to_dict()},
+                       args.overwrite)
+    try:
+        with RolloutEngine(task) as engine:
+            start = time.perf_counter()
+            rollouts = engine.simulate(excitations)
+            wall = time.perf_counter() - start
+        paths = write_trajectory(task, rollouts, out)
+        record = {"method": "simulate", "model": task.task.model, "excitations": source,
+                  **rollouts.metrics.record(0), "n_rollouts": 1, "wall_s": wall}
+        write_json(out / "result.json", record)
+        finish_run(out, digest)
+    except BaseException as err:
+        interrupt_run(out, digest, err)
+        raise
     m = rollouts.metrics.record(0)
     print(f"{task.task.model}: {source}")
     print(f"  hand vertical velocity at T: {m['objective_mps']} m/s, feasible: {m['feasible']}"

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.plotting import pyplot
+from envs.records import atomic_write
 from envs.rollout import Rollouts
 from envs.task import CompiledTask
 
@@ -56,7 +57,7 @@ def trajectory_table(task: CompiledTask, rollouts: Rollouts, i: int = 0) -> tupl
 def _write_opensim_table(path: Path, name: str, cols: list[str], table: np.ndarray, in_degrees: bool):
     header = (f"{name}\nversion=1\nnRows={table.shape[0]}\nnColumns={table.shape[1]}\n"
               f"inDegrees={'yes' if in_degrees else 'no'}\nendheader\n" + "\t".join(cols))
-    np.savetxt(path, table, delimiter="\t", header=header, comments="", fmt="%.8f")
+    atomic_write(path, lambda tmp: np.savetxt(tmp, table, delimiter="\t", header=header, comments="", fmt="%.8f"))
 
 
 def write_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str = "trajectory", i: int = 0,
@@ -67,7 +68,8 @@ def write_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str 
     cols, table = trajectory_table(task, rollouts, i)
     paths = {"csv": out / f"{name}.csv", "mot": out / f"{name}.mot",
              "controls": out / f"{name}_controls.sto", "states": out / f"{name}_states.sto"}
-    np.savetxt(paths["csv"], table, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
+    atomic_write(paths["csv"], lambda tmp: np.savetxt(tmp, table, delimiter=",", header=",".join(cols), comments="",
+                                                      fmt="%.10g"))
     t = rollouts.times
     _write_opensim_table(paths["mot"], name, ["time", *task.coordinates],
                          np.column_stack([t, np.degrees(rollouts.q[i])]), in_degrees=True)
@@ -113,7 +115,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     axes[0].set_title(title)
     fig.tight_layout()
     paths["plot_joints"] = out / f"{name}_joints.png"
-    fig.savefig(paths["plot_joints"], dpi=110)
+    atomic_write(paths["plot_joints"], lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
     n = task.n_muscles
@@ -130,7 +132,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     fig.suptitle(title)
     fig.tight_layout()
     paths["plot_excitations"] = out / f"{name}_excitations.png"
-    fig.savefig(paths["plot_excitations"], dpi=110)
+    atomic_write(paths["plot_excitations"], lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -142,7 +144,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     ax.set_title(title)
     fig.tight_layout()
     paths["plot_lengths"] = out / f"{name}_lengths.png"
-    fig.savefig(paths["plot_lengths"], dpi=110)
+    atomic_write(paths["plot_lengths"], lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
     return paths
 

@@ -10,9 +10,12 @@ The reported point is the best feasible toss any rollout of the run found (by th
 metrics), or, if none was feasible, the best of any kind; the solver's own final point is in
 ``extra["final"]``.
 
-Run folder (``optim.record``): config.json (before the run), result.json, history.csv,
+Run folder (``optim.record``): config.json (before the run), status.json (running, interrupted or
+complete; ``envs.records``), result.json, history.csv,
 convergence.png, the best trajectory and its plots; CMA-ES and PSO also checkpoint.pkl (every
-generation, for ``--resume``); IPOPT also ipopt_calls.csv and ipopt_calls.png (Figure 8).
+generation, for ``--resume``); IPOPT also ipopt_calls.csv and ipopt_calls.png (Figure 8). A folder
+holding another run is refused unless ``--overwrite``; ``--resume`` continues only a checkpoint
+written under the folder's own config.json (both carry the config's digest).
 """
 from __future__ import annotations
 
@@ -124,65 +127,92 @@ def warm_start_params(path, problem) -> np.ndarray:
 
 
 def run_method(method: str, task, options: dict | None = None, out: str | Path | None = None,
-               resume: bool = False):
+               resume: bool = False, overwrite: bool = False):
     """Run one method on ``task`` (TossTask or CompiledTask); returns (RunResult, best Rollouts, history).
 
     ``options``: flat dict of RunOptions, ProblemOptions and the method's options (an unknown key
-    raises). ``out``: write the run folder there. ``resume``: continue from ``out``'s checkpoint.
+    raises). ``out``: the run folder (``envs.records.start_run``: a folder holding another run is
+    refused unless ``overwrite``). ``resume``: continue from ``out``'s checkpoint, which must belong
+    to ``out``'s config.json. The folder's status is ``complete`` only once every output is written.
     """
+    from envs.records import check_output_folder, finish_run, interrupt_run, reopen_run, run_digest, start_run
     from envs.task import CompiledTask
-    from optim.gradient import IpoptOptions
     from optim.problem import ShootingProblem
-    from optim.record import RunResult, write_config, write_run
+    from optim.record import run_config, write_run
 
     compiled = task if isinstance(task, CompiledTask) else task.compile()
     run_options, problem_options, method_options = split_options(method, options)
+    if resume and method not in POPULATION_METHODS:
+        raise ValueError(f"--resume: only cmaes and pso checkpoint; {method} reruns from the start")
+    if resume and out is None:
+        raise ValueError("resume needs the run folder")
+    out = None if out is None else (Path(out) if resume else check_output_folder(out))
     problem = ShootingProblem(compiled, problem_options)
-    out = None if out is None else Path(out)
     try:
         x0 = (problem.spline.static_params() if run_options.warm_start is None
               else warm_start_params(run_options.warm_start, problem))
         resolved = {**asdict(run_options), **asdict(problem_options), **asdict(method_options)}
-        if out is not None and not resume:
-            out.mkdir(parents=True, exist_ok=True)
-            write_config(out, method, compiled, resolved)
-        start = time.perf_counter()
-        label = f"pso-{method_options.popsize}" if method == "pso" else method
-        if method in POPULATION_METHODS:
-            status, extra, final, wall = _run_population(method, problem, x0, run_options, method_options, out, resume)
-            if run_options.polish_rollouts and problem.best_feasible is not None:
-                start = time.perf_counter()
-                extra["polish"] = {"population_status": status, "from_mps": problem.best_feasible[0]}
-                remaining = None if run_options.max_wall_s is None else max(run_options.max_wall_s - wall, 1e-3)
-                status, polish, final = _run_gradient("ipopt", problem, problem.best_feasible[1],
-                                                      replace(run_options, max_wall_s=remaining), IpoptOptions())
-                extra["polish"].update(polish)
-                wall += time.perf_counter() - start
-                label += "+ipopt"
-        else:
-            if resume:
-                raise ValueError(f"--resume: only cmaes and pso checkpoint; {method} reruns from the start")
-            status, extra, final = _run_gradient(method, problem, x0, run_options, method_options)
-            wall = time.perf_counter() - start
-        best = problem.best_feasible or problem.best_any
-        x_best = best[1] if best is not None else final
-        best_rollouts = problem.rollout(x_best)
-        final_metrics = problem.rollout(final).metrics.record(0)
-        extra.update(problem.counters(), constraint_form=problem_options.constraints, n_constraints=problem.m,
-                     final={"objective_mps": final_metrics["objective_mps"], "feasible": final_metrics["feasible"],
-                            "violation": final_metrics["violation"], "params": final.tolist()})
-        result = RunResult.from_rollout(
-            label, compiled, best_rollouts, 0, seed=run_options.seed if method in POPULATION_METHODS else None,
-            n_rollouts=problem.n_rollouts, wall_s=wall, status=status, n_unique=problem.n_unique,
-            params=x_best.tolist(), extra=extra)
-        history = np.asarray(problem.history, dtype=float).reshape(-1, 3)
-        if out is not None:
-            write_run(out, result, compiled, best_rollouts, history)
-            if problem.call_log:  # IPOPT, or a polish
-                _write_call_order(out, problem.call_log)
+        del resolved["progress"]  # how the run is shown, not what it computes
+        digest, state = None, None
+        if resume:
+            digest = run_digest(out)
+            state = _resume_state(out, digest)
+            reopen_run(out, digest)
+        elif out is not None:
+            digest = start_run(out, run_config(method, compiled, resolved), overwrite)
+        try:
+            result, best_rollouts, history = _solve(method, compiled, problem, x0, run_options, problem_options,
+                                                    method_options, out, state, digest)
+            if out is not None:
+                write_run(out, result, compiled, best_rollouts, history)
+                if problem.call_log:  # IPOPT, or a polish
+                    _write_call_order(out, problem.call_log)
+                finish_run(out, digest)
+        except BaseException as err:
+            if out is not None:
+                interrupt_run(out, digest, err)
+            raise
         return result, best_rollouts, history
     finally:
         problem.close()
+
+
+def _solve(method, compiled, problem, x0, run_options: RunOptions, problem_options, method_options,
+           out: Path | None, state: dict | None, digest: str | None):
+    """(RunResult, best Rollouts, history) of one method's run on ``problem``; ``state``: the
+    checkpoint a population method resumes from."""
+    from optim.gradient import IpoptOptions
+    from optim.record import RunResult
+
+    start = time.perf_counter()
+    label = f"pso-{method_options.popsize}" if method == "pso" else method
+    if method in POPULATION_METHODS:
+        status, extra, final, wall = _run_population(method, problem, x0, run_options, method_options, out, state,
+                                                     digest)
+        if run_options.polish_rollouts and problem.best_feasible is not None:
+            start = time.perf_counter()
+            extra["polish"] = {"population_status": status, "from_mps": problem.best_feasible[0]}
+            remaining = None if run_options.max_wall_s is None else max(run_options.max_wall_s - wall, 1e-3)
+            status, polish, final = _run_gradient("ipopt", problem, problem.best_feasible[1],
+                                                  replace(run_options, max_wall_s=remaining), IpoptOptions())
+            extra["polish"].update(polish)
+            wall += time.perf_counter() - start
+            label += "+ipopt"
+    else:
+        status, extra, final = _run_gradient(method, problem, x0, run_options, method_options)
+        wall = time.perf_counter() - start
+    best = problem.best_feasible or problem.best_any
+    x_best = best[1] if best is not None else final
+    best_rollouts = problem.rollout(x_best)
+    final_metrics = problem.rollout(final).metrics.record(0)
+    extra.update(problem.counters(), constraint_form=problem_options.constraints, n_constraints=problem.m,
+                 final={"objective_mps": final_metrics["objective_mps"], "feasible": final_metrics["feasible"],
+                        "violation": final_metrics["violation"], "params": final.tolist()})
+    result = RunResult.from_rollout(
+        label, compiled, best_rollouts, 0, seed=run_options.seed if method in POPULATION_METHODS else None,
+        n_rollouts=problem.n_rollouts, wall_s=wall, status=status, n_unique=problem.n_unique,
+        params=x_best.tolist(), extra=extra)
+    return result, best_rollouts, np.asarray(problem.history, dtype=float).reshape(-1, 3)
 
 
 def _run_gradient(method, problem, x0, run_options: RunOptions, method_options):
@@ -198,43 +228,60 @@ def _run_gradient(method, problem, x0, run_options: RunOptions, method_options):
     return run.status, {"n_iter": run.n_iter, "success": run.success, **run.extra}, run.x
 
 
-def _run_population(method, problem, x0, run_options: RunOptions, method_options, out: Path | None, resume: bool):
-    from optim.population import CMAES, PSO, read_checkpoint, run_population
+def _resume_state(out: Path, digest: str) -> dict | None:
+    """The checkpoint in ``out`` if it belongs to the run of config digest ``digest``; None if the run
+    was killed before its first generation (it then starts afresh)."""
+    from optim.population import read_checkpoint
+
+    checkpoint = out / CHECKPOINT
+    if not checkpoint.exists():
+        return None
+    state = read_checkpoint(checkpoint)
+    if state["config_digest"] != digest:
+        raise ValueError(f"--resume: {checkpoint} belongs to the run with config digest {state['config_digest']}, "
+                         f"not to {out / 'config.json'} (digest {digest}); pass --overwrite to start again")
+    return state
+
+
+def _run_population(method, problem, x0, run_options: RunOptions, method_options, out: Path | None,
+                    state: dict | None, digest: str | None):
+    from optim.population import CMAES, PSO, run_population
 
     checkpoint = None if out is None else out / CHECKPOINT
-    state = None
-    if resume:
-        if checkpoint is None:
-            raise ValueError("resume needs the run folder")
-        if checkpoint.exists():  # else killed before its first generation: start afresh
-            state = read_checkpoint(checkpoint)
     cls = CMAES if method == "cmaes" else PSO
     optimizer = None if state is not None else cls(x0, problem.lb, problem.ub, run_options.seed, method_options)
     budget = run_options.max_rollouts - run_options.polish_rollouts
     run = run_population(optimizer, problem, budget, max_wall_s=run_options.max_wall_s,
-                         checkpoint=checkpoint, resume=state, progress=run_options.progress)
+                         checkpoint=checkpoint, resume=state, progress=run_options.progress, config_digest=digest)
     optimizer = run.extra.pop("optimizer")
     final = optimizer.final_point()
     return run.status, {"generations": run.generations, "popsize": optimizer.popsize}, final, run.wall_s
 
 
-def resume_method(out: str | Path):
+def resume_method(out: str | Path, progress: bool = False):
     """Continue the CMA-ES or PSO run in ``out`` (its config.json and checkpoint.pkl)."""
+    from envs.records import read_json
     from envs.task import TossTask
 
     out = Path(out)
     config_path = out / "config.json"
     if not config_path.exists():
         raise FileNotFoundError(f"--resume: {config_path} does not exist")
-    config = json.loads(config_path.read_text())
-    return run_method(config["method"], TossTask.from_dict(config["task"]), config["options"], out, resume=True)
+    config = read_json(config_path)
+    missing = [key for key in ("method", "task", "options") if key not in config]
+    if missing:
+        raise ValueError(f"--resume: {config_path} has no {', '.join(missing)}; not a predkin optimize run")
+    return run_method(config["method"], TossTask.from_dict(config["task"]), {**config["options"], "progress": progress},
+                      out, resume=True)
 
 
 def _write_call_order(out: Path, call_log):
+    from envs.records import atomic_write
     from optim.gradient import plot_call_order
 
     rows = [f"{i},{name},{vector}" for i, (name, vector) in enumerate(call_log)]
-    (out / "ipopt_calls.csv").write_text("call,callback,vector\n" + "\n".join(rows) + "\n")
+    text = "call,callback,vector\n" + "\n".join(rows) + "\n"
+    atomic_write(out / "ipopt_calls.csv", lambda tmp: tmp.write_text(text))
     plot_call_order(out / "ipopt_calls.png", call_log, "IPOPT callback order (cf. report Figure 8)")
 
 
@@ -282,16 +329,18 @@ def register(subparsers):
                    help="continue the CMA-ES/PSO run in DIR from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=None, help="run folder (required unless --resume)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run that --out holds (a folder holding another run is refused without it)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     if args.resume is not None:
         flags = (("--method", args.method), ("--out", args.out), ("--warm-start", args.warm_start))
-        given = [flag for flag, value in flags if value is not None]
+        given = [flag for flag, value in flags if value is not None] + (["--overwrite"] if args.overwrite else [])
         if given:
             raise ValueError(f"--resume takes the run's own settings; drop {', '.join(given)}")
-        result, _, _ = resume_method(args.resume)
+        result, _, _ = resume_method(args.resume, progress=not args.no_progress)
         print(summary(result))
         print(f"  wrote {args.resume}/result.json")
         return 0
@@ -304,7 +353,7 @@ def run(args) -> int:
         if value is not None:
             options[key] = value
     options.setdefault("progress", not args.no_progress)
-    result, _, _ = run_method(args.method, task_from_args(args), options, args.out)
+    result, _, _ = run_method(args.method, task_from_args(args), options, args.out, overwrite=args.overwrite)
     print(summary(result))
     print(f"  wrote {args.out}/result.json, history.csv, convergence.png, the best trajectory and plots")
     return 0

@@ -286,10 +286,12 @@ def read_checkpoint(path: Path) -> dict:
 
 def run_population(optimizer: AskTell, problem: ShootingProblem, max_rollouts: int, *,
                    max_wall_s: float | None = None, checkpoint: Path | None = None, resume: dict | None = None,
-                   progress: bool = True, max_generations: int | None = None) -> PopulationRun:
+                   progress: bool = True, max_generations: int | None = None,
+                   config_digest: str | None = None) -> PopulationRun:
     """Ask, evaluate in one batch, tell, checkpoint; until the optimizer stops or a generation would
     exceed ``max_rollouts``. ``resume``: a checkpoint dict (its optimizer replaces ``optimizer``).
-    ``max_generations`` ends the run early (a stand-in for a kill, in tests)."""
+    ``max_generations`` ends the run early (a stand-in for a kill, in tests). ``config_digest``:
+    the run folder's config digest, stored in every checkpoint so a resume can check it belongs."""
     from tqdm import tqdm
 
     generation, wall_before = 0, 0.0
@@ -325,7 +327,7 @@ def run_population(optimizer: AskTell, problem: ShootingProblem, max_rollouts: i
                 write_checkpoint(checkpoint, {
                     "optimizer": optimizer, "np_random": np.random.get_state(), "generation": generation,
                     "problem": problem.state_dict(cache_entries=optimizer.popsize),
-                    "wall_s": wall_before + time.perf_counter() - start})
+                    "wall_s": wall_before + time.perf_counter() - start, "config_digest": config_digest})
             bar.update(problem.n_rollouts - before)
             if problem.best_feasible is not None:
                 bar.set_postfix(best=f"{problem.best_feasible[0]:.3f} m/s")

@@ -1,7 +1,7 @@
 """The one result record of every method (optimizers, collocation, learned controllers) and its run folder.
 
-A run folder ``runs/<name>/`` holds ``config.json`` (written before the run), ``result.json``
-(:class:`RunResult`), ``history.csv`` (rollouts against the best feasible objective so far), the
+A run folder ``runs/<name>/`` holds ``config.json`` (written before the run), ``status.json``
+(``envs.records``: running, interrupted or complete), ``result.json`` (:class:`RunResult`), ``history.csv`` (rollouts against the best feasible objective so far), the
 best trajectory (``envs.trajectory``: CSV, .mot, .sto) and PNG plots: convergence, joint angles,
 excitations and activations, muscle lengths.
 """
@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from envs.plotting import pyplot
-from envs.records import machine_info, write_json
+from envs.records import atomic_write, config_digest, machine_info, write_json
 from envs.rollout import Rollouts
-from envs.task import CompiledTask
+from envs.task import CompiledTask, TossTask
 
 
 @dataclass
@@ -65,8 +65,8 @@ def replays_to(recorded_mps: float | None, replayed_mps: float | None) -> bool:
 def write_history(path, history) -> Path:
     """``history``: rows (n_rollouts, best feasible objective so far or NaN, best objective of any kind)."""
     rows = np.asarray(history, dtype=float).reshape(-1, 3)
-    np.savetxt(path, rows, delimiter=",", header="n_rollouts,best_feasible_mps,best_any_mps", comments="", fmt="%.10g")
-    return Path(path)
+    return atomic_write(path, lambda tmp: np.savetxt(tmp, rows, delimiter=",", comments="", fmt="%.10g",
+                                                     header="n_rollouts,best_feasible_mps,best_any_mps"))
 
 
 def plot_convergence(path, history, title: str) -> Path:
@@ -81,15 +81,22 @@ def plot_convergence(path, history, title: str) -> Path:
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
     return Path(path)
 
 
+def run_config(method: str, task: CompiledTask | TossTask, options: dict) -> dict:
+    """What ``config.json`` holds: the method, the task, the method's options and the machine."""
+    task = task.task if isinstance(task, CompiledTask) else task
+    return {"method": method, "task": task.to_dict(), "options": options, "machine": machine_info()}
+
+
 def write_config(out_dir, method: str, task: CompiledTask, options: dict) -> Path:
-    """``config.json``: the task and the method's options, written before the run starts."""
-    return write_json(Path(out_dir) / "config.json",
-                      {"method": method, "task": task.task.to_dict(), "options": options, "machine": machine_info()})
+    """``config.json`` with its digest (``envs.records.config_digest``), written before the run starts;
+    commands that own their run folder go through ``envs.records.start_run`` instead."""
+    config = run_config(method, task, options)
+    return write_json(Path(out_dir) / "config.json", {**config, "digest": config_digest(config)})
 
 
 def write_run(out_dir, result: RunResult, task: CompiledTask, best: Rollouts | None, history=None,

@@ -1,10 +1,5 @@
 """Shooting optimization: finite differences, the cached problem, every optimizer, resume."""
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -274,30 +269,6 @@ def test_resume_equals_uninterrupted(method, short_task, tmp_path):
     run = run_population(None, p, 72, checkpoint=checkpoint, resume=read_checkpoint(checkpoint), progress=False)
     assert run.generations == 12 and outcome(p) == whole
     p.close()
-
-
-@pytest.mark.slow
-def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path):
-    """The real thing through the CLI: kill -9 mid-run, --resume, same result.json numbers."""
-    args = [sys.executable, "-m", "agents.cli", "optimize", "--method", "cmaes", "--max-rollouts", "420",
-            "--seed", "2", "--no-progress"]
-    subprocess.run(args + ["--out", str(tmp_path / "whole")], check=True, capture_output=True)
-    proc = subprocess.Popen(args + ["--out", str(tmp_path / "killed")], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    checkpoint = tmp_path / "killed" / "checkpoint.pkl"
-    deadline = time.time() + 120
-    while time.time() < deadline and not checkpoint.exists():
-        time.sleep(0.05)
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (tmp_path / "killed" / "result.json").exists(), "the run finished before the kill"
-    subprocess.run([sys.executable, "-m", "agents.cli", "optimize", "--resume", str(tmp_path / "killed")],
-                   check=True, capture_output=True, env={**os.environ})
-    whole = json.loads((tmp_path / "whole" / "result.json").read_text())
-    resumed = json.loads((tmp_path / "killed" / "result.json").read_text())
-    for key in ("objective_mps", "params", "n_rollouts", "n_unique", "feasible", "constraints"):
-        assert whole[key] == resumed[key], key
 
 
 def test_polish_labels_the_run_and_keeps_the_budget(short_task):

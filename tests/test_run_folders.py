@@ -1,0 +1,147 @@
+"""Run folders as transactions (``envs.records``): one run per folder, atomic files, a status that
+says whether the results are final, and resumes that continue only their own checkpoint."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from agents.cli import main as predkin
+from envs.records import (atomic_write, check_output_folder, config_digest, finish_run, interrupt_run,
+                          require_complete, run_status, start_run, write_json)
+
+CONFIG = {"method": "m", "task": {"model": "arm28"}, "options": {"seed": 0}, "machine": {"cores": 2}}
+OTHER = {**CONFIG, "options": {"seed": 7}}
+# A 2-s Arm28 toss with MuJoCo's rigid muscle: the cheapest real optimize run.
+OPTIMIZE = ["optimize", "--method", "cmaes", "--popsize", "4", "--max-rollouts", "48", "--muscle", "rigid",
+            "--no-progress"]
+
+
+def test_the_digest_ignores_the_machine_and_follows_the_run():
+    assert config_digest(CONFIG) == config_digest({**CONFIG, "machine": {"cores": 64}})
+    assert config_digest(CONFIG) != config_digest(OTHER)
+
+
+def test_a_folder_holding_another_run_is_refused_unless_overwritten(tmp_path):
+    digest = start_run(tmp_path / "run", CONFIG)
+    assert run_status(tmp_path / "run") == {"status": "running", "digest": digest, "pid": os.getpid(), "error": None}
+    (tmp_path / "run" / "result.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"holds another run \(config digest [0-9a-f]{16}; this run's is "
+                                         r"[0-9a-f]{16}\); pass --overwrite"):
+        start_run(tmp_path / "run", OTHER)
+    assert (tmp_path / "run" / "result.json").exists()  # the refused run touched nothing
+    start_run(tmp_path / "run", OTHER, overwrite=True)
+    assert not (tmp_path / "run" / "result.json").exists()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["options"] == {"seed": 7}
+
+
+def test_the_same_run_starts_again_without_its_old_results(tmp_path):
+    digest = start_run(tmp_path, CONFIG)
+    (tmp_path / "result.json").write_text("{}")
+    finish_run(tmp_path, digest)
+    assert start_run(tmp_path, CONFIG) == digest
+    assert not (tmp_path / "result.json").exists() and run_status(tmp_path)["status"] == "running"
+
+
+def test_a_folder_that_is_not_a_run_is_never_cleared(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="holds files but no config.json, so it is not a predkin run folder"):
+        start_run(tmp_path, CONFIG, overwrite=True)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_status_says_whether_results_are_final(tmp_path):
+    digest = start_run(tmp_path, CONFIG)
+    with pytest.raises(ValueError, match=r"status is 'running', so its results are not final; --resume it"):
+        require_complete(tmp_path)
+    interrupt_run(tmp_path, digest, KeyboardInterrupt("stopped"))
+    with pytest.raises(ValueError, match=r"status is 'interrupted' \(KeyboardInterrupt: stopped\)"):
+        require_complete(tmp_path)
+    finish_run(tmp_path, digest)
+    require_complete(tmp_path)
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = write_json(tmp_path / "result.json", {"v": 1})
+
+    def half_then_fail(tmp):
+        tmp.write_text('{"v": ')
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, half_then_fail)
+    assert json.loads(path.read_text()) == {"v": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]
+
+
+def test_an_unusable_output_folder_is_named(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="--out is empty"):
+        check_output_folder("")
+    with pytest.raises(ValueError, match=f"--out {tmp_path / 'file'} is a file, not a folder"):
+        check_output_folder(tmp_path / "file")
+    with pytest.raises(ValueError, match=f"lies under the file {tmp_path / 'file'}"):
+        check_output_folder(tmp_path / "file" / "run")
+    with pytest.raises(ValueError, match="--out /proc/predkin-run cannot be written"):
+        check_output_folder("/proc/predkin-run")
+
+
+def test_optimize_refuses_to_mix_two_runs_in_one_folder(tmp_path, capsys):
+    out = str(tmp_path / "D")
+    assert predkin([*OPTIMIZE, "--max-rollouts", "8", "--seed", "0", "--out", out]) == 0
+    first = json.loads((tmp_path / "D" / "result.json").read_text())
+    capsys.readouterr()
+    again = [*OPTIMIZE, "--max-rollouts", "8", "--seed", "7", "--gravity", "1.62", "--out", out]
+    assert predkin(again) == 2
+    assert f"--out {out} holds another run" in capsys.readouterr().err
+    assert json.loads((tmp_path / "D" / "result.json").read_text()) == first
+    assert predkin([*again, "--overwrite"]) == 0
+    second = json.loads((tmp_path / "D" / "result.json").read_text())
+    config = json.loads((tmp_path / "D" / "config.json").read_text())
+    assert second["seed"] == 7 and config["task"]["gravity"] == [0.0, -1.62, 0.0] and second["params"] != first["params"]
+    assert run_status(tmp_path / "D")["status"] == "complete"
+
+
+def test_resume_refuses_a_checkpoint_of_another_run(tmp_path, capsys):
+    from optim.population import read_checkpoint, write_checkpoint
+
+    out = tmp_path / "B"
+    assert predkin([*OPTIMIZE, "--max-rollouts", "8", "--out", str(out)]) == 0
+    state = read_checkpoint(out / "checkpoint.pkl")
+    write_checkpoint(out / "checkpoint.pkl", {**state, "config_digest": "0123456789abcdef"})
+    capsys.readouterr()
+    assert predkin(["optimize", "--resume", str(out)]) == 2
+    digest = json.loads((out / "config.json").read_text())["digest"]
+    assert capsys.readouterr().err == (
+        f"predkin optimize: error: --resume: {out / 'checkpoint.pkl'} belongs to the run with config digest "
+        f"0123456789abcdef, not to {out / 'config.json'} (digest {digest}); pass --overwrite to start again\n")
+    assert (out / "result.json").exists() and run_status(out)["status"] == "complete"  # the refusal touched nothing
+
+
+def test_kill_minus_9_leaves_a_running_folder_that_resumes_to_the_uninterrupted_result(tmp_path, capsys):
+    """The real thing: SIGKILL as soon as the first generation is checkpointed (11 of 12 still to
+    run), then --resume through the command line."""
+    from envs.task import TossTask
+    from optim.optimize_cli import run_method
+
+    whole, _, _ = run_method("cmaes", TossTask(muscle="rigid"), {"popsize": 4, "max_rollouts": 48, "seed": 2})
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", *OPTIMIZE, "--seed", "2", "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (killed / "checkpoint.pkl").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert run_status(killed)["status"] == "running" and not (killed / "result.json").exists()
+    capsys.readouterr()
+    assert predkin(["evaluate", str(killed)]) == 2
+    assert "status is 'running', so its results are not final" in capsys.readouterr().err
+    assert predkin(["optimize", "--resume", str(killed)]) == 0
+    resumed = json.loads((killed / "result.json").read_text())
+    for key in ("objective_mps", "params", "n_rollouts", "n_unique", "feasible", "constraints"):
+        assert getattr(whole, key) == resumed[key], key
+    assert run_status(killed)["status"] == "complete"
