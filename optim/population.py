@@ -279,9 +279,24 @@ def write_checkpoint(path: Path, state: dict):
     os.replace(tmp, path)
 
 
+CHECKPOINT_KEYS = ("optimizer", "np_random", "generation", "problem", "wall_s", "config_digest")
+
+
 def read_checkpoint(path: Path) -> dict:
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
+    """The state :func:`run_population` pickled to ``path``; ValueError naming the file if it is
+    empty, truncated, not a pickle or not a checkpoint."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            state = pickle.load(fh)
+    except Exception as err:  # a damaged pickle raises any of a dozen kinds
+        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err or 'no data'}); "
+                         "pass --overwrite to start the run again") from None
+    missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise ValueError(f"{path} is not a checkpoint of this version of predkin (no {', '.join(missing)}); "
+                         "pass --overwrite to start the run again")
+    return state
 
 
 def run_population(optimizer: AskTell, problem: ShootingProblem, max_rollouts: int, *,

@@ -2,6 +2,7 @@
 says whether the results are final, and resumes that continue only their own checkpoint."""
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -145,3 +146,42 @@ def test_kill_minus_9_leaves_a_running_folder_that_resumes_to_the_uninterrupted_
     for key in ("objective_mps", "params", "n_rollouts", "n_unique", "feasible", "constraints"):
         assert getattr(whole, key) == resumed[key], key
     assert run_status(killed)["status"] == "complete"
+
+
+def _damaged(data: bytes) -> dict[str, bytes]:
+    return {"empty": b"", "truncated": data[: len(data) // 2], "random bytes": random.Random(0).randbytes(2000)}
+
+
+@pytest.mark.parametrize("method", ["cmaes", "pso"])
+def test_a_damaged_checkpoint_is_one_clear_error(method, tmp_path):
+    from envs.task import TossTask
+    from optim.population import CMAES, PSO, CMAESOptions, PSOOptions, read_checkpoint, run_population
+    from optim.problem import ShootingProblem
+
+    p = ShootingProblem(TossTask(duration=0.1, muscle="rigid").compile())
+    x0 = p.spline.static_params()
+    opt = (CMAES(x0, p.lb, p.ub, 0, CMAESOptions(popsize=4)) if method == "cmaes"
+           else PSO(x0, p.lb, p.ub, 0, PSOOptions(popsize=4)))
+    checkpoint = tmp_path / "checkpoint.pkl"
+    run_population(opt, p, 8, checkpoint=checkpoint, progress=False, config_digest="0123456789abcdef")
+    p.close()
+    assert read_checkpoint(checkpoint)["config_digest"] == "0123456789abcdef"
+    for kind, data in _damaged(checkpoint.read_bytes()).items():
+        damaged = tmp_path / f"{kind}.pkl"
+        damaged.write_bytes(data)
+        with pytest.raises(ValueError, match=rf"^{damaged} is not a readable checkpoint \(.*\); pass --overwrite "
+                                             "to start the run again$"):
+            read_checkpoint(damaged)
+
+
+def test_resume_from_a_damaged_checkpoint_names_the_file_and_the_way_out(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert predkin(["optimize", "--method", "pso", "--popsize", "4", "--max-rollouts", "8", "--muscle", "rigid",
+                    "--no-progress", "--out", str(out)]) == 0
+    for kind, data in _damaged((out / "checkpoint.pkl").read_bytes()).items():
+        (out / "checkpoint.pkl").write_bytes(data)
+        capsys.readouterr()
+        assert predkin(["optimize", "--resume", str(out)]) == 2, kind
+        err = capsys.readouterr().err
+        assert err.startswith(f"predkin optimize: error: {out / 'checkpoint.pkl'} is not a readable checkpoint (")
+        assert err.endswith("; pass --overwrite to start the run again\n") and err.count("\n") == 1, kind
