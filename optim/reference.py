@@ -66,8 +66,11 @@ not solves: two solves whose guesses share an origin count once. result.json rec
 all of them and whether the best was confirmed.
 
 Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
-model, the start state, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy`` and the trajectory files;
-:func:`reference` returns it without recomputing.
+model, the start state, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy``, the trajectory files
+and ``digests.json`` (the SHA-256 of each of them); :func:`reference` returns it without recomputing. An entry
+whose files do not match their digests, or whose replay no longer gives its objective, is recomputed and
+replaced (one line on stderr says so); an entry appears and is replaced by one rename, so a reader never
+sees half of one, and of concurrent writers the last complete write wins.
 """
 from __future__ import annotations
 
@@ -77,8 +80,10 @@ import json
 import multiprocessing
 import os
 import shutil
+import sys
 import tempfile
 import time
+import uuid
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
@@ -89,6 +94,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from envs import thelen
+from envs.records import read_json
 from envs.rollout import RolloutEngine, Rollouts, state_slices
 from envs.task import CompiledTask, TossTask
 from optim.collocation import coo_sum_index
@@ -1436,8 +1442,9 @@ def reference(task: TossTask | None = None, settings: ReferenceSettings | None =
               workers: int | None = None, compiled: CompiledTask | None = None) -> Reference:
     """The cached reference of ``task`` (default: Arm28's toss) with ``settings`` (default: (a)).
 
-    Looks in ``cache_dir/<cache_key>``; computes and stores it if missing, stale (its replay no
-    longer gives the stored objective, e.g. after a model change) or ``recompute``.
+    Looks in ``cache_dir/<cache_key>``; computes and stores it if missing, damaged (its files do not
+    match their digests), stale (its replay no longer gives the stored objective, e.g. after a model
+    change) or ``recompute``.
     ``cache_dir=None`` computes without caching. ``compiled``: the caller's compilation of ``task``.
     """
     task = TossTask() if task is None else task
@@ -1451,19 +1458,50 @@ def reference(task: TossTask | None = None, settings: ReferenceSettings | None =
         if cached is not None:
             return cached
     ref = compute_reference(task, settings, workers, cache_dir, compiled=compiled)
-    ref.path = _store(folder, ref, overwrite=recompute)
+    ref.path = _store(folder, ref)
     return ref
 
 
+DIGESTS = "digests.json"
+"""A cache entry's file -> SHA-256 of its content, for every other file of the entry."""
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _entry_fault(folder: Path) -> str | None:
+    """What is wrong with the cache entry in ``folder`` (its files against their digests), or None."""
+    try:
+        digests = read_json(folder / DIGESTS)
+    except FileNotFoundError:
+        return f"has no {DIGESTS}"
+    except ValueError as err:
+        return str(err)
+    for name in ("result.json", "excitations.npy"):
+        if name not in digests:
+            return f"{DIGESTS} lists no {name}"
+    for name, digest in digests.items():
+        if not (folder / name).is_file():
+            return f"is missing {name}"
+        if _sha256(folder / name) != digest:
+            return f"{name} does not match its digest (changed or truncated)"
+    return None
+
+
 def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | None = None) -> Reference | None:
-    """The reference stored in ``folder``, replayed; None if absent or if the replay disagrees.
+    """The reference stored in ``folder``, replayed; None if absent, if its files do not match their
+    digests or if the replay disagrees (the last two say so in one line on stderr).
     ``compiled``: the caller's compilation of ``task``, if it has one."""
     folder = Path(folder)
-    try:
-        record = json.loads((folder / "result.json").read_text())
-        excitations = np.load(folder / "excitations.npy")
-    except (FileNotFoundError, json.JSONDecodeError, ValueError):
+    if not folder.exists():
         return None
+    fault = _entry_fault(folder)
+    if fault is not None:
+        print(f"predkin: reference cache entry {folder} {fault}; recomputing it", file=sys.stderr)
+        return None
+    record = read_json(folder / "result.json")
+    excitations = np.load(folder / "excitations.npy")
     compiled = task.compile() if compiled is None else compiled
     engine = RolloutEngine(compiled)
     try:
@@ -1471,6 +1509,8 @@ def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | 
     finally:
         engine.close()
     if not replays_to(record.get("objective_mps"), rollouts.metrics.record(0)["objective_mps"]):
+        print(f"predkin: reference cache entry {folder} no longer replays to its objective "
+              f"{record.get('objective_mps')} m/s (the model changed); recomputing it", file=sys.stderr)
         return None
     return Reference(RunResult.from_dict(record), rollouts, excitations, compiled, folder, from_cache=True)
 
@@ -1482,22 +1522,35 @@ def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
     return write_run(folder, ref.result, ref.task, ref.rollouts)
 
 
-def _store(folder: Path, ref: Reference, overwrite: bool = False) -> Path:
-    """Write into a temporary sibling, then rename: concurrent writers never mix files.
-    An existing folder is replaced only if ``overwrite`` (else the first writer's copy stays)."""
+def _store(folder: Path, ref: Reference) -> Path:
+    """Write the entry into a temporary sibling with its digests, then rename it into place; an
+    existing entry is renamed aside first and removed, so ``folder`` holds one whole entry or none,
+    and of concurrent writers the last complete write wins."""
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the cache from the user's group
     ref.result.extra["task"] = ref.task.task.to_dict()
     np.save(tmp / "excitations.npy", ref.excitations)
     write_reference_run(tmp, ref)
-    if overwrite and folder.exists():
-        shutil.rmtree(folder)
+    digests = {p.name: _sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+    (tmp / DIGESTS).write_text(json.dumps(digests, indent=2) + "\n")
     try:
         os.replace(tmp, folder)
-    except OSError:  # another process stored it first: keep theirs
+        return folder
+    except OSError:  # the entry exists
+        pass
+    aside = folder.with_name(f".{folder.name}-replaced-{uuid.uuid4().hex[:8]}")
+    try:
+        os.replace(folder, aside)
+    except FileNotFoundError:  # another writer moved it aside first
+        pass
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another writer's whole entry went in between: it is as good as this one
         shutil.rmtree(tmp, ignore_errors=True)
-        if not (folder / "result.json").exists():
-            raise
+    shutil.rmtree(aside, ignore_errors=True)
     return folder
 
 

@@ -6,7 +6,11 @@ problem's structure at a tenth of its cost; the full Arm28 references are marked
 """
 from __future__ import annotations
 
+import copy
+import hashlib
 import json
+import os
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -265,16 +269,53 @@ def test_cache_key_follows_the_compiled_model(monkeypatch):
     assert cache_key(SHORT, FAST) != key
 
 
-def test_stale_cache_entry_is_not_returned(short, tmp_path):
+def test_stale_cache_entry_is_not_returned(short, tmp_path, capsys):
     _, spline, _ = short
     folder = tmp_path / spline.path.name
-    folder.mkdir()
-    (folder / "result.json").write_text((spline.path / "result.json").read_text())
-    assert load_reference(folder, SHORT) is None  # no excitations
-    np.save(folder / "excitations.npy", spline.excitations)
+    shutil.copytree(spline.path, folder)
     assert load_reference(folder, SHORT).result.objective_mps == spline.result.objective_mps
     np.save(folder / "excitations.npy", np.clip(spline.excitations + 0.05, 0, 1))
-    assert load_reference(folder, SHORT) is None  # its replay no longer gives the stored objective
+    digests = json.loads((folder / "digests.json").read_text())
+    digests["excitations.npy"] = hashlib.sha256((folder / "excitations.npy").read_bytes()).hexdigest()
+    (folder / "digests.json").write_text(json.dumps(digests))
+    capsys.readouterr()
+    assert load_reference(folder, SHORT) is None  # sound files, but the replay no longer gives the stored objective
+    assert capsys.readouterr().err == (f"predkin: reference cache entry {folder} no longer replays to its objective "
+                                       f"{spline.result.objective_mps} m/s (the model changed); recomputing it\n")
+
+
+def test_a_damaged_cache_entry_is_recomputed_once_and_replaced(short, tmp_path, monkeypatch, capsys):
+    _, spline, _ = short
+    settings = replace(FAST, spline=True)
+    entry = tmp_path / spline.path.name
+    umask = os.umask(0)
+    os.umask(umask)
+    assert spline.path.stat().st_mode & 0o777 == 0o777 & ~umask  # not mkdtemp's 0700
+    recomputed = []
+
+    def compute(task, settings, workers=None, cache_dir=None, compiled=None):
+        recomputed.append(task)
+        return copy.copy(spline)  # the solve itself is tested above; this checks the cache around it
+
+    monkeypatch.setattr(ref_module, "compute_reference", compute)
+    excitations = (spline.path / "excitations.npy").read_bytes()
+    mismatch = "excitations.npy does not match its digest (changed or truncated)"
+    damages = [(mismatch, lambda: (entry / "excitations.npy").write_bytes(b"")),
+               (mismatch, lambda: (entry / "excitations.npy").write_bytes(excitations[: len(excitations) // 2])),
+               ("is missing excitations.npy", lambda: (entry / "excitations.npy").unlink()),
+               ("has no digests.json", lambda: (entry / "digests.json").unlink())]
+    for n, (fault, damage) in enumerate(damages, start=1):
+        shutil.rmtree(entry, ignore_errors=True)
+        shutil.copytree(spline.path, entry)
+        damage()
+        capsys.readouterr()
+        ref = reference(SHORT, settings, tmp_path)
+        assert capsys.readouterr().err == f"predkin: reference cache entry {entry} {fault}; recomputing it\n"
+        assert len(recomputed) == n and ref.path == entry and not ref.from_cache
+        again = reference(SHORT, settings, tmp_path)  # the replaced entry is sound: no second recomputation
+        assert len(recomputed) == n and again.from_cache
+        np.testing.assert_array_equal(again.excitations, spline.excitations)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [entry.name]  # no temporary or replaced folders left
 
 
 def test_command_writes_the_cached_reference(short, tmp_path, capsys):
