@@ -34,6 +34,9 @@ def register(subparsers):
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
+    check_output_folder(args.out)
     try:
         import opensim  # noqa: F401
     except ImportError:

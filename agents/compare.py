@@ -545,6 +545,9 @@ def _opensim_installed() -> bool:
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
+    check_output_folder(args.out)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
     options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,

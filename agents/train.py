@@ -651,6 +651,10 @@ def register(subparsers):
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
+    if args.out is not None:
+        check_output_folder(args.out)
     options = TrainOptions(algo=args.algo, env=args.env, timesteps=args.timesteps, seed=args.seed, out=args.out,
                            config=args.config, resume=args.resume, n_envs=args.n_envs, eval_freq=args.eval_freq,
                            progress_bar=not args.no_progress)

@@ -177,7 +177,9 @@ def _spline_reference(args, model: str) -> float:
 
 
 def run(args) -> int:
-    from envs.records import write_json
+    from envs.records import check_output_folder, write_json
+
+    check_output_folder(args.out)
 
     if args.suite == "engine":
         result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)

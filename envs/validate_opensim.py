@@ -383,6 +383,9 @@ def _summary_rows(results: list[CaseResult]) -> list[dict]:
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
+    out = check_output_folder(args.out)
     try:
         import opensim
     except ImportError:
@@ -394,8 +397,7 @@ def run(args) -> int:
     cases = [Case.parse(c) for c in args.cases]
     if args.grid < 2:
         raise ValueError("--grid must be >= 2")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+
     models = sorted(MODELS) if args.model == "all" else [args.model]
     results, static = [], {}
     for name in models:

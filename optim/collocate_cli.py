@@ -21,7 +21,6 @@ the output folder and returns the record to write. Other models register the sam
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Callable
 
@@ -236,16 +235,17 @@ def register(subparsers) -> None:
                         help="arm: safety margin of the hand-anterior constraint, m (default 0)")
     parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                         help="arm: reference cache folder (default runs/reference)")
-    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--out", required=True, help="output folder")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from envs.records import check_output_folder, write_json
+
     runner = MODELS.get(args.model)
     if runner is None:
         raise ValueError(f"unknown model {args.model!r}; choose from {', '.join(MODELS)}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    record = runner(args, args.out)
-    (args.out / "result.json").write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {args.out / 'result.json'}")
+    out = check_output_folder(args.out)
+    record = runner(args, out)
+    print(f"wrote {write_json(out / 'result.json', record)}")
     return 0 if record["success"] else 1

@@ -168,6 +168,9 @@ def register(subparsers):
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
+    check_output_folder(args.out)
     params = None
     if args.params is not None:
         path = Path(args.params)

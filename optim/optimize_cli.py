@@ -335,6 +335,8 @@ def register(subparsers):
 
 
 def run(args) -> int:
+    from envs.records import check_output_folder
+
     if args.resume is not None:
         flags = (("--method", args.method), ("--out", args.out), ("--warm-start", args.warm_start))
         given = [flag for flag, value in flags if value is not None] + (["--overwrite"] if args.overwrite else [])
@@ -346,6 +348,7 @@ def run(args) -> int:
         return 0
     if args.method is None or args.out is None:
         raise ValueError("--method and --out are required (or --resume DIR)")
+    check_output_folder(args.out)
     options = _parse_set(args.set)
     for key, value in (("n_knots", args.knots), ("seed", args.seed), ("max_rollouts", args.max_rollouts),
                        ("popsize", args.popsize), ("constraints", args.constraints), ("max_wall_s", args.max_wall_s),

@@ -341,13 +341,15 @@ def print_summary(model: StaticModel, cases: list[Case], columns: list[Table1Col
 
 def run(args: argparse.Namespace) -> int:
     """The study for ``args`` (see :func:`register`); writes into ``args.out``."""
+    from envs.records import check_output_folder
+
+    out = check_output_folder(args.out)
     if args.trials < 0:
         raise ValueError(f"--trials must be >= 0, got {args.trials}")
     start = time.perf_counter()
     entry = MODELS[args.model]
     model = entry.build()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+
     study = run_cases(model, args.criterion, args.p)
     write_cases(out, model, study.cases)
     if args.trials:

@@ -479,13 +479,15 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
     p.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                    help="reference cache folder (default runs/reference)")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from envs.records import check_output_folder
     from optim.reference import ReferenceSettings
 
+    out = check_output_folder(args.out)
     condition_list = conditions(parse_gravities(args.gravity), parse_loads(args.load), args.product)
     budget = args.cmaes_rollouts
     if budget is None:
@@ -493,5 +495,5 @@ def run(args: argparse.Namespace) -> int:
     reference = quick_reference_settings() if args.quick else ReferenceSettings(spline=True)
     settings = SweepSettings(model=args.model, duration=args.duration, reference=replace(reference, seed=args.seed),
                              cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
-    rows = sweep(condition_list, args.out, settings)
+    rows = sweep(condition_list, out, settings)
     return 0 if all(row["feasible"] for row in rows) else 1

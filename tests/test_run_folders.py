@@ -185,3 +185,22 @@ def test_resume_from_a_damaged_checkpoint_names_the_file_and_the_way_out(tmp_pat
         err = capsys.readouterr().err
         assert err.startswith(f"predkin optimize: error: {out / 'checkpoint.pkl'} is not a readable checkpoint (")
         assert err.endswith("; pass --overwrite to start the run again\n") and err.count("\n") == 1, kind
+
+
+COMMANDS = [["optimize", "--method", "pso"], ["simulate"], ["collocate", "hs051"], ["compare", "--quick"],
+            ["sweep", "--quick"], ["bench"], ["fd-study"], ["static-opt"], ["train", "--algo", "ppo"],
+            ["evaluate", "no-such-run"], ["validate-opensim"], ["attribute-forces"]]
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: c[0])
+def test_every_command_rejects_an_unusable_out_before_any_work(command, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "file").write_text("x")
+    cases = {"": "--out is empty; name the output folder", "file": "--out file is a file, not a folder",
+             "file/run": "--out file/run lies under the file file",
+             "/proc/predkin-run": "--out /proc/predkin-run cannot be written"}
+    for out, message in cases.items():
+        assert predkin([*command, "--out", out]) == 2, out
+        err = capsys.readouterr().err
+        assert err.startswith(f"predkin {command[0]}: error: {message}") and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
