@@ -3,8 +3,8 @@
 ## Action
 Muscle excitations in [0, 1]^n (n = 8 for Arm28: TRIlong, TRIlat, TRImed, BIClong, BICshort, BRA,
 DeltAnt, DeltPost; 6 for Arm26), held for one control interval (``control_dt``, default 10 ms, 200
-decisions per 2-s episode). Values outside [0, 1] are clipped; a wrong shape, NaN or inf raises
-ValueError.
+decisions per 2-s episode). Values outside [0, 1] are clipped; a wrong shape, a dtype that is not
+real numbers (complex, object, bool), NaN or inf raises ValueError.
 
 ## Observation (float32)
 | index | what | unit |
@@ -34,7 +34,8 @@ start as every optimizer). ``reset_noise_scale`` adds uniform noise to the joint
 ``terminated=True`` at T: the task ends there and the time remaining is observed, so it is a true
 terminal state, not a truncation. A numerical failure (non-finite state, MuJoCo warning) also
 terminates, with reward ``-failure_penalty``. ``info`` carries the task metrics at the end
-(``objective_mps``, ``constraints``, ``violation``, ``feasible``, ``failure``).
+(``objective_mps``, ``constraints``, ``violation``, ``feasible``, ``failure``). After either
+termination, and before the first ``reset()``, ``step()`` raises RuntimeError.
 
 ## Arguments
 ``model`` ('arm28'), ``gravity`` (None: Earth's; a number is its magnitude downward, or a
@@ -121,6 +122,8 @@ class ArmTossEnv(gym.Env):
         self._point = self.model.site("hand" if t.task.objective_point == "hand" else "wrist").id
         self._hand = self.model.site("hand").id
         self._q_path = np.empty((1, t.n_controls * t.n_substeps + 1, nq))
+        self._phase = "new"
+        """'new' (never reset), 'running', or 'ended' (terminated; step() waits for reset())."""
 
     # -- Gymnasium API --------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -132,20 +135,25 @@ class ArmTossEnv(gym.Env):
             d.qpos[:] += self.np_random.uniform(-self.reset_noise_scale, self.reset_noise_scale, self.model.nq)
             t.set_muscles_at_rest(d, t.initial_activation)  # compliant fibres at rest in the moved pose
         mujoco.mj_forward(self.model, d)
-        self._step, self._failure = 0, None
+        self._step, self._failure, self._phase = 0, None, "running"
         self._q_path[0, 0] = d.qpos
         self._last_potential = 0.0  # at rest in the start pose: no velocity, no violation
         return self._obs(), {}
 
     def step(self, action):
         t, d = self.task, self.data
-        a = np.asarray(action, dtype=float)
+        if self._phase == "new":
+            raise RuntimeError("step() called before reset(); call reset() to start an episode")
+        if self._phase == "ended":
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        a = np.asarray(action)
+        if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+            raise ValueError(f"action must be real numbers, got an array of dtype {a.dtype}")
+        a = a.astype(float)
         if a.shape != (t.n_muscles,):
             raise ValueError(f"action must have shape ({t.n_muscles},), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action contains NaN or inf: {a}")
-        if self._step >= t.n_controls:
-            raise RuntimeError("step() called after the episode ended; call reset()")
         d.ctrl[: t.n_muscles] = np.clip(a, 0.0, 1.0)
         start = self._step * t.n_substeps
         for k in range(t.n_substeps):
@@ -155,6 +163,8 @@ class ArmTossEnv(gym.Env):
         mujoco.mj_forward(self.model, d)
         self._check_failure()
         done = self._step == t.n_controls or self._failure is not None
+        if done:
+            self._phase = "ended"
         info = {}
         if self._failure is not None:
             reward = -self.failure_penalty

@@ -64,7 +64,7 @@ def test_episode_terminates_at_T_with_the_documented_reward(env):
     expected = info["objective_mps"] - env.unwrapped.penalty_weight * info["violation"]
     assert rewards[-1] == pytest.approx(expected)
     assert set(info) >= {"objective_mps", "constraints", "violation", "feasible", "failure"}
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(RuntimeError, match=r"after the episode ended; call reset\(\)"):
         env.step(actions[0])
 
 
@@ -102,11 +102,33 @@ def test_observation_layout(env):
 
 
 @pytest.mark.parametrize("action, message", [
-    (np.zeros(7), "shape"), (np.full(8, np.nan), "NaN"), (np.full(8, np.inf), "NaN or inf")])
+    (np.zeros(7), r"shape \(8,\), got \(7,\)"), (np.full(8, np.nan), "NaN"), (np.full(8, np.inf), "NaN or inf"),
+    (np.full(8, 0.5 + 0.5j), "real numbers, got an array of dtype complex128"),
+    (np.array([0.5] * 7 + ["0.5"], dtype=object), "real numbers, got an array of dtype object"),
+    (np.ones(8, dtype=bool), "real numbers, got an array of dtype bool")])
 def test_bad_actions_raise(env, action, message):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=message):
         env.step(action)
+
+
+def test_step_raises_before_the_first_reset():
+    raw = ArmTossEnv()
+    with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\); call reset\(\) to start an episode"):
+        raw.step(np.zeros(8))
+
+
+def test_a_failure_termination_ends_the_episode_until_reset():
+    raw = ArmTossEnv()
+    raw.reset(seed=0)
+    raw.data.qvel[:] = np.nan  # a blown-up state: MuJoCo warns (and resets its data) on the first step
+    _, reward, terminated, _, info = raw.step(np.zeros(8))
+    assert terminated and reward == -raw.failure_penalty and info["failure"] == "MuJoCo warning at t = 0.0100 s"
+    with pytest.raises(RuntimeError, match=r"step\(\) called after the episode ended; call reset\(\)"):
+        raw.step(np.zeros(8))
+    raw.reset(seed=0)
+    _, reward, terminated, _, _ = raw.step(np.zeros(8))
+    assert not terminated and reward == 0.0
 
 
 def test_out_of_range_actions_are_clipped(env):
