@@ -95,11 +95,9 @@ def _is_excitation_file(path: Path) -> bool:
 
 
 def _load_excitations(path: Path) -> Controller:
-    from envs.trajectory import read_excitations
+    from envs.trajectory import excitation_columns, read_excitations
 
-    text = path.read_text().splitlines()
-    header = set(text[0].replace(",", " ").split()) if path.suffix == ".csv" else set(
-        text[next(k for k, line in enumerate(text) if line.strip() == "endheader") + 1].split())
+    header = set(excitation_columns(path))
     model = next((name for name, d in MODELS.items() if set(d.muscle_names) == header - {"time"}), None)
     if model is None:
         raise ValueError(f"{path}: its columns {sorted(header)} name the muscles of no model "

@@ -149,40 +149,78 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     return paths
 
 
+def _excitation_header(path: Path) -> tuple[list[str], int, str | None, list[str]]:
+    """(lines, index of the header line, cell separator, column names) of an excitation file."""
+    if not path.exists():
+        raise FileNotFoundError(f"excitation file {path} does not exist")
+    lines = path.read_text(errors="replace").splitlines()
+    if path.suffix == ".sto":
+        try:
+            start = next(k for k, line in enumerate(lines) if line.strip() == "endheader") + 1
+        except StopIteration:
+            raise ValueError(f"{path}: no 'endheader' line; not an OpenSim .sto") from None
+        sep = None
+    else:
+        start, sep = 0, ","
+    if start >= len(lines) or not lines[start].strip():
+        raise ValueError(f"{path}: no column header" + (" after 'endheader'" if start else " (the file is empty)"))
+    return lines, start, sep, [h.strip() for h in lines[start].split(sep)]
+
+
+def excitation_columns(path) -> list[str]:
+    """The column names of an excitation CSV or .sto (ValueError naming the file if it has none)."""
+    return _excitation_header(Path(path))[3]
+
+
 def read_excitations(path, task: CompiledTask) -> np.ndarray:
     """Excitations (n_controls x n_muscles) from a CSV or an OpenSim controls .sto file.
 
-    The file has a ``time`` column and one column per muscle, named as in OpenSim; values are
-    interpolated linearly onto the control times (held constant beyond the file's ends). Every
-    muscle of the model must be present; unknown columns raise ValueError.
+    The file has a ``time`` column and one column per muscle, named as in OpenSim, each exactly
+    once and no other; every cell is a finite number; times increase strictly and reach from 0 or
+    before to the last control time or after; every value lies in [0, 1]. Values are interpolated
+    linearly onto the control times. A file that breaks a rule raises ValueError naming the file,
+    the line or column, and the rule.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"excitation file {path} does not exist")
-    text = path.read_text().splitlines()
-    if path.suffix == ".sto":
-        try:
-            start = next(k for k, line in enumerate(text) if line.strip() == "endheader") + 1
-        except StopIteration:
-            raise ValueError(f"{path}: no 'endheader' line; not an OpenSim .sto") from None
-        header, rows, sep = text[start].split(), text[start + 1:], None
-    else:
-        header, rows, sep = [h.strip() for h in text[0].split(",")], text[1:], ","
+    lines, start, sep, header = _excitation_header(path)
+    repeated = sorted({h for h in header if header.count(h) > 1})
     missing = [m for m in ("time", *task.muscles) if m not in header]
     unknown = [h for h in header if h != "time" and h not in task.muscles]
-    if missing or unknown:
-        raise ValueError(f"{path}: columns must be 'time' and the muscles {list(task.muscles)}; "
-                         f"missing {missing}, unknown {unknown}")
-    try:
-        table = np.array([[float(x) for x in (r.split(sep) if sep else r.split())] for r in rows if r.strip()])
-    except ValueError as err:
-        raise ValueError(f"{path}: non-numeric value ({err})") from None
-    if table.ndim != 2 or table.shape[1] != len(header):
-        raise ValueError(f"{path}: no data rows, or rows that do not match the header's {len(header)} columns")
+    if missing or unknown or repeated:
+        raise ValueError(f"{path}: columns must be 'time' and the muscles {list(task.muscles)}, each once; "
+                         f"missing {missing}, unknown {unknown}, repeated {repeated}")
+    rows = []
+    for number, line in enumerate(lines[start + 1:], start=start + 2):
+        if not line.strip():
+            continue
+        cells = line.split(sep)
+        if len(cells) != len(header):
+            raise ValueError(f"{path}, line {number}: {len(cells)} cells, the header has {len(header)} columns")
+        try:
+            row = [float(x) for x in cells]
+        except ValueError as err:
+            raise ValueError(f"{path}, line {number}: non-numeric value ({err})") from None
+        bad = [h for h, x in zip(header, row) if not np.isfinite(x)]
+        if bad:
+            raise ValueError(f"{path}, line {number}: NaN or inf in column {bad[0]}")
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: no data rows below the header")
+    table = np.array(rows)
     time = table[:, header.index("time")]
-    if not np.all(np.diff(time) > 0):
-        raise ValueError(f"{path}: time must increase strictly")
-    if not np.all(np.isfinite(table)):
-        raise ValueError(f"{path}: contains NaN or inf")
+    not_increasing = np.flatnonzero(np.diff(time) <= 0)
+    if not_increasing.size:
+        k = not_increasing[0]
+        raise ValueError(f"{path}: time must increase strictly; {time[k + 1]} s follows {time[k]} s "
+                         f"(data rows {k + 1} and {k + 2})")
     t = task.control_times[:-1]
+    if time[0] > t[0] or time[-1] < t[-1]:
+        raise ValueError(f"{path}: its times {time[0]} to {time[-1]} s do not cover the control times "
+                         f"{t[0]} to {t[-1]} s of the {task.task.duration}-s task")
+    for m in task.muscles:
+        column = table[:, header.index(m)]
+        outside = np.flatnonzero((column < 0.0) | (column > 1.0))
+        if outside.size:
+            raise ValueError(f"{path}: column {m} has {column[outside[0]]} at data row {outside[0] + 1}; "
+                             "excitations must lie in [0, 1]")
     return np.column_stack([np.interp(t, time, table[:, header.index(m)]) for m in task.muscles])

@@ -1,5 +1,6 @@
 """The simulate and bench commands, end to end through ``agents.cli.main``."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -41,14 +42,45 @@ def test_simulate_reads_its_own_controls_back(tmp_path):
     assert c["objective_mps"] == pytest.approx(a["objective_mps"], abs=1e-9)
 
 
-@pytest.mark.parametrize("text, message", [("time,TRIlong\n0,0.1\n", "missing"),
-                                           ("time,TRIlong,TRIlat,TRImed,BIClong,BICshort,BRA,Foo\n", "unknown"),
-                                           ("t,a\n", "missing")])
-def test_simulate_rejects_bad_excitation_files(tmp_path, capsys, text, message):
-    path = tmp_path / "bad.csv"
+ARM26 = "time,TRIlong,TRIlat,TRImed,BIClong,BICshort,BRA"
+
+
+def _rows(*rows: str) -> str:
+    return ARM26 + "\n" + "".join(row + "\n" for row in rows)
+
+
+@pytest.mark.parametrize("name, text, message", [
+    ("bad.csv", "time,TRIlong\n0,0.1\n", r"missing \['TRIlat', 'TRImed', 'BIClong', 'BICshort', 'BRA'\]"),
+    ("bad.csv", ARM26 + ",Foo\n", r"unknown \['Foo'\]"),
+    ("bad.csv", ARM26 + ",BRA\n0,0,0,0,0,0,0,0\n", r"each once; missing \[\], unknown \[\], repeated \['BRA'\]"),
+    ("bad.csv", "", r"bad.csv: no column header \(the file is empty\)"),
+    ("bad.csv", ARM26 + "\n", "bad.csv: no data rows below the header"),
+    ("bad.sto", "controls\nversion=1\nendheader\n", "bad.sto: no column header after 'endheader'"),
+    ("bad.sto", "controls\nversion=1\n" + ARM26.replace(",", "\t") + "\n", "bad.sto: no 'endheader' line"),
+    ("bad.csv", _rows("0,0,0,0,0,0,x", "2,0,0,0,0,0,0"), r"bad.csv, line 2: non-numeric value"),
+    ("bad.csv", _rows("0,0,0,0,0,0,0", "2,0,0,nan,0,0,0"), "bad.csv, line 3: NaN or inf in column TRImed"),
+    ("bad.csv", _rows("0,0,0,0,0,0,0", "2,0,0,0,0"), "bad.csv, line 3: 5 cells, the header has 7 columns"),
+    ("bad.csv", _rows("0,0,0,0,0,0,0", "1,0,0,0,0,0,0", "1,0,0,0,0,0,0", "2,0,0,0,0,0,0"),
+     r"time must increase strictly; 1.0 s follows 1.0 s \(data rows 2 and 3\)"),
+    ("bad.csv", _rows("2,0,0,0,0,0,0", "0,0,0,0,0,0,0"), "time must increase strictly"),
+    ("bad.csv", _rows("0,0,0,0,0,0,0", "1,0,0,0,0,0,0"),
+     r"its times 0.0 to 1.0 s do not cover the control times 0.0 to 1.99 s of the 2.0-s task"),
+    ("bad.csv", _rows("0,0,0,0,0,0,0", "2,0,0,0,0,1.5,0"),
+     r"column BICshort has 1.5 at data row 2; excitations must lie in \[0, 1\]"),
+])
+def test_simulate_rejects_bad_excitation_files(tmp_path, capsys, name, text, message):
+    path = tmp_path / name
     path.write_text(text)
     assert main(["simulate", "--model", "arm26", "--excitations", str(path), "--out", str(tmp_path / "o")]) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert re.search(message, err) and err.startswith(f"predkin simulate: error: {path}") and err.count("\n") == 1, err
+    assert not (tmp_path / "o" / "result.json").exists()
+
+
+def test_evaluate_rejects_an_empty_excitation_file(tmp_path, capsys):
+    (tmp_path / "empty.csv").write_text("")
+    assert main(["evaluate", str(tmp_path / "empty.csv"), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == f"predkin evaluate: error: {tmp_path / 'empty.csv'}: no column header (the file is empty)\n"
 
 
 def test_simulate_rejects_a_missing_file_and_bad_constant(tmp_path, capsys):
