@@ -209,6 +209,8 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
         raise ValueError(f"unknown simulator {simulator!r}; choose one of {SIMULATORS}")
     if simulator == "opensim" and episodes != 1:
         raise ValueError("--simulator opensim replays one episode; drop --episodes")
+    if not Path(path).exists():
+        raise FileNotFoundError(f"controller {path} does not exist")
     out = check_output_folder(default_out(Path(path), simulator) if out is None else out)
     source = Path(path).resolve()
     if source == out.resolve() or out.resolve() in source.parents:

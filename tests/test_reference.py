@@ -6,7 +6,6 @@ problem's structure at a tenth of its cost; the full Arm28 references are marked
 """
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import os
@@ -295,7 +294,8 @@ def test_a_damaged_cache_entry_is_recomputed_once_and_replaced(short, tmp_path, 
 
     def compute(task, settings, workers=None, cache_dir=None, compiled=None):
         recomputed.append(task)
-        return copy.copy(spline)  # the solve itself is tested above; this checks the cache around it
+        # The solve itself is tested above; this checks the cache around it.
+        return replace(spline, path=None, from_cache=False)
 
     monkeypatch.setattr(ref_module, "compute_reference", compute)
     excitations = (spline.path / "excitations.npy").read_bytes()

@@ -189,7 +189,7 @@ def test_resume_from_a_damaged_checkpoint_names_the_file_and_the_way_out(tmp_pat
 
 COMMANDS = [["optimize", "--method", "pso"], ["simulate"], ["collocate", "hs051"], ["compare", "--quick"],
             ["sweep", "--quick"], ["bench"], ["fd-study"], ["static-opt"], ["train", "--algo", "ppo"],
-            ["evaluate", "no-such-run"], ["validate-opensim"], ["attribute-forces"]]
+            ["evaluate", "file"], ["validate-opensim"], ["attribute-forces"]]
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: c[0])
@@ -204,3 +204,10 @@ def test_every_command_rejects_an_unusable_out_before_any_work(command, tmp_path
         err = capsys.readouterr().err
         assert err.startswith(f"predkin {command[0]}: error: {message}") and err.count("\n") == 1, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_evaluate_of_a_missing_controller_writes_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert predkin(["evaluate", "no-such-run"]) == 2
+    assert capsys.readouterr().err == "predkin evaluate: error: controller no-such-run does not exist\n"
+    assert list(tmp_path.iterdir()) == []
