@@ -78,3 +78,15 @@ def test_tabulated_muscles_act_on_their_joint():
     rigid = TossTask(model="arm28", muscle="rigid").compile()
     assert rigid.path_tables == {}
     assert rigid.model.actuator("DeltAnt").trntype[0] == mujoco.mjtTrn.mjTRN_TENDON
+
+
+def test_a_diverged_angle_gives_a_nan_path_not_a_crash():
+    """A NaN coordinate (a state that diverged, or an RK4 stage from one) has no grid index: the
+    native table returns NaN instead of reading outside its data, and MuJoCo's own check of the
+    state then reports the failure."""
+    from envs import thelen
+
+    table = next(iter(tables("arm28").values()))
+    length, slope = thelen.table_path(table.data(), np.array([np.nan, 0.1]))
+    assert np.isnan(length[0]) and np.isnan(slope[0])
+    assert np.isfinite(length[1]) and np.isfinite(slope[1])

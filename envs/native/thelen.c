@@ -229,8 +229,9 @@ static double activation_rate(const Thelen* p, double u, double a) {
   return du / (tau > mjMINVAL ? tau : mjMINVAL);
 }
 
-/* Cubic Hermite interpolation of values v with slopes dv on a uniform grid, linear beyond it. */
+/* Cubic Hermite interpolation of values v with slopes dv on a uniform grid, linear beyond it; NaN at NaN. */
 static double hermite(double start, double step, int n, const mjtNum* v, const mjtNum* dv, double q) {
+  if (isnan(q)) return NAN; /* a diverged state: no grid index to read */
   double end = start + step * (n - 1);
   if (q <= start) return v[0] + dv[0] * (q - start);
   if (q >= end) return v[n - 1] + dv[n - 1] * (q - end);
