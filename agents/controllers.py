@@ -36,6 +36,19 @@ def _task_of(folder: Path) -> TossTask:
     return TossTask.from_dict(task)
 
 
+def _knots_of(folder: Path) -> int:
+    """The spline knots per muscle of the run in ``folder`` (its config's options; 5 by default)."""
+    from optim.spline import SplineParameterization
+
+    options = read_json(folder / "config.json").get("options")
+    n_knots = options.get("n_knots") if isinstance(options, dict) else None
+    if n_knots is None:
+        return SplineParameterization.__dataclass_fields__["n_knots"].default
+    if isinstance(n_knots, bool) or not isinstance(n_knots, int) or n_knots < 2:
+        raise ValueError(f"{folder / 'config.json'}: n_knots must be an integer >= 2, got {n_knots!r}")
+    return n_knots
+
+
 def _has_params(path: Path) -> bool:
     record = _record_path(path)
     if record.name != "result.json" or not record.exists():
@@ -58,9 +71,15 @@ def _load_params(path: Path) -> Controller:
     task = _task_of(record_path.parent)
     compiled = task.compile()
     params = np.asarray(record["params"], dtype=float)
-    if params.size % compiled.n_muscles:
-        raise ValueError(f"{record_path}: {params.size} parameters do not divide among {compiled.n_muscles} muscles")
-    spline = SplineParameterization(compiled, n_knots=params.size // compiled.n_muscles + 1)
+    n_knots = _knots_of(record_path.parent)
+    expected = compiled.n_muscles * (n_knots - 1)
+    if params.ndim != 1 or params.size != expected:
+        raise ValueError(f"{record_path}: {params.size} parameters, but its run's {n_knots}-knot spline over "
+                         f"{compiled.n_muscles} muscles has {expected} (the first knot of each muscle is its "
+                         "start activation)")
+    if not np.all(np.isfinite(params)):
+        raise ValueError(f"{record_path}: the parameters are not all finite")
+    spline = SplineParameterization(compiled, n_knots=n_knots)
     return Controller(kind="params", method=record["method"], task=task, source=str(path),
                       excitations=_tiled(spline.excitations(params)[0]), seed=record.get("seed"),
                       n_rollouts=int(record.get("n_rollouts") or 0), wall_s=float(record.get("wall_s") or 0.0),

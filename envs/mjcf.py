@@ -55,13 +55,18 @@ class HandLoad:
             raise ValueError(f"unknown hand load kind {self.kind!r}; choose one of {LOAD_KINDS}")
         for name in ("mass", "radius", "force", "stiffness", "damping"):
             value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"hand load {name} must be a real number, got {value!r}")
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"hand load {name} must be finite and >= 0, got {value}")
         if self.kind in ("mass", "ball", "free_weight", "inertial") and self.mass <= 0:
             raise ValueError(f"hand load {self.kind!r} needs mass > 0")
         if self.kind == "ball" and self.radius <= 0:
             raise ValueError("hand load 'ball' needs radius > 0")
-        d = np.asarray(self.direction, dtype=float)
+        try:
+            d = np.asarray(self.direction, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"hand load direction must be a non-zero 3-vector, got {self.direction!r}") from None
         if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
             raise ValueError(f"hand load direction must be a non-zero 3-vector, got {self.direction}")
 

@@ -38,7 +38,7 @@ terminates, with reward ``-failure_penalty``. ``info`` carries the task metrics 
 termination, and before the first ``reset()``, ``step()`` raises RuntimeError.
 
 ## Arguments
-``model`` ('arm28'), ``gravity`` (None: Earth's; a number is its magnitude downward, or a
+``model`` ('arm28'), ``gravity`` (None: Earth's; a number >= 0 is its magnitude downward, or a
 3-vector), ``hand_load`` (None, a ``HandLoad`` or a dict of its fields), ``control_dt`` (0.01),
 ``penalty_weight`` (10.0), ``dense_reward`` (False), ``reset_noise_scale`` (0.0),
 ``failure_penalty`` (100.0), ``render_mode`` (None or 'rgb_array'), ``task`` (None, or a whole
@@ -64,15 +64,24 @@ TASK_OPTIONS = ("model", "gravity", "hand_load", "control_dt")
 
 
 def _gravity(value):
+    """None, a magnitude (m/s^2, >= 0, pointing down) or a 3-vector -> the task's gravity vector."""
     if value is None:
         return None
+    if isinstance(value, (bool, str, bytes)) or not (np.isscalar(value) or np.ndim(value) == 1):
+        raise ValueError(f"gravity must be None, a number (its magnitude downward) or a 3-vector, got {value!r}")
     if np.isscalar(value):
-        if not np.isfinite(value):
-            raise ValueError(f"gravity must be finite, got {value}")
+        if not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"gravity must be a real number, got {value!r}")
+        if not np.isfinite(value) or value < 0:
+            raise ValueError(f"gravity's magnitude must be finite and >= 0 (it points down), got {value}; "
+                             "give a 3-vector for another direction")
         return (0.0, -float(value), 0.0)
+    if len(value) != 3 or not all(isinstance(x, (int, float, np.integer, np.floating))
+                                  and not isinstance(x, bool) for x in value):
+        raise ValueError(f"gravity must be a number or a 3-vector of real numbers, got {value!r}")
     g = tuple(float(x) for x in value)
-    if len(g) != 3:
-        raise ValueError(f"gravity must be a number or a 3-vector, got {value}")
+    if not np.all(np.isfinite(g)):
+        raise ValueError(f"gravity must be finite, got {value!r}")
     return g
 
 

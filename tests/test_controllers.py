@@ -65,3 +65,27 @@ def test_evaluate_and_render_commands(spline_run, tmp_path):
                  "--every", "50"]) == 0
     assert (tmp_path / "toss.gif").stat().st_size > 0
     assert main(["render", str(out), "--out", str(tmp_path / "toss.avi")]) == 2
+
+
+@pytest.mark.parametrize("n_knots, n_params, message", [
+    (5, 24, "24 parameters, but its run's 5-knot spline over 8 muscles has 32"),
+    (4, 32, "32 parameters, but its run's 4-knot spline over 8 muscles has 24"),
+    (4, 24, None)])
+def test_a_params_run_is_read_with_its_own_knots(tmp_path, arm28, n_knots, n_params, message):
+    """The spline's knots come from the run's config, not from how many numbers result.json holds."""
+    from envs.rollout import RolloutEngine
+
+    sp = SplineParameterization(arm28, n_knots=n_knots if n_params == 8 * (n_knots - 1) else 5)
+    params = np.random.default_rng(1).uniform(0.05, 0.4, sp.n_params)
+    rollouts = RolloutEngine(arm28).simulate(sp.excitations(params))
+    write_config(tmp_path, "cmaes", arm28, {"n_knots": n_knots})
+    write_run(tmp_path, RunResult.from_rollout("cmaes", arm28, rollouts, seed=0, n_rollouts=1, wall_s=0.1,
+                                               status="test", params=params[:n_params].tolist()), arm28, rollouts)
+    if message is None:
+        controller = load_controller(tmp_path)
+        assert controller.extra["n_knots"] == n_knots
+        assert evaluate_controller(controller).result.objective_mps == pytest.approx(rollouts.metrics.objective[0],
+                                                                                      abs=1e-12)
+    else:
+        with pytest.raises(ValueError, match=message):
+            load_controller(tmp_path)

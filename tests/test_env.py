@@ -149,7 +149,9 @@ def test_out_of_range_actions_are_clipped(env):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(model="arm99"), "unknown model"), (dict(gravity=(0, 1)), "gravity"), (dict(gravity=np.nan), "gravity"),
+    (dict(model="arm99"), "unknown model"), (dict(gravity=(0, 1)), "3-vector"), (dict(gravity=np.nan), "finite"),
+    (dict(gravity="9.81"), "a number"), (dict(gravity=-9.81), "points down"), (dict(gravity=True), "a number"),
+    (dict(gravity=(0, "a", 0)), "real numbers"), (dict(gravity=1.62j), "real number"),
     (dict(hand_load={"kind": "rocket"}), "hand load kind"), (dict(hand_load={"heft": 1}), "unknown fields"),
     (dict(control_dt=0.0013), "multiple of timestep"), (dict(penalty_weight=-1.0), "penalty_weight"),
     (dict(render_mode="ansi"), "render_mode")])

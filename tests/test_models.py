@@ -160,10 +160,13 @@ def test_stops_are_outside_the_task_ranges(arm28):
     assert not free.jnt_limited.any()
 
 
-@pytest.mark.parametrize("bad", [dict(kind="rocket"), dict(kind="mass"), dict(kind="ball", mass=0.1),
-                                 dict(kind="spring", stiffness=-1.0), dict(kind="damper", direction=(0, 0, 0))])
-def test_bad_hand_loads_are_rejected(bad):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("bad, message", [
+    (dict(kind="rocket"), "unknown hand load kind"), (dict(kind="mass"), "needs mass > 0"),
+    (dict(kind="ball", mass=0.1), "needs radius > 0"), (dict(kind="spring", stiffness=-1.0), "stiffness must be"),
+    (dict(kind="damper", direction=(0, 0, 0)), "non-zero 3-vector"), (dict(kind="mass", mass="2"), "mass must be a real"),
+    (dict(kind="mass", mass=True), "mass must be a real"), (dict(kind="damper", direction="down"), "3-vector")])
+def test_bad_hand_loads_are_rejected(bad, message):
+    with pytest.raises(ValueError, match=message):
         HandLoad(**bad)
 
 
