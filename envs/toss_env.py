@@ -120,6 +120,8 @@ class ArmTossEnv(gym.Env):
         self.penalty_weight, self.dense_reward = float(penalty_weight), bool(dense_reward)
         self.reset_noise_scale, self.failure_penalty = float(reset_noise_scale), float(failure_penalty)
         self.render_mode, self._size = render_mode, (height, width)
+        # One frame per decision: a frame rate that follows the control interval.
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.task.task.control_dt}
         self.model = self.task.model
         self.data = mujoco.MjData(self.model)
         self._renderer = None
@@ -188,11 +190,15 @@ class ArmTossEnv(gym.Env):
                 info = metrics.record(0)
         else:
             reward = 0.0
-        if self.render_mode == "rgb_array":
-            self.render()
         return self._obs(), reward, done, False, info
 
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per ``step`` (the control interval)."""
+        return self.task.task.control_dt
+
     def render(self):
+        """The current frame (``rgb_array`` mode), rendered on demand: ``step`` never renders."""
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:

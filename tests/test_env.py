@@ -170,11 +170,23 @@ def test_options_reach_the_model():
     assert u.task.task.hand_load == HandLoad(kind="ball", mass=0.06, radius=0.035)
 
 
-def test_render_returns_an_image():
+def test_render_returns_an_image_and_step_never_renders():
     e = gym.make("Arm28Toss-v0", render_mode="rgb_array", width=160, height=120)
     e.reset(seed=0)
+    for _ in range(3):
+        e.step(np.full(8, 0.3))
+    assert e.unwrapped._renderer is None  # stepping in rgb_array mode made no frame
     frame = e.render()
     assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    e.close()
+
+
+@pytest.mark.parametrize("control_dt", [0.01, 0.02])
+def test_dt_and_frame_rate_follow_the_control_interval(control_dt):
+    e = gym.make("Arm28Toss-v0", control_dt=control_dt)
+    assert e.unwrapped.dt == control_dt
+    assert e.unwrapped.metadata["render_fps"] == pytest.approx(1.0 / control_dt)
+    assert type(e.unwrapped).metadata["render_fps"] == 100  # the class default is left alone
     e.close()
 
 
