@@ -33,8 +33,7 @@ from optim.reference import Endpoint, ShootingScales, angle_bounds, node_state_i
 
 DEFAULT_NODES = 201
 """One node per 10-ms control interval of the 2-s toss: coarser nodes cannot follow the 10-ms
-activation time constant (measured 2026-12-18, trapezoid from the static pose: N = 101 was still
-infeasible, violation 0.2, after 3,000 iterations)."""
+activation time constant (evidence: ``docs/decisions.md``, collocation nodes)."""
 
 
 class MujocoDynamics:

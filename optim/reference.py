@@ -115,25 +115,16 @@ ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 HOLD_STEPS = 5
 """Physics steps per transition derivative of the joint rows (``Segments.linearize``: linear in
-time in between, the muscles' rows closed form at every step). Measured 2026-12-18 in throwaway
-probes (VERSION 11's stall rule still counting from its switch), Arm28 (b), static guess, one core
-per solve, two at a time: these derivatives 251 iterations, 19.5 s, 7.41459 m/s; hold 10 335, 21.9
-s, 7.41588; held derivatives (A_t constant over the 5 steps, all rows), made exact once the
-iterates settled, as until VERSION 11: 316, 38.1 s, 7.41574."""
+time in between, the muscles' rows closed form at every step). Evidence: ``docs/decisions.md``, reference constants."""
 SCREEN_RANK_VIOLATION = 0.1
 """A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
 a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2).
-With 1e-2 (measured 2026-12-18), Arm26 (a)'s three best screens (5.11, 5.10 and 4.41 m/s, violations
-2e-2 to 6e-2) ranked below three at 1.82 to 1.93 m/s (1e-3 to 1e-2), which were polished first."""
+Evidence: ``docs/decisions.md``, reference constants."""
 START_WINDOW_S = 0.05
 """A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
 PATH_SHARPNESS = 1e4
 """rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
-(``MultipleShooting._path``); None: one constraint row per step. Measured 2026-12-14 on Arm28 (b),
-five guesses, 2 cores, node activations still bounded (see ``MultipleShooting.bounds``): one row
-per step 7.372 m/s (4 of 5 guesses) in 98 s, rho = 1e4 7.407 (5 of 5) in 70 s, rho = 1e5 7.406
-(4 of 5); Moon 7.691 against 7.720; but (a) 8.129 (2 of 6) against 8.103 (5 of 6), another of its
-optima."""
+(``MultipleShooting._path``); None: one constraint row per step. Evidence: ``docs/decisions.md``, reference constants."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 FIT_FREE_TOL, FIT_FREE_STARTS = 0.01, 2
@@ -578,9 +569,7 @@ class MultipleShooting:
         q_lo, q_hi = angle_bounds(t, mg)
         # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
         # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
-        # (800 on Arm28) that pull the solution: measured 2026-12-14, five guesses, 2 cores, with
-        # [0, 1] bounds (b) 7.407 and (a) 8.103 m/s, unbounded 7.416 and 8.121 (all guesses within 0.1%);
-        # Arm26, whose optima are a lottery of start and formulation, (b) 3.161 -> 3.124, (a) 5.236 -> 5.245.
+        # (800 on Arm28) that pull the solution (docs/decisions.md, reference constants).
         x_lo = np.concatenate([q_lo, np.full(seg.nv + seg.na, -np.inf)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv + seg.na, np.inf)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
@@ -863,15 +852,8 @@ class ReferenceSettings:
     block: int = 4
     """Control intervals per shooting segment (nodes every ``block`` x 10 ms; the excitations still
     change every 10 ms and the joint ranges hold at every physics step). Which optimum a solve
-    finds depends on it. Measured 2026-12-14 with a row per step (``path_sharpness=None``), five
-    guesses each, 2 cores, (b): Arm28 block 1
-    7.351 m/s in 112 s, block 4 7.372 in 98 s (4 of 5 guesses within 0.1%), block 8 7.378 but two
-    of five guesses failed (80 ms of the unstable arm is too long a shot); Arm26 block 1 2.210,
-    block 4 3.128. (a): Arm28 block 1 8.107 in 194 s (confirmed), block 4 8.129 in 122 s
-    (confirmed), guesses alternating 1 and 4: 8.129 unconfirmed in 301 s; but Arm26 block 1 5.099
-    (one guess of eleven), block 4 1.777 before solves kept their start (seven of eleven solves hit
-    500 iterations). Fewer nodes cost the same transition derivatives (one call per physics step)
-    and a smaller KKT system."""
+    finds depends on it. Fewer nodes cost the same transition derivatives (one call per physics step)
+    and a smaller KKT system. Evidence: ``docs/decisions.md``, reference constants."""
     path_sharpness: float | None = PATH_SHARPNESS
     """Joint ranges inside a segment: smooth max and min per coordinate (rho, per rad), or None: a row
     per physics step (see ``PATH_SHARPNESS``). Either way every step stays within range."""
@@ -884,23 +866,16 @@ class ReferenceSettings:
     4 of 5 at 7.350-7.354 m/s, central 2 of 5, the others at 7.244)."""
     stall_iterations: int = 20
     stall_tol: float = 1e-4
-    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``).
-    Measured 2026-12-18, Arm28 (b), two workers: 30 iterations 36.8 s (7.41590 m/s), 20 35.8 s (7.41589)."""
+    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``). Evidence: ``docs/decisions.md``, reference constants."""
     n_guesses: int = 5
     cmaes_guesses: int = 2
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
     cmaes_rollouts: int = 300
     """Rollouts of each CMA-ES search. A short search starts IPOPT from a rougher toss, which is as
-    good a start, and more diverse. Measured 2026-12-18 (one whole solve per seed 0, 1, 2, one core each,
-    two at a time), (b): Arm28 300 rollouts 7.41589, 7.41554, 7.41591 m/s in 19, 19 and 24 s (4.5 s of
-    search), 1000: 7.41564, 7.41594, 7.41587 in 32 to 35 s (15 s); Arm26 300: 3.024, 2.422, 1.872,
-    1000: 1.871, 2.407, 1.868; 150: 1.870, 0.864 (500 iterations), 1.856."""
+    good a start, and more diverse. Evidence: ``docs/decisions.md``, reference constants."""
     screen_iterations: int = 70
-    """A screen (:func:`screen_guess`) stops here; a polish goes on from there. Measured 2026-12-18,
-    Arm28 (b), two workers, ``stall_iterations`` 20: 100 iterations 35.8 s (7.41589 m/s), 70 31.8 s
-    (7.41585), 60 32.8 s (7.41593; its ranks picked a guess that took 303 iterations). With VERSION 10's
-    derivatives, Arm26 (b)'s objectives at iteration 80 ranked its five guesses as at 84 to 250."""
+    """A screen (:func:`screen_guess`) stops here; a polish goes on from there. Evidence: ``docs/decisions.md``, reference constants."""
     polish_guesses: int = 2
     """Of the screened guesses (:func:`screen_guess`), this many, the best by their screen, are solved on
     (:func:`polish_guess`); then one more per worker at a time while the best is
@@ -919,9 +894,7 @@ class ReferenceSettings:
     fit_free_round: bool = True
     """(b): if still unconfirmed after its rounds, one more round: the spline fits of the best solves of
     a free reference (a) solved from this (b)'s best and its own guesses (it costs that (a);
-    ``FIT_FREE_*``). A fit is as independent as its (a) solve's start. Arm26, 2026-12-17: (b) 2.407 m/s
-    unconfirmed, from the fit of its (a) (5.245) 3.164; 2026-12-18: the fit of the (a) from (b)'s best
-    (5.2445) 3.0975, of the (a) from CMA-ES seed 1 (5.2407) 1.868, unconfirmed."""
+    ``FIT_FREE_*``). A fit is as independent as its (a) solve's start. Evidence: ``docs/decisions.md``, reference constants."""
     seed: int = 0
     guess_amplitude: float = 0.3
     """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range. Starts
@@ -977,7 +950,7 @@ class ReferenceSettings:
         - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
         - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
           barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04); again with block 4 and forward
-          differences (2026-12-14, (b) static guess, a row per inner step): 1e-5: 7.372, 1e-4: 7.074,
+          differences ((b) static guess, a row per inner step): 1e-5: 7.372, 1e-4: 7.074,
           1e-3: 7.233; with the smooth path bounds 1e-6 and 1e-7 found no feasible iterate in 500;
         - mu stays at mu_init: the solves stall before the barrier problem is solved to
           ``barrier_tol_factor`` (10) x mu. barrier_tol_factor 1e3 lets mu fall: Arm28 (b) 7.419 m/s
@@ -1073,10 +1046,7 @@ WARM_START = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "wa
               "warm_start_mult_bound_push": 1e-9}
 """IPOPT options of a solve continued from an earlier one's point, multipliers and barrier parameter
 (``mu_init``: restarted at its initial 1e-3 instead, Arm28 (a) polishes took twice the iterations or
-failed to find a feasible iterate in 257). Measured with VERSION 10's derivatives on Arm28
-(b), static guess, screened to iteration 190 (7.4043 m/s): continued with those multipliers, 116
-more iterations to 7.41597 m/s (pushes 1e-6: 125, 7.41595), as the uninterrupted solve (7.41595);
-from IPOPT's own multiplier estimates, 95 to 7.41465."""
+failed to find a feasible iterate in 257). Evidence: ``docs/decisions.md``, reference constants."""
 
 
 def _shooting_problem(task: CompiledTask, settings: ReferenceSettings, nthread: int | None) -> MultipleShooting:

@@ -26,11 +26,7 @@ Per condition, in ``DIR/<condition>/``:
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
 confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
 CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
-rollouts. Measured 2026-12-18 (reference VERSION 12), gravity 9.81, 3.71, 1.62, 0, from an empty
-cache: the defaults 7.416, 7.647, 7.726 and 7.787 m/s, each confirmed, in 3.2 min (20 to 26 s a
-reference, 22 to 27 s CMA-ES) on a 2-core Intel Xeon machine (19 us per MuJoCo transition
-derivative); ``--quick`` the same to 0.001 m/s in 3.2 min on a machine half as fast (21 to 27 s a
-reference).
+rollouts (the budgets' evidence: ``docs/decisions.md``, sweep budgets).
 
 ``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
