@@ -202,7 +202,7 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
     """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
     the run folder ``out`` (``envs.records.start_run``: one holding another evaluation is refused
     unless ``overwrite``) -> RunResult."""
-    from envs.records import check_output_folder, finish_run, interrupt_run, start_run
+    from envs.records import check_output_folder, running, start_run
     from optim.record import run_config, write_run
 
     if simulator not in SIMULATORS:
@@ -218,14 +218,10 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
     controller = load_controller(path, kind)
     options = {"source": str(path), "kind": controller.kind, "episodes": episodes, "seed": seed, "simulator": simulator}
     digest = start_run(out, run_config("evaluate", controller.task, options), overwrite)
-    try:
+    with running(out, digest):
         evaluation = evaluate_in_opensim(controller, seed) if simulator == "opensim" else \
             evaluate_controller(controller, episodes, seed)
         write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
-        finish_run(out, digest)
-    except BaseException as err:
-        interrupt_run(out, digest, err)
-        raise
     return evaluation.result
 
 

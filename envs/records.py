@@ -18,6 +18,7 @@ import platform
 import shutil
 import uuid
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,18 @@ def finish_run(out, digest: str) -> None:
 def interrupt_run(out, digest: str, error: BaseException) -> None:
     """Mark the run in ``out`` interrupted by ``error`` (its result files, if any, are not final)."""
     _write_status(Path(out), "interrupted", digest, f"{type(error).__name__}: {error}")
+
+
+@contextmanager
+def running(out, digest: str):
+    """The block that writes ``out``'s run: on leaving it the run is marked complete
+    (:func:`finish_run`), or interrupted by the error it raised (:func:`interrupt_run`)."""
+    try:
+        yield
+    except BaseException as err:
+        interrupt_run(out, digest, err)
+        raise
+    finish_run(out, digest)
 
 
 def require_complete(folder) -> None:

@@ -80,7 +80,7 @@ def register(subparsers):
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder, finish_run, interrupt_run, start_run, write_json
+    from envs.records import check_output_folder, running, start_run, write_json
     from envs.rollout import RolloutEngine
     from envs.trajectory import read_excitations, write_trajectory
 
@@ -96,7 +96,7 @@ def run(args) -> int:
         excitations, source = task.static_excitations(), "static-pose activations (holds the start pose)"
     digest = start_run(out, {"command": "simulate", "excitations": source, "task": task.task.to_dict()},
                        args.overwrite)
-    try:
+    with running(out, digest):
         with RolloutEngine(task) as engine:
             start = time.perf_counter()
             rollouts = engine.simulate(excitations)
@@ -105,10 +105,6 @@ def run(args) -> int:
         record = {"method": "simulate", "model": task.task.model, "excitations": source,
                   **rollouts.metrics.record(0), "n_rollouts": 1, "wall_s": wall}
         write_json(out / "result.json", record)
-        finish_run(out, digest)
-    except BaseException as err:
-        interrupt_run(out, digest, err)
-        raise
     m = rollouts.metrics.record(0)
     print(f"{task.task.model}: {source}")
     print(f"  hand vertical velocity at T: {m['objective_mps']} m/s, feasible: {m['feasible']}"

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -111,13 +112,14 @@ def split_options(method: str, options: dict | None):
 
 def warm_start_params(path, problem) -> np.ndarray:
     """Knots from a result.json ('params') or an excitation file (least-squares fit), clipped into the box."""
+    from envs.records import read_json
     from envs.trajectory import read_excitations
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"warm start {path} does not exist")
     if path.suffix == ".json":
-        params = json.loads(path.read_text()).get("params")
+        params = read_json(path).get("params")
         if params is None:
             raise ValueError(f"warm start {path} has no 'params'")
         x = problem.spline.check(params)[0]
@@ -135,7 +137,7 @@ def run_method(method: str, task, options: dict | None = None, out: str | Path |
     refused unless ``overwrite``). ``resume``: continue from ``out``'s checkpoint, which must belong
     to ``out``'s config.json. The folder's status is ``complete`` only once every output is written.
     """
-    from envs.records import check_output_folder, finish_run, interrupt_run, reopen_run, run_digest, start_run
+    from envs.records import check_output_folder, reopen_run, run_digest, running, start_run
     from envs.task import CompiledTask
     from optim.problem import ShootingProblem
     from optim.record import run_config, write_run
@@ -160,18 +162,13 @@ def run_method(method: str, task, options: dict | None = None, out: str | Path |
             reopen_run(out, digest)
         elif out is not None:
             digest = start_run(out, run_config(method, compiled, resolved), overwrite)
-        try:
+        with nullcontext() if out is None else running(out, digest):
             result, best_rollouts, history = _solve(method, compiled, problem, x0, run_options, problem_options,
                                                     method_options, out, state, digest)
             if out is not None:
                 write_run(out, result, compiled, best_rollouts, history)
                 if problem.call_log:  # IPOPT, or a polish
                     _write_call_order(out, problem.call_log)
-                finish_run(out, digest)
-        except BaseException as err:
-            if out is not None:
-                interrupt_run(out, digest, err)
-            raise
         return result, best_rollouts, history
     finally:
         problem.close()
