@@ -45,7 +45,7 @@ def bench_rl(algo: str = "ppo", timesteps: int | None = None, seed: int = 0, out
         run_dir = Path(run)
         if not (run_dir / "result.json").exists():
             raise FileNotFoundError(f"{run_dir} holds no finished run (result.json)")
-        result = RunResult(**json.loads((run_dir / "result.json").read_text()))
+        result = RunResult.from_dict(json.loads((run_dir / "result.json").read_text()))
     curve = read_curve(run_dir / "learning_curve.csv")
     reference_mps = None if reference is None else reference_objective(reference)
     if reference_mps is not None:

@@ -9,6 +9,10 @@ physics step).
 All rollouts of a call run in one ``mujoco.rollout`` call on a persistent thread pool (all cores by
 default): no Python runs per physics step. Results do not depend on the thread count.
 
+A robust task (``model_error > 0``) is judged on its model-error set (``CompiledTask.variants``):
+every rollout then runs once per variant in the same call, the trajectories returned are the
+nominal model's, and the metrics are the worst case (``envs.task.worst_case``).
+
 ``mujoco.rollout`` records sensors before each step integrates (sensor row k is time k * dt), so
 one extra physics step is taken to read the sensors at exactly T. A MuJoCo warning (which makes
 ``mujoco.rollout`` freeze the rest of that rollout), a non-finite state or a runaway velocity marks
@@ -24,7 +28,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from envs import thelen
-from envs.task import CompiledTask, TaskMetrics
+from envs.task import CompiledTask, TaskMetrics, worst_case
 
 MAX_JOINT_SPEED = 500.0
 """rad/s above which a rollout is declared diverged (a toss peaks near 40 rad/s)."""
@@ -77,6 +81,9 @@ class Rollouts:
     wrist_pos: np.ndarray
     wrist_vel: np.ndarray
     metrics: TaskMetrics
+    """The task's metrics: for a robust task, the worst case over its variants."""
+    variant_metrics: dict[str, TaskMetrics] | None = None
+    """Variant name -> its metrics (robust tasks only)."""
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -116,37 +123,59 @@ class RolloutEngine:
         ctrl[:, -1, : t.n_muscles] = excitations[:, -1]
         return ctrl
 
-    def raw(self, excitations: np.ndarray, initial_state: np.ndarray | None = None):
+    def raw(self, excitations: np.ndarray, initial_state: np.ndarray | None = None, variants: bool = False):
         """One ``mujoco.rollout`` call: (state0, state, sensordata) at every physics step.
 
         ``initial_state``: None (the task's static start), one full-physics state, or one per rollout.
+        ``variants``: run every rollout on each of the task's K variants; the outputs then hold
+        B * K rows, rollout b on variant k at row b * K + k.
         """
         ctrl = self.controls(excitations)
         batch = ctrl.shape[0]
+        models = list(self.task.variants.values()) if variants else [self.model]
         state0 = np.asarray(self.task.initial_state if initial_state is None else initial_state, dtype=float)
         nstate = self.task.initial_state.size
         if state0.shape == (nstate,):
             state0 = np.tile(state0, (batch, 1))
         elif state0.shape != (batch, nstate):
             raise ValueError(f"initial_state must have shape ({nstate},) or ({batch}, {nstate}), got {state0.shape}")
+        if len(models) > 1:
+            ctrl, state0 = np.repeat(ctrl, len(models), axis=0), np.repeat(state0, len(models), axis=0)
         state0 = np.ascontiguousarray(state0)
-        state = np.empty((batch, self.n_steps, nstate))
-        sensordata = np.empty((batch, self.n_steps, self.model.nsensordata))
-        self._pool.rollout([self.model] * batch, self._datas, state0, ctrl, state=state,
+        rows = state0.shape[0]
+        state = np.empty((rows, self.n_steps, nstate))
+        sensordata = np.empty((rows, self.n_steps, self.model.nsensordata))
+        self._pool.rollout(models * batch, self._datas, state0, ctrl, state=state,
                            sensordata=sensordata, skip_checks=True, nstep=self.n_steps,
                            initial_warmstart=None)
         return state0, state, sensordata
+
+    def q_path(self, state0: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """Joint angles at every physics step t = 0 .. T (state row k is time (k + 1) dt)."""
+        s = self._slices["qpos"]
+        return np.concatenate([state0[:, None, s], state[:, :-1, s]], axis=1)
+
+    def variant_metrics(self, state0: np.ndarray, state: np.ndarray, sensordata: np.ndarray) -> dict[str, TaskMetrics]:
+        """Variant name -> task metrics of the rollouts of :meth:`raw` with ``variants=True``."""
+        names = list(self.task.variants)
+        point = "hand" if self.task.task.objective_point == "hand" else "wrist"
+        failure = self.failures(state, state0)
+        if len(names) > 1:
+            failure = [None if f is None else f"{names[i % len(names)]} model: {f}" for i, f in enumerate(failure)]
+        metrics = self.task.metrics(self.q_path(state0, state), sensordata[:, -1, self._sensor[f"{point}_pos"]],
+                                    sensordata[:, -1, self._sensor[f"{point}_vel"]], failure)
+        return {name: metrics.take(slice(k, None, len(names))) for k, name in enumerate(names)}
 
     def simulate(self, excitations, initial_state: np.ndarray | None = None) -> Rollouts:
         """Simulate a batch; ``initial_state`` as in :meth:`raw` (default: the static start)."""
         t = self.task
         exc = validate_excitations(excitations, t.n_controls, t.n_muscles)
-        state0, state, sens = self.raw(exc, initial_state)
+        state0, state, sens = self.raw(exc, initial_state, variants=True)
+        by_variant = self.variant_metrics(state0, state, sens)
+        every = len(by_variant)
+        state0, state, sens = state0[::every], state[::every], sens[::every]  # the nominal model's
         s = self._slices
-
-        # Joint angles at every physics step, t = 0 .. T (state row k is time (k + 1) dt).
-        q_path = np.concatenate([state0[:, None, s["qpos"]], state[:, :-1, s["qpos"]]], axis=1)
-        failure = self.failures(state, state0)
+        q_path = self.q_path(state0, state)
 
         idx = np.arange(t.n_controls + 1) * t.n_substeps
         at = sens[:, idx]
@@ -162,16 +191,14 @@ class RolloutEngine:
             # Muscle tension: the actuator's force plus the tendon spring's (the stiff passive part).
             fiber = None
             force = -at[:, :, self._force_sensors] + self._spring_k * np.maximum(0.0, length - self._spring_start)
-        point = "hand" if t.task.objective_point == "hand" else "wrist"
-        metrics = t.metrics(q_path, at[:, -1, self._sensor[f"{point}_pos"]],
-                            at[:, -1, self._sensor[f"{point}_vel"]], failure)
+        metrics = worst_case(list(by_variant.values()))
         return Rollouts(
             times=t.control_times.copy(), excitation=exc,
             q=at[:, :, self._joint_sensors], qdot=at[:, :, self._joint_vel_sensors],
             activation=activation, fiber_length=fiber, tendon_length=length, muscle_force=force,
             hand_pos=at[:, :, self._sensor["hand_pos"]], hand_vel=at[:, :, self._sensor["hand_vel"]],
             wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
-            metrics=metrics)
+            metrics=metrics, variant_metrics=by_variant if every > 1 else None)
 
     def failures(self, state: np.ndarray, state0: np.ndarray) -> list:
         """Per rollout None, or why it failed (MuJoCo warning/reset, non-finite state, divergence)."""

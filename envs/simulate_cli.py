@@ -25,8 +25,9 @@ def add_task_arguments(parser):
 
 
 def add_start_arguments(parser):
-    """The start state and the constraints' margins (TossTask's start_activation, stop_margin,
-    angle_margin, position_margin), in the units a user thinks in."""
+    """The start state, the constraints' margins and the model-error set (TossTask's
+    start_activation, stop_margin, angle_margin, position_margin, model_error), in the units a user
+    thinks in."""
     parser.add_argument("--start-activation", type=float, default=None, metavar="A",
                         help="every muscle's start activation, in [0.01, 1] (default: the static-pose activations)")
     parser.add_argument("--stop-margin", type=float, default=None, metavar="DEG",
@@ -35,12 +36,16 @@ def add_start_arguments(parser):
                         help="safety margin of every angle constraint, deg (default 0)")
     parser.add_argument("--position-margin", type=float, default=0.0, metavar="M",
                         help="safety margin of the hand-anterior constraint, m (default 0)")
+    parser.add_argument("--model-error", type=float, default=0.0, metavar="E",
+                        help="judge every toss by its worst case over a model-error set: the nominal "
+                             "model, OpenSim's abrupt activation switch, and every muscle weaker and "
+                             "stronger by the fraction E (default 0: the nominal model only)")
 
 
 def start_options(args) -> dict:
     """TossTask keyword arguments from :func:`add_start_arguments`'s options."""
     options = {"start_activation": args.start_activation, "angle_margin": float(np.radians(args.angle_margin)),
-               "position_margin": args.position_margin}
+               "position_margin": args.position_margin, "model_error": args.model_error}
     if args.stop_margin is not None:
         options["stop_margin"] = float(np.radians(args.stop_margin))
     return options

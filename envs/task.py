@@ -21,10 +21,18 @@ Task (report section 3, with the report's later joint stops):
 - Passive joint stops (soft MuJoCo joint limits with the stiffness and damping of the report's
   ``CoordinateLimitForce``) sit ``stop_margin`` outside the ranges, so a feasible toss never
   touches one; they keep the unstable open-loop arm from spinning through the elbow.
+
+A task with ``model_error > 0`` is robust: it is judged on a set of models at once (the nominal one,
+the one with OpenSim's abrupt activation switch, and the ones with every muscle weaker and stronger
+by ``model_error``), and a toss's metrics are its worst case over the set (:func:`worst_case`): its
+objective the lowest, each constraint the lowest, feasible only where every model is. The same
+excitations drive every model from the same start state.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+
+import copy
 
 import mujoco
 import numpy as np
@@ -84,6 +92,9 @@ class TossTask:
     """Muscle model (``envs.mjcf.MUSCLE_MODELS``): ``thelen``, OpenSim's Thelen 2003 muscle with its
     compliant tendon (a fibre-length state per muscle), or ``rigid``, MuJoCo's muscle with a rigid
     tendon and fitted curves."""
+    model_error: float = 0.0
+    """Relative strength error of the model-error set (in [0, 0.5)); 0: the task is judged on its
+    one model; > 0: on its model-error set (see the module docstring), worst case."""
 
     def compile(self) -> "CompiledTask":
         return CompiledTask(self)
@@ -130,6 +141,28 @@ class TaskMetrics:
             "feasible": bool(self.feasible[i]),
             "failure": self.failure[i],
         }
+
+    def take(self, index) -> "TaskMetrics":
+        """The metrics of the rollouts ``index`` (an index array or slice) of this batch."""
+        rows = np.arange(len(self.objective))[index]
+        return TaskMetrics(self.objective[rows], {k: v[rows] for k, v in self.constraints.items()},
+                           self.violation[rows], self.feasible[rows], self.failed[rows],
+                           [self.failure[i] for i in rows])
+
+
+def worst_case(per_variant: list[TaskMetrics]) -> TaskMetrics:
+    """The metrics of a robust task from those of its variants (same batch): the lowest objective,
+    each constraint's lowest value, the largest violation, feasible where every variant is, failed
+    where any variant failed (with the first failing variant's reason)."""
+    if len(per_variant) == 1:
+        return per_variant[0]
+    objective = np.min([m.objective for m in per_variant], axis=0)
+    constraints = {k: np.min([m.constraints[k] for m in per_variant], axis=0) for k in per_variant[0].constraints}
+    violation = np.max([m.violation for m in per_variant], axis=0)
+    feasible = np.all([m.feasible for m in per_variant], axis=0)
+    failed = np.any([m.failed for m in per_variant], axis=0)
+    failure = [next((f for f in fs if f is not None), None) for fs in zip(*(m.failure for m in per_variant))]
+    return TaskMetrics(objective, constraints, violation, feasible, failed, failure)
 
 
 FEASIBILITY_TOL = 1e-9
@@ -190,6 +223,29 @@ class CompiledTask:
         self._elbow = elbow
         self.constraint_names = ("hand_anterior", "elbow_hyperextension") + tuple(
             f"{n}_{side}" for n in self.coordinates for side in ("lower", "upper"))
+        self.variants = self._variants()
+        """Variant name -> MjModel: the models the task is judged on, the nominal ``model`` first
+        (only it when ``model_error`` is 0). They share sizes, start state and controls."""
+
+    def _variants(self) -> dict[str, mujoco.MjModel]:
+        variants = {"nominal": self.model}
+        error = self.task.model_error
+        if error == 0:
+            return variants
+        muscles = slice(0, self.n_muscles)
+        if self.task.tausmooth > 0:
+            abrupt = copy.copy(self.model)
+            abrupt.actuator_dynprm[muscles, 2] = 0.0  # tausmooth, in both muscle models
+            variants["abrupt_switch"] = abrupt
+        for name, scale in (("weaker", 1.0 - error), ("stronger", 1.0 + error)):
+            m = copy.copy(self.model)
+            if self.compliant:  # the Thelen actuator's biasprm[0] is F_max
+                m.actuator_biasprm[muscles, 0] *= scale
+            else:  # MuJoCo's muscle holds its force in gainprm[2] and biasprm[2]
+                m.actuator_gainprm[muscles, 2] *= scale
+                m.actuator_biasprm[muscles, 2] *= scale
+            variants[name] = m
+        return variants
 
     # -- validation -----------------------------------------------------------------------------
     def _validate(self):
@@ -208,6 +264,9 @@ class CompiledTask:
             raise ValueError(f"duration {t.duration} must be a whole multiple of control_dt {t.control_dt}")
         if t.objective_point not in OBJECTIVE_POINTS:
             raise ValueError(f"unknown objective_point {t.objective_point!r}; choose one of {OBJECTIVE_POINTS}")
+        if not (isinstance(t.model_error, (int, float)) and not isinstance(t.model_error, bool)
+                and np.isfinite(t.model_error) and 0 <= t.model_error < 0.5):
+            raise ValueError(f"model_error must be a number in [0, 0.5), got {t.model_error!r}")
         for name in ("stop_margin", "angle_margin", "position_margin"):
             if getattr(t, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(t, name)}")

@@ -30,6 +30,11 @@ for every trajectory, so the optimum does not move.
 The model's default pose at rest with the static-optimization activations that hold it (the same
 start as every optimizer). ``reset_noise_scale`` adds uniform noise to the joint angles.
 
+## Model error
+A robust task (``TossTask.model_error > 0``) runs each episode on one model of its model-error set,
+drawn uniformly at ``reset`` (domain randomisation); ``info`` at the end names it (``variant``).
+The rollout engine judges a controller on every model of the set (worst case).
+
 ## Episode end
 ``terminated=True`` at T: the task ends there and the time remaining is observed, so it is a true
 terminal state, not a truncation. A numerical failure (non-finite state, MuJoCo warning) also
@@ -123,6 +128,8 @@ class ArmTossEnv(gym.Env):
         # One frame per decision: a frame rate that follows the control interval.
         self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.task.task.control_dt}
         self.model = self.task.model
+        self.variant = "nominal"
+        """The model-error variant the episode runs on (``Model error``)."""
         self.data = mujoco.MjData(self.model)
         self._renderer = None
         t = self.task
@@ -140,6 +147,9 @@ class ArmTossEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         t, d = self.task, self.data
+        if len(t.variants) > 1:  # the variants share sizes, so one MjData serves them all
+            self.variant = list(t.variants)[int(self.np_random.integers(len(t.variants)))]
+            self.model = t.variants[self.variant]
         mujoco.mj_resetData(self.model, d)
         mujoco.mj_setState(self.model, d, t.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         if self.reset_noise_scale > 0:
@@ -188,6 +198,8 @@ class ArmTossEnv(gym.Env):
             self._last_potential = potential
             if done:
                 info = metrics.record(0)
+                if len(t.variants) > 1:
+                    info["variant"] = self.variant
         else:
             reward = 0.0
         return self._obs(), reward, done, False, info

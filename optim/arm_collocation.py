@@ -65,6 +65,9 @@ class MujocoDynamics:
 def toss_problem(task: CompiledTask, scales: ShootingScales = ShootingScales()) -> OptimalControlProblem:
     """The toss of ``task`` with free excitations as an :class:`OptimalControlProblem`."""
     m, t = task.model, task.task
+    if t.model_error:
+        raise ValueError(f"collocation optimises one model, and this task is robust (model_error "
+                         f"{t.model_error}); optimise it with a shooting method")
     dynamics = MujocoDynamics(task)
     nq, nv, na, nm = dynamics.nq, dynamics.nv, dynamics.na, dynamics.nm
     q_lo, q_hi = angle_bounds(task)

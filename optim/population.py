@@ -58,8 +58,9 @@ FAILED_FITNESS = 1e3
 
 def violation_measure(problem: ShootingProblem, evaluation: Evaluation) -> np.ndarray:
     """Per row of the batch, (B, 1 + 2 nq): the hand row's violation and per path constraint the time
-    average of its violation over the control intervals ('sampled' rows; other forms: the rows' own)."""
-    rows = np.where(evaluation.failed[:, None], 0.0, np.nan_to_num(evaluation.constraints))
+    average of its violation over the control intervals ('sampled' rows; other forms: the rows' own),
+    each the worst over a robust task's variants."""
+    rows = np.where(evaluation.failed[:, None], 0.0, np.nan_to_num(problem.worst_rows(evaluation.constraints)))
     violation = np.maximum(0.0, -rows)
     if problem.options.constraints != "sampled":
         return violation
@@ -69,7 +70,7 @@ def violation_measure(problem: ShootingProblem, evaluation: Evaluation) -> np.nd
 
 def _minimum_rows(problem: ShootingProblem, evaluation: Evaluation) -> np.ndarray:
     """The min-over-time form of the rows, (B, 1 + 2 nq)."""
-    rows = np.nan_to_num(evaluation.constraints)
+    rows = np.nan_to_num(problem.worst_rows(evaluation.constraints))
     if problem.options.constraints != "sampled":
         return rows
     n = problem.task.n_controls

@@ -52,6 +52,12 @@ neighbourhood, and at the static start the triceps rest on the 0.01 activation c
 per-step central differences average the two one-sided slopes (the chained gradient there is not
 the forward one; forward differences of whole rollouts step upwards, away from the clamp).
 
+A robust task (``model_error > 0``, ``envs.task``) runs every parameter vector on each of its K
+variants in the same engine call (counted as K rollouts): v(x) is the lowest of the variants'
+objectives and c(x) stacks every variant's rows (K m rows, named ``row@variant``), so a point
+feasible for the rows is feasible on every variant. The worst-case objective has kinks where two
+variants tie; the transition derivatives take one model and refuse a robust task.
+
 A diverged rollout (``envs.rollout`` marks it failed) is cached as failed, never as numbers:
 :meth:`evaluate` reports it in ``failed`` (the black-box methods turn that into a finite
 penalty); the cyipopt-style methods raise :class:`RolloutFailed`, a ``CyIpoptEvaluationError``, so
@@ -65,8 +71,8 @@ from dataclasses import asdict, dataclass
 import cyipopt
 import numpy as np
 
-from envs.rollout import RolloutEngine, Rollouts, state_slices
-from envs.task import CompiledTask
+from envs.rollout import RolloutEngine, Rollouts
+from envs.task import CompiledTask, worst_case
 from optim.derivatives import DIFFERENCES, PathLinearization, TransitionDerivatives, stencil
 from optim.spline import SplineParameterization
 
@@ -176,20 +182,23 @@ class ShootingProblem:
         self.engine = RolloutEngine(task) if engine is None else engine
         if self.engine.task is not task:
             raise ValueError("the engine was built for another task")
-        model = task.model
-        self._qpos = state_slices(model)["qpos"]
         point = task.task.objective_point
         self._point_pos = self._sensor(f"{point}_pos")
-        self._point_vel = self._sensor(f"{point}_vel")
         lower = np.array([task.ranges[c][0] for c in task.coordinates])
         lower[task.coordinates.index("r_elbow_flex")] = max(lower[task.coordinates.index("r_elbow_flex")],
                                                             task.hyperextension_limit)
         self._lower = lower
         self._upper = np.array([task.ranges[c][1] for c in task.coordinates])
-        self.constraint_names = self._row_names()
+        self.variants = list(task.variants)
+        rows = self._row_names()
+        self.constraint_names = (rows if len(self.variants) == 1
+                                 else [f"{r}@{v}" for v in self.variants for r in rows])
         self.m = len(self.constraint_names)
         self.constraint_lower = np.full(self.m, o.margin)
         self.constraint_upper = np.full(self.m, np.inf)
+        if o.difference == "transition" and len(self.variants) > 1:
+            raise ValueError("difference='transition' takes one model; this task is robust "
+                             f"(model_error {task.task.model_error}): use 'forward' or 'central'")
         self._transition = TransitionDerivatives(self.spline) if o.difference == "transition" else None
         self.reset()
 
@@ -271,17 +280,15 @@ class ShootingProblem:
                           np.array([f is not None for f in failure]), list(failure))
 
     def _simulate(self, X: np.ndarray, keys: list[bytes]):
-        state0, state, sens = self.engine.raw(self.spline.excitations(X))
-        # Joint angles at every physics step t = 0 .. T (state row k is time (k + 1) dt).
-        q_path = np.concatenate([state0[:, None, self._qpos], state[:, :-1, self._qpos]], axis=1)
-        failure = self.engine.failures(state, state0)
-        metrics = self.task.metrics(q_path, sens[:, -1, self._point_pos], sens[:, -1, self._point_vel], failure)
-        rows = self._rows(q_path, sens[:, -1, self._point_pos][:, 0])
+        state0, state, sens = self.engine.raw(self.spline.excitations(X), variants=True)
+        metrics = worst_case(list(self.engine.variant_metrics(state0, state, sens).values()))
+        rows = self._rows(self.engine.q_path(state0, state), sens[:, -1, self._point_pos][:, 0])
+        rows = rows.reshape(len(X), -1)  # rollout b's variants side by side
         rows[metrics.failed] = np.nan
         for i, k in enumerate(keys):
             self._cache[k] = (float(metrics.objective[i]), rows[i], float(metrics.violation[i]),
                               bool(metrics.feasible[i]), metrics.failure[i])
-        self.n_rollouts += len(X)
+        self.n_rollouts += len(X) * len(self.variants)
         self.n_engine_calls += 1
         self._track_best(X, metrics.objective, metrics.feasible, metrics.failed)
 
@@ -299,6 +306,11 @@ class ShootingProblem:
                              self.best_any[0] if self.best_any else np.nan))
 
     # -- constraint rows ------------------------------------------------------------------------
+    def worst_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(B, m / K): each row's lowest value over the K variants (a one-model task's rows as they are)."""
+        rows = np.asarray(rows)
+        return rows.reshape(len(rows), len(self.variants), -1).min(axis=1)
+
     def _sensor(self, name: str) -> slice:
         s = self.task.model.sensor(name)
         return slice(int(s.adr[0]), int(s.adr[0] + s.dim[0]))

@@ -39,12 +39,20 @@ class RunResult:
     """Best parameter vector (spline methods), for ``predkin evaluate``."""
     extra: dict = field(default_factory=dict)
     """Method-specific numbers: iterations, IPOPT status, call counts, cost, ..."""
+    variants: dict | None = None
+    """A robust task's metrics on each model of its model-error set (name -> objective_mps,
+    violation, feasible); the record's own metrics are their worst case. None: one model."""
 
     @classmethod
     def from_rollout(cls, method: str, task: CompiledTask, rollouts: Rollouts, i: int = 0, **fields) -> "RunResult":
         m = rollouts.metrics.record(i)
+        variants = None
+        if rollouts.variant_metrics is not None:
+            variants = {name: {k: v for k, v in vm.record(i).items() if k in ("objective_mps", "violation", "feasible")}
+                        for name, vm in rollouts.variant_metrics.items()}
         return cls(method=method, model=task.task.model, objective_mps=m["objective_mps"],
-                   constraints=m["constraints"], violation=m["violation"], feasible=m["feasible"], **fields)
+                   constraints=m["constraints"], violation=m["violation"], feasible=m["feasible"],
+                   variants=variants, **fields)
 
     def to_dict(self) -> dict:
         return asdict(self)

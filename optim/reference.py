@@ -1221,6 +1221,10 @@ def cache_key(task: TossTask, settings: ReferenceSettings, compiled: CompiledTas
 def _check_inputs(task, settings) -> ReferenceSettings:
     if not isinstance(task, TossTask):
         raise ValueError(f"task must be an envs.task.TossTask, got {type(task).__name__}")
+    if task.model_error:
+        raise ValueError(f"the multiple-shooting reference optimises one model, and this task is robust "
+                         f"(model_error {task.model_error}); optimise it with a shooting method "
+                         "(predkin optimize --method cmaes, pso, ipopt or slsqp)")
     settings = ReferenceSettings() if settings is None else settings
     if not isinstance(settings, ReferenceSettings):
         raise ValueError(f"settings must be a ReferenceSettings, got {type(settings).__name__}")
