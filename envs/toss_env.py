@@ -48,7 +48,7 @@ termination, and before the first ``reset()``, ``step()`` raises RuntimeError.
 ``penalty_weight`` (10.0), ``dense_reward`` (False), ``reset_noise_scale`` (0.0),
 ``failure_penalty`` (100.0), ``render_mode`` (None or 'rgb_array'), ``task`` (None, or a whole
 ``TossTask`` instead of the individual task options), ``width`` and ``height`` of rendered frames
-(480, 480).
+(480, 480), ``model_error`` (0.0: ``TossTask.model_error``, see Model error).
 
 ## Version history
 v0: first version.
@@ -111,10 +111,10 @@ class ArmTossEnv(gym.Env):
     def __init__(self, model: str = "arm28", gravity=None, hand_load=None, control_dt: float = 0.01,
                  penalty_weight: float = 10.0, dense_reward: bool = False, reset_noise_scale: float = 0.0,
                  failure_penalty: float = 100.0, render_mode: str | None = None, task: TossTask | None = None,
-                 width: int = 480, height: int = 480):
+                 width: int = 480, height: int = 480, model_error: float = 0.0):
         if task is None:
             task = TossTask(model=model, gravity=_gravity(gravity), hand_load=_hand_load(hand_load),
-                            control_dt=float(control_dt))
+                            control_dt=float(control_dt), model_error=model_error)
         for name, value in (("penalty_weight", penalty_weight), ("reset_noise_scale", reset_noise_scale),
                             ("failure_penalty", failure_penalty)):
             if not (np.isfinite(value) and value >= 0):

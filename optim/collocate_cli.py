@@ -76,7 +76,7 @@ def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, solve_pendulum
 
     _reject("pendulum", args, ("spline", "guesses", "recompute", "muscle", "start_activation", "angle_margin",
-                               "position_margin"))
+                               "position_margin", "model_error"))
     if args.scheme == "multiple-shooting":
         raise ValueError("the pendulum is solved by collocation; multiple-shooting is for arm28 and arm26")
     duration = 1.0 if args.duration is None else args.duration
@@ -105,7 +105,7 @@ def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
     from optim.hs051 import REPORT_ITERATIONS, solve_hs051
 
     _reject("hs051", args, ("duration", "nodes", "scheme", "derivatives", "spline", "guesses", "recompute",
-                            "muscle", "start_activation", "angle_margin", "position_margin"))
+                            "muscle", "start_activation", "angle_margin", "position_margin", "model_error"))
     result = solve_hs051()
     print(f"HS051: {result.status_name}, {result.n_iter} iterations (report: {REPORT_ITERATIONS}), "
           f"f = {result.objective:.3e}")
@@ -129,7 +129,8 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
                         **{k: v for k, v in (("muscle", args.muscle), ("start_activation", args.start_activation),
                                              ("angle_margin", None if args.angle_margin is None
                                               else float(np.radians(args.angle_margin))),
-                                             ("position_margin", args.position_margin)) if v is not None})
+                                             ("position_margin", args.position_margin),
+                                             ("model_error", args.model_error)) if v is not None})
         compiled = task.compile()
         if args.scheme in ("trapezoid", "hermite-simpson"):
             return _collocate_arm(model, compiled, args, out)
@@ -233,6 +234,10 @@ def register(subparsers) -> None:
                         help="arm: safety margin of every angle constraint, deg (default 0)")
     parser.add_argument("--position-margin", type=float, default=None, metavar="M",
                         help="arm: safety margin of the hand-anterior constraint, m (default 0)")
+    parser.add_argument("--model-error", type=float, default=None, metavar="E",
+                        help="arm: a robust reference, the worst case over the model-error set (nominal, "
+                             "OpenSim's abrupt activation switch, every muscle weaker and stronger by the "
+                             "fraction E); multiple-shooting only (default 0: the nominal model)")
     parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                         help="arm: reference cache folder (default runs/reference)")
     parser.add_argument("--out", required=True, help="output folder")

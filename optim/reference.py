@@ -33,6 +33,12 @@ the derivative of the clip (result.json records how much of the spline is clippe
 MUMPS kept enlarging its workspace and one guess ran for over 20 minutes. Every segment shares K,
 so the per-segment curvature updates below all refine the 32-dimensional curvature in K.
 
+Robust tasks (``model_error > 0``, ``envs.task``): the NLP holds one chain of N segments per
+variant of the model-error set, every chain driven by the same controls from the same start, each
+with its own defects, path rows and hand row; the objective is the epigraph of the worst case,
+maximise t subject to v^k(s^k_N) >= t for every chain k. The Hessian stays block diagonal (one
+block per segment of every chain) and the replays are the engine's worst case.
+
 Derivatives. The segment Jacobians come from MuJoCo's one-step transition derivatives
 (``mjd_transitionFD``, forward differences by default, skipping the position stage where it can),
 chained over the segment: cheaper than one batched call of N (1 + nx + L n_muscles)
@@ -187,7 +193,9 @@ class Segments:
         if int(block) != block or block < 1 or task.n_controls % block:
             raise ValueError(f"block must be a whole divisor of the {task.n_controls} control intervals, got {block}")
         self.task, self.block = task, int(block)
-        self.model = without_sensors(task.model)
+        self.models = [without_sensors(m) for m in task.variants.values()]
+        """The task's variants (``CompiledTask.variants``), sensors off; the nominal one first."""
+        self.model = self.models[0]
         self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
         thelen.install_for(self.model)
@@ -209,7 +217,7 @@ class Segments:
         self._stop_hi = np.full(self.nq, np.inf)
         self._stop_lo[m.jnt_qposadr[limited]] = m.jnt_range[limited, 0] + m.jnt_margin[limited]
         self._stop_hi[m.jnt_qposadr[limited]] = m.jnt_range[limited, 1] - m.jnt_margin[limited]
-        self.closed_form_muscles = _muscles_in_closed_form(self.model, task.n_muscles)
+        self.closed_form_muscles = all(_muscles_in_closed_form(m, task.n_muscles) for m in self.models)
         """Whether the muscles' rows and excitation columns of the transition derivatives are the
         closed form of :func:`muscle_step_derivatives` (else ``mjd_transitionFD``'s differences)."""
 
@@ -225,30 +233,36 @@ class Segments:
         ctrl[:, :, : self.task.n_muscles] = np.repeat(u, self.task.n_substeps, axis=1)
         return ctrl
 
-    def _rollout(self, start: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+    def _models(self, variant: np.ndarray | None, batch: int) -> list:
+        """The model of every row: ``variant`` (B,) indexes :attr:`models`; None: the nominal one."""
+        return [self.model] * batch if variant is None else [self.models[v] for v in variant]
+
+    def _rollout(self, start: np.ndarray, ctrl: np.ndarray, variant: np.ndarray | None = None) -> np.ndarray:
         state = np.empty((start.shape[0], self.n_steps, start.shape[1]))
-        self._pool.rollout([self.model] * start.shape[0], self._datas, start, ctrl, state=state,
+        self._pool.rollout(self._models(variant, start.shape[0]), self._datas, start, ctrl, state=state,
                            skip_checks=True, nstep=self.n_steps, initial_warmstart=None)
         self.steps_run += start.shape[0] * self.n_steps
         return state
 
-    def simulate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """B segments from states x (B, nx) with excitations u (B, L, n_muscles): the full-physics
-        states after every physics step (B, L n_substeps, nstate)."""
-        return self._rollout(self.full_state(x), self._controls(u))
+    def simulate(self, x: np.ndarray, u: np.ndarray, variant: np.ndarray | None = None) -> np.ndarray:
+        """B segments from states x (B, nx) with excitations u (B, L, n_muscles), each on its
+        ``variant`` (B,) of :attr:`models` (None: the nominal model): the full-physics states after
+        every physics step (B, L n_substeps, nstate)."""
+        return self._rollout(self.full_state(x), self._controls(u), variant)
 
     def outputs(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The end states (B, nx) and the angles at the physics steps strictly inside (B, L n_substeps - 1, nq)."""
         return state[:, -1, self.state_index], state[:, :-1, self._qpos]
 
-    def run(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def run(self, x: np.ndarray, u: np.ndarray, variant: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`outputs` of :meth:`simulate`."""
-        return self.outputs(self.simulate(x, u))
+        return self.outputs(self.simulate(x, u, variant))
 
-    def linearize(self, x: np.ndarray, u: np.ndarray, state: np.ndarray | None = None, hold: int = 1):
+    def linearize(self, x: np.ndarray, u: np.ndarray, state: np.ndarray | None = None, hold: int = 1,
+                  variant: np.ndarray | None = None):
         """:meth:`run` and the Jacobians of its outputs with respect to (x, u): ``d_end`` (B, nx,
         nx + L n_muscles) and ``d_inner`` (B, L n_substeps - 1, nq, nx + L n_muscles). ``state``:
-        :meth:`simulate` of (x, u), if the caller has it.
+        :meth:`simulate` of (x, u), if the caller has it; ``variant`` as there.
 
         One-step transition derivatives chained over each segment: D_{t+1} = A_t D_t + B_t E_t,
         D_0 = [I 0], where E_t puts the muscle columns of B_t on the interval that holds at step t.
@@ -270,7 +284,8 @@ class Segments:
             raise ValueError("MuJoCo's transition derivatives do not support the RK4 integrator; use Euler or implicit")
         nm, batch, T = self.task.n_muscles, x.shape[0], self.n_steps
         start, ctrl = self.full_state(x), self._controls(u)
-        state = self._rollout(start, ctrl) if state is None else state
+        state = self._rollout(start, ctrl, variant) if state is None else state
+        models = self._models(variant, batch)
         before = np.concatenate([start[:, None], state[:, :-1]], axis=1)
         m, d, spec = self.model, self._datas[0], mujoco.mjtState.mjSTATE_FULLPHYSICS
         closed = self.closed_form_muscles
@@ -281,9 +296,10 @@ class Segments:
         B = None if closed else np.empty((batch, T, self.nx, m.nu))
         for b in range(batch):
             for t in (range(T) if stopped[b] else taken):
-                mujoco.mj_setState(m, d, before[b, t], spec)
+                mujoco.mj_setState(models[b], d, before[b, t], spec)
                 d.ctrl[:] = ctrl[b, t]
-                mujoco.mjd_transitionFD(m, d, self.eps, self.centered, A[b, t], None if B is None else B[b, t], None, None)
+                mujoco.mjd_transitionFD(models[b], d, self.eps, self.centered, A[b, t],
+                                        None if B is None else B[b, t], None, None)
         n_taken = np.where(stopped, T, taken.size).sum()
         self.steps_run += int(n_taken) * (1 + self.centered) * (self.nx + (0 if closed else m.nu))
         nqv = self.nq + self.nv
@@ -302,7 +318,13 @@ class Segments:
         D[:, :, : self.nx] = np.eye(self.nx)
         inner = np.empty((batch, T - 1, self.nq, D.shape[2]))
         if closed:
-            self._chain_muscles(A, *muscle_step_derivatives(m, before[..., self._act], ctrl[..., :nm]), D, inner)
+            act, excitation = before[..., self._act], ctrl[..., :nm]
+            d_act, d_ctrl = np.empty(act.shape), np.empty(excitation.shape)
+            variant_of = np.zeros(batch, int) if variant is None else np.asarray(variant)
+            for v in np.unique(variant_of):
+                rows = variant_of == v
+                d_act[rows], d_ctrl[rows] = muscle_step_derivatives(self.models[v], act[rows], excitation[rows])
+            self._chain_muscles(A, d_act, d_ctrl, D, inner)
         else:
             for t in range(T):
                 col = self.nx + (t // self.task.n_substeps) * nm
@@ -457,6 +479,11 @@ class MultipleShooting:
     shares K, so each iteration's N block updates all refine the curvature in K.
     Constraints: [defects (N nx), path rows (per segment its kept rows of :meth:`_path`: smooth max
     and min, or every inner step in the start window), hand x at T].
+
+    A robust task (K > 1 variants, ``CompiledTask.variants``) has K chains of N segments, one per
+    variant, all driven by the same C from the same start: z = [s^1 .. s^K, C, t] / scale, with
+    every chain's defects, path rows and hand row, and the epigraph of the worst-case objective:
+    maximise t subject to v^k(s^k_N) - t >= 0 for every chain k.
     """
 
     def __init__(self, task: CompiledTask, block: int = 1, spline: SplineParameterization | None = None,
@@ -479,6 +506,11 @@ class MultipleShooting:
         seg, nm, L = self.seg, task.n_muscles, self.seg.block
         self.L, self.nm, self.nx, self.nq, self.nv = L, nm, seg.nx, seg.nq, seg.nv
         self.N = N = task.n_controls // L
+        self.K = K = len(task.variants)
+        self.NT = NT = K * N
+        """Segments of all chains (chain k holds segments k N .. k N + N - 1)."""
+        self.epigraph = K > 1
+        self._segment_variant = np.repeat(np.arange(K), N)
         self.n_sub = seg.n_steps - 1
         self.path_sharpness = path_sharpness
         self.n_window = min(N, int(np.ceil(START_WINDOW_S / (L * task.task.control_dt))))
@@ -487,8 +519,8 @@ class MultipleShooting:
         self.n_exact = N if path_sharpness is None else self.n_window
         self.n_path_seg = (2 + self.n_sub) * self.nq
         exact = np.arange(N)[:, None] < self.n_exact
-        self._path_keep = np.hstack([np.broadcast_to(~exact & (self.n_sub > 0), (N, 2 * self.nq)),
-                                     np.broadcast_to(exact, (N, self.n_sub * self.nq))])
+        self._path_keep = np.tile(np.hstack([np.broadcast_to(~exact & (self.n_sub > 0), (N, 2 * self.nq)),
+                                             np.broadcast_to(exact, (N, self.n_sub * self.nq))]), (K, 1))
         if spline is None:
             self.nc, self.nc_seg, c_scale = task.n_controls * nm, L * nm, scales.control
         else:
@@ -498,21 +530,23 @@ class MultipleShooting:
             # dU_k / dK (N, L nm, n_params): U[j, m] = sum_i W[j, 1 + i] K[m n_free + i] + W[j, 0] a0[m].
             G = np.zeros((N, L, nm, nm, n_free))
             G[:, :, np.arange(nm), np.arange(nm), :] = spline.basis[:, None, 1:].reshape(N, L, 1, n_free)
-            self._G = G.reshape(N, L * nm, nm * n_free)
-            self._u_fixed = (spline.basis[:, :1] * task.initial_activation[None, :]).reshape(N, L * nm)
+            self._G = np.tile(G.reshape(N, L * nm, nm * n_free), (K, 1, 1))
+            self._u_fixed = np.tile((spline.basis[:, :1] * task.initial_activation[None, :]).reshape(N, L * nm), (K, 1))
         self.nz_seg = self.nx + self.nc_seg
-        self.off_c = N * self.nx
-        self.n = self.off_c + self.nc
+        self.off_c = NT * self.nx
+        self.n = self.off_c + self.nc + int(self.epigraph)
         self.x_scale = np.concatenate([np.full(seg.nq, scales.qpos), np.full(seg.nv, scales.qvel),
                                        np.full(seg.na, scales.act)])
         self.local_scale = np.concatenate([self.x_scale, np.full(self.nc_seg, c_scale)])
-        self.scale = np.concatenate([np.tile(self.x_scale, N), np.full(self.nc, c_scale)])
+        self.scale = np.concatenate([np.tile(self.x_scale, NT), np.full(self.nc, c_scale), np.ones(int(self.epigraph))])
         self.objective_scale = scales.objective
         self.x0 = task.initial_state[seg.state_index]
-        self.n_def, self.n_path = N * self.nx, int(self._path_keep.sum())
+        self.n_def, self.n_path = NT * self.nx, int(self._path_keep.sum())
         self.row_end = self.n_def + self.n_path
-        self.m = self.row_end + 1
-        self._end_cols = (N - 1) * self.nx + np.arange(self.nq + self.nv)
+        """The first hand row (one per chain; then, robust, one epigraph row per chain)."""
+        self.m = self.row_end + K * (1 + int(self.epigraph))
+        self._end_nodes = np.arange(K) * N + N - 1
+        self._end_cols = self._end_nodes[:, None] * self.nx + np.arange(self.nq + self.nv)  # (K, nq + nv)
         self._cache: dict[bytes, dict] = {}
         self._bfgs: dict | None = None
         self._build_structure()
@@ -534,14 +568,16 @@ class MultipleShooting:
 
     # ---- layout -------------------------------------------------------------------------------
     def pack(self, S: np.ndarray, U: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
-        """Physical nodes S (N, nx) (s_1 .. s_N) and controls U (n_controls, nm) or knots K -> z."""
+        """Physical nodes S (NT, nx) (s_1 .. s_N of each chain) and controls U (n_controls, nm) or
+        knots K -> z (robust: t the lowest objective of the chains' end nodes)."""
         controls = np.ravel(U) if self.spline is None else np.ravel(K)
-        return np.concatenate([np.ravel(S), controls]) / self.scale
+        t = [min(self.end.value(y)[1] for y in S[self._end_nodes, : self.nq + self.nv])] if self.epigraph else []
+        return np.concatenate([np.ravel(S), controls, t]) / self.scale
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Scaled z -> physical (S (N, nx), C: U (n_controls, nm) or K (n_params,))."""
+        """Scaled z -> physical (S (NT, nx), C: U (n_controls, nm) or K (n_params,))."""
         p = z * self.scale
-        S, C = p[: self.off_c].reshape(self.N, self.nx), p[self.off_c:]
+        S, C = p[: self.off_c].reshape(self.NT, self.nx), p[self.off_c: self.off_c + self.nc]
         return S, (C.reshape(-1, self.nm) if self.spline is None else C)
 
     def unclipped(self, C: np.ndarray) -> np.ndarray:
@@ -551,17 +587,20 @@ class MultipleShooting:
         return self.spline.basis @ self.spline.knots(C)[0]
 
     def _local(self, S: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """(N, nz_seg) physical [start state, controls] of every segment."""
-        starts = np.vstack([self.x0[None], S[:-1]])
-        controls = (C.reshape(self.N, self.nc_seg) if self.spline is None
-                    else np.broadcast_to(C, (self.N, self.nc)))
-        return np.hstack([starts, controls])
+        """(NT, nz_seg) physical [start state, controls] of every segment."""
+        chains = S.reshape(self.K, self.N, self.nx)
+        starts = np.concatenate([np.broadcast_to(self.x0, (self.K, 1, self.nx)), chains[:, :-1]], axis=1)
+        controls = (np.tile(C.reshape(self.N, self.nc_seg), (self.K, 1)) if self.spline is None
+                    else np.broadcast_to(C, (self.NT, self.nc)))
+        return np.hstack([starts.reshape(self.NT, self.nx), controls])
 
-    def _inputs(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Local variables (N, P, nz_seg) -> segment starts (N P, nx) and excitations (N P, L, nm)."""
+    def _inputs(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Local variables (NT, P, nz_seg) -> segment starts (NT P, nx), excitations (NT P, L, nm)
+        and the variant of each (NT P,)."""
         x, c = local[..., : self.nx], local[..., self.nx:]
         u = c if self.spline is None else np.einsum("nuk,npk->npu", self._G, c) + self._u_fixed[:, None]
-        return x.reshape(-1, self.nx), u.reshape(-1, self.L, self.nm)
+        variant = np.repeat(self._segment_variant, local.shape[1])
+        return x.reshape(-1, self.nx), u.reshape(-1, self.L, self.nm), variant
 
     def bounds(self):
         """(lb, ub) of z and (cl, cu) of the constraints."""
@@ -585,10 +624,13 @@ class MultipleShooting:
         node_hi[:nodes, :nq] = np.where(q0 > q_hi, q_hi + mg, q_hi)
         path_lo[:nodes, 2 * nq:] = np.tile(node_lo[0, :nq], self.n_sub)
         path_hi[:nodes, 2 * nq:] = np.tile(node_hi[0, :nq], self.n_sub)
-        lb = np.concatenate([node_lo.ravel(), c_lo])
-        ub = np.concatenate([node_hi.ravel(), c_hi])
-        cl = np.concatenate([np.zeros(self.n_def), path_lo[self._path_keep], [t.anterior_limit + mg]])
-        cu = np.concatenate([np.zeros(self.n_def), path_hi[self._path_keep], [np.inf]])
+        K, epi = self.K, int(self.epigraph)
+        node_lo, node_hi, path_lo, path_hi = (np.tile(a, (K, 1)) for a in (node_lo, node_hi, path_lo, path_hi))
+        lb = np.concatenate([node_lo.ravel(), c_lo, np.full(epi, -np.inf)])
+        ub = np.concatenate([node_hi.ravel(), c_hi, np.full(epi, np.inf)])
+        cl = np.concatenate([np.zeros(self.n_def), path_lo[self._path_keep], np.full(K, t.anterior_limit + mg),
+                             np.zeros(K * epi)])
+        cu = np.concatenate([np.zeros(self.n_def), path_hi[self._path_keep], np.full(K * (1 + epi), np.inf)])
         return lb / self.scale, ub / self.scale, cl, cu
 
     # ---- evaluation ---------------------------------------------------------------------------
@@ -600,23 +642,23 @@ class MultipleShooting:
             if len(self._cache) >= 4:
                 self._cache.pop(next(iter(self._cache)))
             S, C = self.unpack(z)
-            entry = {"S": S, "C": C, "local": self._local(S, C), "y": S[-1, : self.nq + self.nv]}
-            entry["end"] = self.end.value(entry["y"])
+            entry = {"S": S, "C": C, "local": self._local(S, C), "y": S[self._end_nodes, : self.nq + self.nv]}
+            entry["end"] = np.array([self.end.value(y) for y in entry["y"]])  # (K, 2)
             self._cache[key] = entry
-        x, u = self._inputs(entry["local"][:, None])
+        x, u, variant = self._inputs(entry["local"][:, None])
         if "state" not in entry:
-            entry["state"] = self.seg.simulate(x, u)
+            entry["state"] = self.seg.simulate(x, u, variant)
             entry["end_state"], q_inner = self.seg.outputs(entry["state"])
             entry["path"], entry["path_weights"] = self._path(q_inner)
         if jacobian and "J" not in entry:
-            _, _, D, inner = self.seg.linearize(x, u, entry["state"], self.hold_steps)
+            _, _, D, inner = self.seg.linearize(x, u, entry["state"], self.hold_steps, variant)
             path_jac = self._path_jacobian(entry["path_weights"], inner)
             # Outputs: end state / state scale, path rows; columns: [start, U_k] -> [start, K].
             J = np.concatenate([D / self.x_scale[:, None], path_jac], axis=1)
             if self.spline is not None:
                 J = np.concatenate([J[:, :, : self.nx], J[:, :, self.nx:] @ self._G], axis=2)
             entry["J"] = J * self.local_scale
-            entry["end_jac"] = self.end.jacobian(entry["y"])
+            entry["end_jac"] = np.array([self.end.jacobian(y) for y in entry["y"]])  # (K, 2, nq + nv)
         return entry
 
     def _path(self, q: np.ndarray) -> tuple[np.ndarray, list | None]:
@@ -658,18 +700,25 @@ class MultipleShooting:
         return np.concatenate([smooth_jac, flat_jac], axis=-2)
 
     def objective(self, z: np.ndarray) -> float:
-        return -self.objective_scale * float(self._evaluate(z)["end"][1])
+        if self.epigraph:
+            return -self.objective_scale * float(z[-1] * self.scale[-1])
+        return -self.objective_scale * float(self._evaluate(z)["end"][0, 1])
 
     def gradient(self, z: np.ndarray) -> np.ndarray:
-        e = self._evaluate(z, jacobian=True)
         grad = np.zeros(self.n)
-        grad[self._end_cols] = -self.objective_scale * e["end_jac"][1] * self.scale[self._end_cols]
+        if self.epigraph:
+            grad[-1] = -self.objective_scale * self.scale[-1]
+            return grad
+        e = self._evaluate(z, jacobian=True)
+        cols = self._end_cols[0]
+        grad[cols] = -self.objective_scale * e["end_jac"][0, 1] * self.scale[cols]
         return grad
 
     def constraints(self, z: np.ndarray) -> np.ndarray:
         e = self._evaluate(z)
+        epigraph = e["end"][:, 1] - z[-1] * self.scale[-1] if self.epigraph else []
         return np.concatenate([((e["end_state"] - e["S"]) / self.x_scale).ravel(), e["path"][self._path_keep],
-                               [e["end"][0]]])
+                               e["end"][:, 0], epigraph])
 
     def violation(self, z: np.ndarray) -> float:
         """Largest constraint violation at z (scaled defects, rad, m)."""
@@ -724,25 +773,32 @@ class MultipleShooting:
         self.stalled = snapshot["stalled"]
 
     def _local_columns(self) -> np.ndarray:
-        """(N, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
+        """(NT, nz_seg) global columns of each segment's local variables (-1: the fixed s_0)."""
         k = np.arange(self.N)[:, None]
         state = (k - 1) * self.nx + np.arange(self.nx)
         state[0] = -1
+        chains = np.arange(self.K)[:, None, None] * self.N * self.nx
+        state = np.where(state >= 0, state[None] + chains, -1).reshape(self.NT, self.nx)
         stride = self.nc_seg if self.spline is None else 0
-        return np.hstack([state, self.off_c + k * stride + np.arange(self.nc_seg)])
+        controls = np.tile(self.off_c + k * stride + np.arange(self.nc_seg), (self.K, 1))
+        return np.hstack([state, controls])
 
     def _build_structure(self) -> None:
-        N, nx, nz, nq = self.N, self.nx, self.nz_seg, self.nq
+        NT, nx, nz, nq, K = self.NT, self.nx, self.nz_seg, self.nq, self.K
         cols = self._local_columns()
         path_rows = np.full(self._path_keep.shape, -1)
         path_rows[self._path_keep] = self.n_def + np.arange(self.n_path)
-        seg_rows = np.hstack([np.arange(N)[:, None] * nx + np.arange(nx), path_rows])
+        seg_rows = np.hstack([np.arange(NT)[:, None] * nx + np.arange(nx), path_rows])
         self._row_keep = seg_rows >= 0
         self._jac_keep = self._row_keep[:, :, None] & (cols[:, None, :] >= 0)
+        end = self._end_cols
         rows = [np.broadcast_to(seg_rows[:, :, None], self._jac_keep.shape)[self._jac_keep],
-                np.arange(self.n_def), np.full(nq, self.row_end)]
+                np.arange(self.n_def), np.repeat(self.row_end + np.arange(K), nq)]
         columns = [np.broadcast_to(cols[:, None, :], self._jac_keep.shape)[self._jac_keep],
-                   np.arange(self.n_def), self._end_cols[:nq]]  # -s_{k+1}; hand x(qpos of s_N)
+                   np.arange(self.n_def), end[:, :nq].ravel()]  # -s_{k+1}; hand x(qpos of s_N)
+        if self.epigraph:  # v^k(s^k_N) - t: the chain's end node, then t
+            rows.append(np.repeat(self.row_end + K + np.arange(K), end.shape[1] + 1))
+            columns.append(np.hstack([end, np.full((K, 1), self.n - 1)]).ravel())
         self._jac_rows = np.concatenate(rows).astype(np.int32)
         self._jac_cols = np.concatenate(columns).astype(np.int32)
         # Hessian: each segment's lower triangle over its local columns (increasing globally; shared
@@ -750,19 +806,24 @@ class MultipleShooting:
         a, b = np.tril_indices(nz)
         hr, hc = cols[:, a], cols[:, b]
         self._tril, self._hess_keep = (a, b), (hr >= 0) & (hc >= 0)
-        ea, eb = np.tril_indices(self._end_cols.size)
+        ea, eb = np.tril_indices(end.shape[1])
         self._end_tril = (ea, eb)
         self._hess_rows, self._hess_cols, self._hess_index = coo_sum_index(
-            np.concatenate([hr[self._hess_keep], self._end_cols[ea]]),
-            np.concatenate([hc[self._hess_keep], self._end_cols[eb]]), self.n)
+            np.concatenate([hr[self._hess_keep], end[:, ea].ravel()]),
+            np.concatenate([hc[self._hess_keep], end[:, eb].ravel()]), self.n)
 
     def jacobianstructure(self):
         return self._jac_rows, self._jac_cols
 
     def jacobian(self, z: np.ndarray) -> np.ndarray:
         e = self._evaluate(z, jacobian=True)
-        hand_x = e["end_jac"][0, : self.nq] * self.scale[self._end_cols[: self.nq]]
-        return np.concatenate([e["J"][self._jac_keep], -np.ones(self.n_def), hand_x])
+        end_scale = self.scale[self._end_cols]
+        hand_x = (e["end_jac"][:, 0, : self.nq] * end_scale[:, : self.nq]).ravel()
+        parts = [e["J"][self._jac_keep], -np.ones(self.n_def), hand_x]
+        if self.epigraph:
+            slopes = e["end_jac"][:, 1] * end_scale
+            parts.append(np.hstack([slopes, np.full((self.K, 1), -self.scale[-1])]).ravel())
+        return np.concatenate(parts)
 
     # ---- Hessian of the Lagrangian --------------------------------------------------------------
     def hessianstructure(self):
@@ -771,21 +832,25 @@ class MultipleShooting:
     def hessian(self, z: np.ndarray, lagrange: np.ndarray, obj_factor: float) -> np.ndarray:
         e = self._evaluate(z, jacobian=True)
         lam = np.zeros(self._row_keep.shape)
-        lam[:, : self.nx] = lagrange[: self.n_def].reshape(self.N, self.nx)
+        lam[:, : self.nx] = lagrange[: self.n_def].reshape(self.NT, self.nx)
         lam[:, self.nx:][self._path_keep] = lagrange[self.n_def: self.row_end]
         blocks = self._fd_blocks(e, lam) if self.hessian_mode == "finite-difference" else self._bfgs_blocks(e, lam)
-        weights = np.array([lagrange[self.row_end], -obj_factor * self.objective_scale])
-        s = self.scale[self._end_cols]
-        end_block = self.end.hessian(e["y"], weights) * np.outer(s, s)
-        a, b = self._tril
+        K, a, b = self.K, *self._tril
         ea, eb = self._end_tril
-        values = np.concatenate([blocks[:, a, b][self._hess_keep], end_block[ea, eb]])
+        hand = lagrange[self.row_end: self.row_end + K]
+        # The objective's weight on each end node: its epigraph row's multiplier, or -sigma times the scale.
+        velocity = lagrange[self.row_end + K:] if self.epigraph else [-obj_factor * self.objective_scale]
+        end_blocks = []
+        for k in range(K):
+            s = self.scale[self._end_cols[k]]
+            end_blocks.append((self.end.hessian(e["y"][k], np.array([hand[k], velocity[k]])) * np.outer(s, s))[ea, eb])
+        values = np.concatenate([blocks[:, a, b][self._hess_keep], *end_blocks])
         return np.bincount(self._hess_index, values, minlength=self._hess_rows.size)
 
     def _fd_blocks(self, e: dict, lam: np.ndarray) -> np.ndarray:
-        """(N, nz, nz) second differences of phi_k = lam_k . out_k in scaled local variables:
+        """(NT, nz, nz) second differences of phi_k = lam_k . out_k in scaled local variables:
         H_ab = (phi(z + h_a + h_b) - phi(z + h_a) - phi(z + h_b) + phi(z)) / (h_a h_b)."""
-        local, N, nz = e["local"], self.N, self.nz_seg
+        local, N, nz = e["local"], self.NT, self.nz_seg
         step = SECOND_STEP * np.maximum(np.abs(local) / self.local_scale, 1.0) * self.local_scale
         # Step backwards where two steps would pass the upper limit 1 of an activation, excitation
         # or knot (MuJoCo clamps activations and excitations there, which flattens the differences).
@@ -808,16 +873,15 @@ class MultipleShooting:
         return H
 
     def _bfgs_blocks(self, e: dict, lam: np.ndarray) -> np.ndarray:
-        """(N, nz, nz) damped BFGS (Powell's damping keeps every block positive definite): with
+        """(NT, nz, nz) damped BFGS (Powell's damping keeps every block positive definite): with
         s = z_k - z_k,prev and y = (J_k - J_k,prev)^T lam_k, r = theta y + (1 - theta) B s,
         B+ = B - B s s^T B / s^T B s + r r^T / s^T r; theta = 1 unless s^T y < 0.2 s^T B s.
-        B_0 = I, its shared-knot part I / N (the N blocks sum there)."""
+        B_0 = I, its control part I / (the blocks that share each control: they sum there)."""
         local = e["local"] / self.local_scale
         if self._bfgs is None:
             diag = np.ones(self.nz_seg)
-            if self.spline is not None:
-                diag[self.nx:] = 1.0 / self.N
-            self._bfgs = {"B": np.tile(np.diag(diag), (self.N, 1, 1)), "local": local, "J": e["J"]}
+            diag[self.nx:] = 1.0 / (self.NT if self.spline is not None else self.K)
+            self._bfgs = {"B": np.tile(np.diag(diag), (self.NT, 1, 1)), "local": local, "J": e["J"]}
             return self._bfgs["B"]
         state = self._bfgs
         s = local - state["local"]
@@ -1035,10 +1099,10 @@ def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthr
 
 
 def _node_states(problem: MultipleShooting, excitations: np.ndarray) -> np.ndarray:
-    """(N, nx) states at the shooting nodes of the guess's simulation."""
-    _, state, _ = problem.engine.raw(excitations[None])
+    """(NT, nx) states at the shooting nodes of the guess's simulation, on every variant."""
+    _, state, _ = problem.engine.raw(excitations[None], variants=True)
     rows = np.arange(1, problem.N + 1) * problem.seg.n_steps - 1
-    return state[0, rows][:, problem.seg.state_index]
+    return state[:, rows][:, :, problem.seg.state_index].reshape(problem.NT, -1)
 
 
 WARM_START = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
@@ -1221,10 +1285,6 @@ def cache_key(task: TossTask, settings: ReferenceSettings, compiled: CompiledTas
 def _check_inputs(task, settings) -> ReferenceSettings:
     if not isinstance(task, TossTask):
         raise ValueError(f"task must be an envs.task.TossTask, got {type(task).__name__}")
-    if task.model_error:
-        raise ValueError(f"the multiple-shooting reference optimises one model, and this task is robust "
-                         f"(model_error {task.model_error}); optimise it with a shooting method "
-                         "(predkin optimize --method cmaes, pso, ipopt or slsqp)")
     settings = ReferenceSettings() if settings is None else settings
     if not isinstance(settings, ReferenceSettings):
         raise ValueError(f"settings must be a ReferenceSettings, got {type(settings).__name__}")

@@ -1,6 +1,6 @@
 """The model-error set of a robust task (``TossTask.model_error``): its models, worst-case metrics
-in the engine and the shooting problem, domain randomisation in the env, and the solvers that
-refuse it."""
+in the engine and the shooting problem, domain randomisation in the env, and collocation, which
+refuses it (the robust multiple-shooting reference: tests/test_reference.py)."""
 import numpy as np
 import pytest
 
@@ -109,12 +109,9 @@ def test_the_env_draws_one_variant_per_episode():
     assert env.variant == first
 
 
-def test_one_model_solvers_refuse_a_robust_task(robust):
+def test_collocation_refuses_a_robust_task(robust):
     from optim.arm_collocation import toss_problem
-    from optim.reference import reference
 
-    with pytest.raises(ValueError, match="multiple-shooting reference optimises one model"):
-        reference(robust.task)
     with pytest.raises(ValueError, match="collocation optimises one model"):
         toss_problem(robust)
 
@@ -122,3 +119,14 @@ def test_one_model_solvers_refuse_a_robust_task(robust):
 def test_the_flag_sets_the_task_option():
     args = build_parser().parse_args(["simulate", "--constant", "0.2", "--model-error", "0.01"])
     assert task_from_args(args).model_error == 0.01
+
+
+def test_the_registered_env_takes_the_model_error():
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the ids)
+
+    env = gym.make("Arm28Toss-v0", model_error=0.03)
+    assert env.unwrapped.task.task.model_error == 0.03
+    assert len(env.unwrapped.task.variants) == 4
+    env.close()

@@ -79,6 +79,22 @@ def test_spline_reference_params_are_a_valid_knot_vector(short):
     assert short[2].result.params is None
 
 
+def test_a_robust_reference_holds_on_every_variant(short):
+    """Reference (b) of the short toss on its model-error set: one chain per variant, the worst
+    case maximised (measured: 6.979 m/s robust against 7.060 nominal)."""
+    cache, nominal, _ = short
+    robust = reference(replace(SHORT, model_error=0.05), replace(FAST, spline=True), cache, workers=1)
+    _check_replay(robust)
+    variants = robust.result.variants
+    assert set(variants) == {"nominal", "abrupt_switch", "weaker", "stronger"}
+    assert all(v["feasible"] for v in variants.values())
+    assert robust.result.objective_mps == min(v["objective_mps"] for v in variants.values())
+    assert robust.result.objective_mps < nominal.result.objective_mps
+    # The nominal reference's own excitations are worse than the robust one's in the worst case.
+    with RolloutEngine(replace(SHORT, model_error=0.05).compile()) as engine:
+        assert engine.simulate(nominal.excitations[None]).metrics.objective[0] < robust.result.objective_mps
+
+
 def test_result_json_records_the_solve_the_replay_and_the_spread(short):
     cache, spline, free = short
     for ref, n_guesses in ((spline, FAST.n_guesses), (free, FAST.n_guesses + 1)):
@@ -367,11 +383,13 @@ def test_bad_task_and_workers_raise(tmp_path):
 # ---- the transcription ----------------------------------------------------------------------
 @pytest.mark.parametrize("spline", [False, True])
 @pytest.mark.parametrize("differences, jacobian_tol", [("forward", 1e-5), ("central", 1e-7)])
-def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences, jacobian_tol):
+@pytest.mark.parametrize("model_error", [0.0, 0.05])
+def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences, jacobian_tol, model_error):
     """On a 70-ms toss away from the joint stops and the activation clamp (kinks); its last two
     segments bound their inner steps by the smooth max and min, the first five step by step. A mild
-    rho spreads the smooth max over many steps (and keeps the second differences of the check accurate)."""
-    task = TossTask(muscle="rigid", duration=0.07).compile()
+    rho spreads the smooth max over many steps (and keeps the second differences of the check accurate).
+    A robust task: one chain per variant and the epigraph of the worst case."""
+    task = TossTask(muscle="rigid", duration=0.07, model_error=model_error).compile()
     sp = SplineParameterization(task) if spline else None
     problem = MultipleShooting(task, spline=sp, hessian="finite-difference", differences=differences,
                                path_sharpness=100.0)
@@ -380,10 +398,12 @@ def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences,
     rng = np.random.default_rng(3)
     knots = np.clip(sp.static_params() + rng.uniform(0.1, 0.3, sp.n_params), 0, 1) if spline else None
     exc = sp.excitations(knots)[0] if spline else rng.uniform(0.1, 0.4, (task.n_controls, task.n_muscles))
-    _, state, _ = engine.raw(exc[None])
-    S = state[0, np.arange(1, problem.N + 1) * problem.seg.n_steps - 1][:, problem.seg.state_index]
+    _, state, _ = engine.raw(exc[None], variants=True)
+    S = state[:, np.arange(1, problem.N + 1) * problem.seg.n_steps - 1][:, :, problem.seg.state_index]
+    S = S.reshape(problem.NT, -1)
+    assert problem.NT == len(task.variants) * problem.N and problem.epigraph == (model_error > 0)
     kinematic = problem.nq + problem.nv  # nodes off the trajectory (non-zero defects), activations
-    S[:, :kinematic] += rng.normal(0.0, 1e-3, (problem.N, kinematic))  # kept off their clamp at 0.01
+    S[:, :kinematic] += rng.normal(0.0, 1e-3, (problem.NT, kinematic))  # kept off their clamp at 0.01
     z = problem.pack(S, exc, knots)
     structure = problem.jacobianstructure()
 
