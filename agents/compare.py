@@ -128,17 +128,22 @@ def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resu
     eval_freq = min(load_config(method, env_id).eval_freq, max(1, timesteps // 4))
     continuing = resume and any((folder / "checkpoints").glob("*.zip"))
     train(TrainOptions(algo=method, env=env_id, timesteps=timesteps, seed=seed, out=str(folder), resume=continuing,
-                       eval_freq=eval_freq, progress_bar=True))
-    return load_run(method, folder)
+                       eval_freq=eval_freq, progress_bar=True, model_error=task.model_error))
+    return load_run(method, folder, task=task)
 
 
-def load_run(method: str, folder: Path, reused: bool = False) -> MethodRun:
-    """A finished run folder (shooting or training), its controller replayed through the engine."""
+def load_run(method: str, folder: Path, reused: bool = False, task=None) -> MethodRun:
+    """A finished run folder (shooting or training), its controller replayed through the engine;
+    ``task``: the TossTask the run must have solved (another raises ValueError)."""
     from agents.evaluate import evaluate_controller, load_controller
     from optim.record import RunResult, replays_to
 
     result = RunResult.from_dict(json.loads((folder / "result.json").read_text()))
-    evaluation = evaluate_controller(load_controller(folder), episodes=1, seed=result.seed or 0)
+    controller = load_controller(folder)
+    if task is not None and controller.task != task:
+        differ = sorted(k for k, v in task.to_dict().items() if controller.task.to_dict().get(k) != v)
+        raise ValueError(f"{folder}: a run of another task (its {', '.join(differ)} differ from this comparison's)")
+    evaluation = evaluate_controller(controller, episodes=1, seed=result.seed or 0)
     replayed = evaluation.result.objective_mps
     if not replays_to(result.objective_mps, replayed):
         raise ValueError(f"{folder}: its controller replays to {replayed} m/s, not the recorded "
@@ -181,7 +186,7 @@ class CompareOptions:
     render: bool = True
     task: "TossTask | None" = None
     """None: the model's default toss. Another task (tests use a short one) excludes the learned
-    methods, whose environments are registered on the default toss."""
+    methods, whose environments are registered on the default toss (a ``model_error`` is theirs too)."""
     budget_override: Budget | None = None
     """A budget other than the quick and full ones (tests)."""
     opensim: bool = False
@@ -197,7 +202,8 @@ class CompareOptions:
             self.task = TossTask(model=self.model)
         elif self.task.model != self.model:
             raise ValueError(f"task is a {self.task.model} toss, not {self.model}")
-        if self.task != TossTask(model=self.model) and any(m in LEARNED for m in self.methods):
+        if (self.task != TossTask(model=self.model, model_error=self.task.model_error)
+                and any(m in LEARNED for m in self.methods)):
             raise ValueError("the learned methods train on the default toss; drop them for another task")
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
@@ -235,9 +241,9 @@ def compare(options: CompareOptions) -> dict:
             if method in REFERENCES:
                 run = run_reference(compiled, budget, method == "reference-spline", cache, out)
             elif method in options.learned_runs:
-                run = load_run(method, options.learned_runs[method], reused=True)
+                run = load_run(method, options.learned_runs[method], reused=True, task=task)
             elif options.resume and (folder / "result.json").exists():
-                run = load_run(method, folder, reused=True)
+                run = load_run(method, folder, reused=True, task=task)
             elif method in SHOOTING:
                 run = run_shooting(method, compiled, budget, seed, folder, options.resume, options.overwrite)
             else:
@@ -527,6 +533,9 @@ def register(subparsers):
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
     p.add_argument("--ppo", default=None, help="a finished `predkin train --algo ppo` folder to evaluate, not train")
     p.add_argument("--sac", default=None, help="a finished `predkin train --algo sac` folder to evaluate, not train")
+    p.add_argument("--model-error", type=float, default=0.0, metavar="E",
+                   help="judge every method on the model-error set (nominal, OpenSim's abrupt activation switch, "
+                        "every muscle weaker and stronger by the fraction E), worst case (default 0)")
     p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
     p.add_argument("--overwrite", action="store_true",
@@ -550,7 +559,10 @@ def run(args) -> int:
     check_output_folder(args.out)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
+    from envs.task import TossTask
+
     options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
+                             task=TossTask(model=args.model, model_error=args.model_error),
                              learned_runs=learned, cache=args.cache, resume=args.resume, overwrite=args.overwrite,
                              render=not args.no_render,
                              opensim=not args.no_opensim and _opensim_installed())

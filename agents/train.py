@@ -107,6 +107,9 @@ class TrainOptions:
     """Decision steps between deterministic evaluations (None: the config's)."""
     progress_bar: bool = True
     """Show a tqdm progress bar."""
+    model_error: float = 0.0
+    """The env's ``model_error`` (``TossTask.model_error``): > 0 trains on the model-error set, one
+    variant per episode; overrides the config's."""
 
     def __post_init__(self):
         check_algo(self.algo)
@@ -554,6 +557,8 @@ def train(options: TrainOptions) -> "RunResult":
     config = load_config(options.algo, options.env, options.config)
     config.n_envs = options.n_envs or config.n_envs
     config.eval_freq = options.eval_freq or config.eval_freq
+    if options.model_error:
+        config.env_kwargs = {**config.env_kwargs, "model_error": options.model_error}
     total = options.timesteps or config.n_timesteps
     checkpoint = _latest_checkpoint(out / "checkpoints")
     if options.resume:
@@ -646,6 +651,9 @@ def register(subparsers):
     p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default: the config's)")
     p.add_argument("--eval-freq", type=int, default=None,
                    help="decision steps between evaluations (default: the config's)")
+    p.add_argument("--model-error", type=float, default=0.0, metavar="E",
+                   help="train on the model-error set (nominal, OpenSim's abrupt activation switch, every "
+                        "muscle weaker and stronger by the fraction E), one model per episode (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -657,7 +665,7 @@ def run(args) -> int:
         check_output_folder(args.out)
     options = TrainOptions(algo=args.algo, env=args.env, timesteps=args.timesteps, seed=args.seed, out=args.out,
                            config=args.config, resume=args.resume, n_envs=args.n_envs, eval_freq=args.eval_freq,
-                           progress_bar=not args.no_progress)
+                           progress_bar=not args.no_progress, model_error=args.model_error)
     result = train(options)
     print(f"{result.method} on {result.model}: best snapshot {result.objective_mps} m/s, feasible {result.feasible}, "
           f"{result.n_rollouts} training episodes, {result.wall_s:.0f} s")

@@ -101,6 +101,16 @@ def test_bad_input_is_a_clear_error(argv, message, tmp_path, capsys):
 def test_learned_methods_need_the_default_toss(tmp_path):
     with pytest.raises(ValueError, match="learned methods train on the default toss"):
         CompareOptions(out=str(tmp_path), methods=("cmaes", "ppo"), task=SHORT)
+    # The model-error set is theirs too: they train on it, one variant per episode.
+    CompareOptions(out=str(tmp_path), methods=("cmaes", "ppo"), task=TossTask(model_error=0.01))
+
+
+def test_resume_refuses_the_runs_of_another_task(compared):
+    """A folder of the nominal comparison is not reused by a robust one (its worst case differs)."""
+    out, cache, _ = compared
+    with pytest.raises(ValueError, match="a run of another task .*model_error"):
+        compare(CompareOptions(out=str(out), methods=("cmaes",), task=TossTask(duration=0.2, model_error=0.01),
+                               cache=str(cache), budget_override=TINY, resume=True, render=False))
 
 
 def test_a_learned_run_of_another_algorithm_is_refused(tmp_path, capsys):

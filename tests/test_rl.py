@@ -205,3 +205,11 @@ def test_bench_rl_reports_a_finished_run(run, tmp_path):
     infeasible.write_text(json.dumps({"objective_mps": 9.0, "feasible": False}))
     with pytest.raises(ValueError, match="not a feasible result"):
         bench_rl(run=out, reference=infeasible)
+
+
+def test_training_on_the_model_error_set_is_judged_by_its_worst_case(tmp_path):
+    out, result = small_run(tmp_path, "ppo", 512, model_error=0.02)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["env_kwargs"]["model_error"] == 0.02 and meta["task"]["model_error"] == 0.02
+    assert set(result.variants) == {"nominal", "abrupt_switch", "weaker", "stronger"}
+    assert result.objective_mps == min(v["objective_mps"] for v in result.variants.values())
