@@ -165,11 +165,12 @@ class Condition:
         gravity = f"{place} ({self.gravity:g})" if place else f"g = {self.gravity:g}"
         return gravity if self.load.kind == "none" else f"{gravity}, {self.load.kind} {self.magnitude}"
 
-    def task(self, model: str = "arm28", duration: float = 2.0, muscle: str | None = None):
+    def task(self, model: str = "arm28", duration: float = 2.0, **options):
+        """The condition's TossTask; ``options``: other TossTask fields (muscle, model_error)."""
         from envs.task import TossTask
 
         return TossTask(model=model, duration=duration, gravity=(0.0, -self.gravity if self.gravity else 0.0, 0.0),
-                        hand_load=self.load, **({} if muscle is None else {"muscle": muscle}))
+                        hand_load=self.load, **options)
 
 
 def conditions(gravities: list[float], loads: list[HandLoad], product: bool = False) -> list[Condition]:
@@ -191,6 +192,8 @@ class SweepSettings:
     duration: float = 2.0
     muscle: str | None = None
     """The task's muscle model (``envs.mjcf.MUSCLE_MODELS``); None: the task's default."""
+    model_error: float = 0.0
+    """The task's ``model_error``: > 0 solves every condition on its model-error set (worst case)."""
     reference: object = None
     """``optim.reference.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
     cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
@@ -198,6 +201,10 @@ class SweepSettings:
     cache_dir: Path | None = Path("runs") / "reference"
     workers: int | None = None
     """Parallel reference guesses (None: one per core, up to the guesses)."""
+
+    def task_options(self) -> dict:
+        """The TossTask fields these settings set beside the condition's own."""
+        return {"model_error": self.model_error, **({} if self.muscle is None else {"muscle": self.muscle})}
 
     def resolved_reference(self):
         from optim.reference import ReferenceSettings
@@ -217,8 +224,8 @@ class SweepSettings:
         self.resolved_reference()
         from envs.task import TossTask
 
-        TossTask(model=self.model, duration=self.duration,  # the task's own checks of the duration and muscle
-                 **({} if self.muscle is None else {"muscle": self.muscle})).compile()
+        # The task's own checks of the duration, the muscle and the model error.
+        TossTask(model=self.model, duration=self.duration, **self.task_options()).compile()
 
 
 @dataclass
@@ -255,8 +262,9 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     from optim.reference import reference, write_reference_run
 
     folder.mkdir(parents=True, exist_ok=True)
-    task = condition.task(settings.model, settings.duration, settings.muscle)
+    task = condition.task(settings.model, settings.duration, **settings.task_options())
     row = {"condition": condition.name, "label": condition.label, "muscle": task.muscle,
+           "model_error": task.model_error,
            "gravity_mps2": condition.gravity, "load": condition.load.kind, "load_magnitude": condition.magnitude,
            "feasible": False}
     solved, errors = Solved(row), []
@@ -308,8 +316,8 @@ def judge(row: dict) -> dict:
 
 
 # ---- outputs ------------------------------------------------------------------------------------
-COLUMNS = ("condition", "label", "muscle", "gravity_mps2", "load", "load_magnitude", "feasible", "reference_mps",
-           "reference_feasible", "reference_confirmed", "reference_status", "reference_wall_s", "reference_from_cache",
+COLUMNS = ("condition", "label", "muscle", "model_error", "gravity_mps2", "load", "load_magnitude", "feasible",
+           "reference_mps", "reference_feasible", "reference_confirmed", "reference_status", "reference_wall_s", "reference_from_cache",
            "cmaes_mps", "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
            "shoulder_T_deg", "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m",
            "onset_s", "peak_velocity_s", "mean_excitation", "wall_s", "warning", "error")
@@ -476,6 +484,9 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=2.0, help="movement time T in s (default 2)")
     p.add_argument("--muscle", choices=MUSCLE_MODELS, default=None,
                    help="muscle model (default: the task's, thelen: compliant tendon; rigid: MuJoCo's muscle)")
+    p.add_argument("--model-error", type=float, default=0.0, metavar="E",
+                   help="solve every condition on the model-error set (nominal, OpenSim's abrupt activation "
+                        "switch, every muscle weaker and stronger by the fraction E), worst case (default 0)")
     p.add_argument("--cmaes-rollouts", type=int, default=None,
                    help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
@@ -496,6 +507,7 @@ def run(args: argparse.Namespace) -> int:
         budget = QUICK_CMAES_ROLLOUTS if args.quick else FULL_CMAES_ROLLOUTS
     reference = quick_reference_settings() if args.quick else ReferenceSettings(spline=True)
     settings = SweepSettings(model=args.model, duration=args.duration, muscle=args.muscle,
+                             model_error=args.model_error,
                              reference=replace(reference, seed=args.seed),
                              cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
     rows = sweep(condition_list, out, settings)

@@ -185,3 +185,12 @@ def test_bad_settings_raise(tmp_path):
         sweep([Condition(EARTH), Condition(EARTH)], tmp_path)
     with pytest.raises(ValueError, match="at least one"):
         sweep([], tmp_path)
+
+
+def test_the_model_error_reaches_every_condition(tmp_path):
+    settings = _short_settings(tmp_path, model_error=0.02)
+    settings.validate()
+    task = Condition(0.0).task(settings.model, settings.duration, **settings.task_options())
+    assert (task.model_error, task.muscle) == (0.02, "rigid")
+    with pytest.raises(ValueError, match="model_error must be a number in"):
+        _short_settings(tmp_path, model_error=0.7).validate()
