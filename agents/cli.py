@@ -45,7 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as err:
-        # Bad input: one clear line, no traceback, non-zero exit.
+        # Bad input: one clear line, no traceback, non-zero exit, no empty output folder left.
+        from envs.records import remove_empty_created
+
+        remove_empty_created()
         print(f"predkin {args.command}: error: {err}", file=sys.stderr)
         return 2
 

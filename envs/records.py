@@ -102,14 +102,31 @@ def check_output_folder(out, option: str = "--out") -> Path:
         parent = parent.parent
     if not parent.is_dir():
         raise ValueError(f"{option} {out} lies under the file {parent}")
+    made = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
+        CREATED.extend(made)
         probe = out / f".write-test-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         probe.touch()
         probe.unlink()
     except OSError as err:
         raise ValueError(f"{option} {out} cannot be written ({err.strerror or err})") from None
     return out
+
+
+CREATED: list[Path] = []
+"""Folders :func:`check_output_folder` made in this process (for :func:`remove_empty_created`)."""
+
+
+def remove_empty_created() -> None:
+    """Remove the folders :func:`check_output_folder` made that are still empty (a command that
+    failed on bad input leaves nothing behind), deepest first."""
+    for folder in sorted(set(CREATED), key=lambda p: len(p.parts), reverse=True):
+        try:
+            folder.rmdir()  # only an empty folder goes
+        except OSError:
+            pass
+    CREATED.clear()
 
 
 def run_status(folder) -> dict | None:

@@ -211,3 +211,17 @@ def test_evaluate_of_a_missing_controller_writes_nothing(tmp_path, capsys, monke
     assert predkin(["evaluate", "no-such-run"]) == 2
     assert capsys.readouterr().err == "predkin evaluate: error: controller no-such-run does not exist\n"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_command_that_fails_on_bad_input_leaves_no_empty_folder(tmp_path, capsys, monkeypatch):
+    """The output folder is made before the input is read; a bad input takes it away again."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "empty.csv").write_text("")
+    assert predkin(["simulate", "--excitations", "empty.csv", "--out", "new/run"]) == 2
+    assert "empty.csv" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.csv"]
+    # A folder that held something before is kept, whatever happens.
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "notes.txt").write_text("mine")
+    assert predkin(["simulate", "--excitations", "empty.csv", "--out", "kept"]) == 2
+    assert (tmp_path / "kept" / "notes.txt").read_text() == "mine"
