@@ -50,7 +50,7 @@ def test_unknown_controllers_are_rejected(tmp_path):
     bad.write_text("time,Foo\n0,1\n")
     with pytest.raises(ValueError, match="name the muscles of no model"):
         load_controller(bad)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="missing does not exist"):
         load_controller(tmp_path / "missing")
     with pytest.raises(ValueError, match="unknown controller kind"):
         load_controller(bad, kind="rocket")

@@ -43,7 +43,7 @@ def test_cases_parse_and_reject():
     assert [Case.parse(c).name for c in ("static", "const:0.20", "ramp:1", "random:3")] == \
         ["static", "const:0.2", "ramp:1", "random:3"]
     for bad in ("const", "const:1.5", "random:-1", "random:0.5", "ramp:x", "spline:1", "static:1"):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=f"case '{bad}'"):  # the message quotes the case
             Case.parse(bad)
 
 

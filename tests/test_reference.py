@@ -367,7 +367,7 @@ def test_command_rejects_bad_arm_options(tmp_path, capsys):
     {"path_sharpness": float("inf")}, {"path_sharpness": "1e4"}, {"hold_steps": 0}, {"hold_steps": 2.5},
 ])
 def test_bad_settings_raise(bad, tmp_path):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=next(iter(bad))):  # the message names the setting
         reference(SHORT, ReferenceSettings(**bad), tmp_path)
 
 

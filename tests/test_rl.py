@@ -188,7 +188,7 @@ def test_controller_registry_takes_new_kinds(tmp_path, arm28):
         ev.evaluate(path)
     with pytest.raises(ValueError, match="unknown controller kind"):
         ev.evaluate(path, kind="nope")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="missing does not exist"):
         ev.evaluate(tmp_path / "missing")
 
 

@@ -297,7 +297,7 @@ def test_warm_start_from_a_result(short_task, tmp_path):
     second, _, _ = run_method("pso", short_task, {"max_rollouts": 40, "popsize": 5, "seed": 9,
                                                   "warm_start": str(tmp_path / "first" / "result.json")})
     assert second.objective_mps >= first.objective_mps  # its first particle is the warm start
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="warm start .*missing.json does not exist"):
         run_method("pso", short_task, {"warm_start": str(tmp_path / "missing.json")})
 
 

@@ -51,7 +51,7 @@ def test_bad_parameter_vectors_raise(arm28, params, message):
 
 @pytest.mark.parametrize("kwargs", [dict(n_knots=1), dict(n_knots=2.5), dict(lower=0.5, upper=0.4), dict(upper=1.5)])
 def test_bad_settings_raise(arm28, kwargs):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="n_knots must be an integer|knot bounds must satisfy"):
         SplineParameterization(arm28, **kwargs)
 
 
