@@ -21,7 +21,7 @@ import importlib
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -198,10 +198,12 @@ def evaluate_in_opensim(controller: Controller, seed: int = 0) -> Evaluation:
 
 
 def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
-             kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False) -> "RunResult":
+             kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False,
+             model_error: float | None = None) -> "RunResult":
     """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
     the run folder ``out`` (``envs.records.start_run``: one holding another evaluation is refused
-    unless ``overwrite``) -> RunResult."""
+    unless ``overwrite``) -> RunResult. ``model_error``: judge the controller's excitations on its
+    task with this ``TossTask.model_error`` instead of its own (None: its own)."""
     from envs.records import check_output_folder, running, start_run
     from optim.record import run_config, write_run
 
@@ -216,6 +218,9 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
     if source == out.resolve() or out.resolve() in source.parents:
         raise ValueError(f"--out {out} holds the controller {path} itself; choose a folder outside it")
     controller = load_controller(path, kind)
+    if model_error is not None:
+        controller = replace(controller, task=replace(controller.task, model_error=model_error))
+        controller.task.compile()  # the task's own check of the value, before the run folder starts
     options = {"source": str(path), "kind": controller.kind, "episodes": episodes, "seed": seed, "simulator": simulator}
     digest = start_run(out, run_config("evaluate", controller.task, options), overwrite)
     with running(out, digest):
@@ -299,6 +304,10 @@ def register(subparsers):
     p.add_argument("--kind", default=None, help=f"controller kind (default: detected; known: {', '.join(LOADERS)})")
     p.add_argument("--simulator", choices=SIMULATORS, default="mujoco",
                    help="replay in predkin's engine (default) or open loop in OpenSim 4.6 (needs opensim)")
+    p.add_argument("--model-error", type=float, default=None, metavar="E",
+                   help="judge the excitations on the model-error set of the fraction E (nominal, OpenSim's abrupt "
+                        "activation switch, every muscle weaker and stronger by E), worst case, instead of the "
+                        "run's own task; 0: the nominal model alone")
     p.add_argument("--out", default=None,
                    help="output folder (default RUN/evaluate[_opensim] or <model>_evaluate[_opensim])")
     p.add_argument("--overwrite", action="store_true",
@@ -308,7 +317,7 @@ def register(subparsers):
 
 def run(args) -> int:
     result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind,
-                      simulator=args.simulator, overwrite=args.overwrite)
+                      simulator=args.simulator, overwrite=args.overwrite, model_error=args.model_error)
     out = args.out or default_out(Path(args.controller), args.simulator)
     violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
     print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "

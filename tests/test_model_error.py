@@ -1,6 +1,8 @@
 """The model-error set of a robust task (``TossTask.model_error``): its models, worst-case metrics
 in the engine and the shooting problem, domain randomisation in the env, and collocation, which
 refuses it (the robust multiple-shooting reference: tests/test_reference.py)."""
+import json
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,19 @@ def test_the_registered_env_takes_the_model_error():
     assert env.unwrapped.task.task.model_error == 0.03
     assert len(env.unwrapped.task.variants) == 4
     env.close()
+
+
+def test_evaluate_judges_a_run_on_the_model_error_set(tmp_path, capsys):
+    from agents.cli import main as predkin
+
+    run = tmp_path / "run"
+    assert predkin(["simulate", "--constant", "0.3", "--muscle", "rigid", "--out", str(run)]) == 0
+    assert predkin(["evaluate", str(run), "--model-error", "0.02", "--out", str(tmp_path / "judged")]) == 0
+    record = json.loads((tmp_path / "judged" / "result.json").read_text())
+    assert set(record["variants"]) == {"nominal", "abrupt_switch", "weaker", "stronger"}
+    assert record["objective_mps"] == min(v["objective_mps"] for v in record["variants"].values())
+    nominal = json.loads((run / "result.json").read_text())
+    assert record["variants"]["nominal"]["objective_mps"] == nominal["objective_mps"]
+    assert predkin(["evaluate", str(run), "--model-error", "0.6", "--out", str(tmp_path / "bad")]) == 2
+    assert "model_error must be a number in" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
