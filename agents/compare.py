@@ -6,7 +6,10 @@ Methods (``--methods``, default all): the multiple-shooting references (b) ``ref
 ``pso-20`` and ``pso-95`` (``optim.optimize_cli.run_method``, cold from the static-pose knots)
 and the learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin
 train`` folder given by ``--ppo`` / ``--sac``). Every result is replayed through the same engine
-and judged by the same task metrics.
+and judged by the same task metrics. On the command line the task is robust by default
+(``--model-error``, ``envs.task.PREDICTION_MODEL_ERROR``): every method, the references and the
+learned controllers included, is judged by its worst case over the model-error set, so that the
+table's tosses hold in OpenSim too; ``--model-error 0`` judges them on the nominal model alone.
 
 Budgets (:data:`BUDGETS`): ``--quick`` (about 10 minutes on 2 cores) and the full one; the
 stochastic methods (CMA-ES, PSO, PPO, SAC) run ``--seeds`` seeds, the deterministic ones once.
@@ -525,6 +528,8 @@ def render_comparison(path: Path, runs: list[MethodRun], task, size: int = 240, 
 
 # ---- command line ------------------------------------------------------------------------------
 def register(subparsers):
+    from envs.task import PREDICTION_MODEL_ERROR
+
     p = subparsers.add_parser("compare", help="every method against the references: table.md/csv, plots, video",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="the quick budgets (about 10 minutes on 2 cores)")
@@ -533,9 +538,10 @@ def register(subparsers):
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
     p.add_argument("--ppo", default=None, help="a finished `predkin train --algo ppo` folder to evaluate, not train")
     p.add_argument("--sac", default=None, help="a finished `predkin train --algo sac` folder to evaluate, not train")
-    p.add_argument("--model-error", type=float, default=0.0, metavar="E",
+    p.add_argument("--model-error", type=float, default=PREDICTION_MODEL_ERROR, metavar="E",
                    help="judge every method on the model-error set (nominal, OpenSim's abrupt activation switch, "
-                        "every muscle weaker and stronger by the fraction E), worst case (default 0)")
+                        "every muscle weaker and stronger by the fraction E), worst case (default "
+                        f"{PREDICTION_MODEL_ERROR:g}: tosses that hold in OpenSim; 0: the nominal model alone)")
     p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
     p.add_argument("--overwrite", action="store_true",

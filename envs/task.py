@@ -165,6 +165,10 @@ def worst_case(per_variant: list[TaskMetrics]) -> TaskMetrics:
     return TaskMetrics(objective, constraints, violation, feasible, failed, failure)
 
 
+PREDICTION_MODEL_ERROR = 0.01
+"""The ``model_error`` of the commands whose tosses are predictions to be trusted in another
+simulator (``predkin compare``, ``predkin sweep``) unless told otherwise (``docs/decisions.md``)."""
+
 FEASIBILITY_TOL = 1e-9
 """Total violation (rad or m) up to which a rollout counts as feasible (round-off only)."""
 

@@ -1,8 +1,8 @@
 """``predkin sweep``: the report's question, how the predicted toss changes with gravity and the hand's load.
 
     predkin sweep [--gravity 9.81,3.71,1.62,0] [--load none,ball,free_weight,constant_force,inertial,damper]
-                  [--product] [--quick] [--model arm28|arm26] [--duration T] [--cmaes-rollouts N] [--seed S]
-                  [--cache DIR] --out DIR
+                  [--product] [--quick] [--model arm28|arm26] [--duration T] [--muscle M] [--model-error E]
+                  [--cmaes-rollouts N] [--seed S] [--cache DIR] --out DIR
 
 Conditions. ``--gravity`` lists downward gravity magnitudes (m/s^2; Earth 9.81, Mars 3.71, Moon
 1.62, weightless 0); ``--load`` lists hand loads as ``KIND`` or ``KIND:MAGNITUDE``. By default one
@@ -22,6 +22,11 @@ Per condition, in ``DIR/<condition>/``:
   trajectory CSV/.mot/.sto, plots);
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.optimize_cli``),
   its own run folder (checkpoint, history, convergence plot).
+
+Every condition is solved on its model-error set by default (``--model-error``,
+``envs.task.PREDICTION_MODEL_ERROR``: worst case over the nominal model, OpenSim's abrupt
+activation switch and every muscle weaker and stronger), so each predicted toss holds in OpenSim
+too; ``--model-error 0`` solves the nominal model alone.
 
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
 confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
@@ -470,6 +475,8 @@ def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSetti
 
 # ---- command ------------------------------------------------------------------------------------
 def register(subparsers) -> None:
+    from envs.task import PREDICTION_MODEL_ERROR
+
     p = subparsers.add_parser("sweep", help="the report's question: the toss under other gravities and hand loads",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--gravity", default=DEFAULT_GRAVITIES,
@@ -484,9 +491,10 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=2.0, help="movement time T in s (default 2)")
     p.add_argument("--muscle", choices=MUSCLE_MODELS, default=None,
                    help="muscle model (default: the task's, thelen: compliant tendon; rigid: MuJoCo's muscle)")
-    p.add_argument("--model-error", type=float, default=0.0, metavar="E",
+    p.add_argument("--model-error", type=float, default=PREDICTION_MODEL_ERROR, metavar="E",
                    help="solve every condition on the model-error set (nominal, OpenSim's abrupt activation "
-                        "switch, every muscle weaker and stronger by the fraction E), worst case (default 0)")
+                        "switch, every muscle weaker and stronger by the fraction E), worst case (default "
+                        f"{PREDICTION_MODEL_ERROR:g}: tosses that hold in OpenSim; 0: the nominal model alone)")
     p.add_argument("--cmaes-rollouts", type=int, default=None,
                    help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")

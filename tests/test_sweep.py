@@ -156,7 +156,7 @@ def test_command_runs_quick_from_the_cache(earth_and_weightless, tmp_path, predk
     monkeypatch.setattr(sweep_module, "QUICK_CMAES_ROLLOUTS", 100)
     monkeypatch.setattr(sweep_module, "quick_reference_settings", lambda: SHORT_REFERENCE)  # the fixture's cache
     code = predkin(["sweep", "--gravity", "0", "--quick", "--duration", str(SHORT_DURATION), "--cache", str(cache),
-                    "--muscle", "rigid", "--out", str(tmp_path)])
+                    "--muscle", "rigid", "--model-error", "0", "--out", str(tmp_path)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "[1/1] weightless (0)" in printed and "cached" in printed
