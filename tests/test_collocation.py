@@ -2,12 +2,12 @@
 transcription, derivative checks, the command, and the Moco comparison."""
 from __future__ import annotations
 
-import importlib
 import json
 
 import numpy as np
 import pytest
 
+from agents.cli import main
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction
 from optim.hs051 import REPORT_ITERATIONS, SOLUTION, solve_hs051
 from optim.pendulum import (AnalyticTorque, MujocoTorque, ReportPendulum, pendulum_problem,
@@ -195,19 +195,7 @@ def test_collocation_layout_and_scaling():
 
 
 # ---- command --------------------------------------------------------------------------------
-def _cli_main_or_skip():
-    from agents import cli
-
-    for name in cli.COMMANDS:
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            pytest.skip(f"another command's module is not in the tree yet: {name} ({err})")
-    return cli.main
-
-
 def test_cli_pendulum_writes_result(tmp_path):
-    main = _cli_main_or_skip()
     out = tmp_path / "pendulum"
     assert main(["collocate", "pendulum", "--duration", "3", "--derivatives", "both", "--out", str(out)]) == 0
     record = json.loads((out / "result.json").read_text())
@@ -221,7 +209,6 @@ def test_cli_pendulum_writes_result(tmp_path):
 
 
 def test_cli_hs051_and_bad_input(tmp_path, capsys):
-    main = _cli_main_or_skip()
     assert main(["collocate", "hs051", "--out", str(tmp_path)]) == 0
     record = json.loads((tmp_path / "result.json").read_text())
     assert record["iterations"] == REPORT_ITERATIONS and record["success"] is True
@@ -281,7 +268,7 @@ def test_benchmark_goals():
 
 @pytest.mark.opensim
 def test_moco_agrees_with_our_hermite_simpson():
-    pytest.importorskip("opensim")
+    import opensim  # noqa: F401  (the test extra installs it: a missing judge must fail, not skip)
     from optim.moco_pendulum import compare
 
     (row,) = compare(durations=(1.0,), nodes=100)

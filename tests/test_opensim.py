@@ -61,7 +61,9 @@ def test_product_imports_without_opensim():
 
 @pytest.fixture(scope="module")
 def osim():
-    return pytest.importorskip("opensim")
+    import opensim  # the test extra installs it: a missing judge must fail, not skip
+
+    return opensim
 
 
 @opensim_test

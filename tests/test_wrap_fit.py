@@ -101,7 +101,7 @@ def test_arm28_path_limits_are_outside_the_ranges_and_the_task_stops_inside():
 def test_fit_never_returns_worse_than_its_start():
     """The fit keeps the best of its start and its searches: a few cheap generations from the
     committed stand-in cannot make it worse."""
-    pytest.importorskip("opensim")
+    import opensim  # noqa: F401  (the test extra installs it: a missing judge must fail, not skip)
     poses = wf.shoulder_sweep(ARM28, step_deg=10.0)
     reference = wf.opensim_paths(ARM28, poses, ["DeltAnt"])
     before = wf.path_errors(wf.mujoco_paths(wf.compile_mujoco(ARM28), poses, ["DeltAnt"]), reference,
