@@ -194,10 +194,11 @@ def test_docstring_arguments_match_the_signature():
     """The Arguments section gives each constructor default as the signature does (reacher's 0.1/1 lesson)."""
     doc = ArmTossEnv.__doc__
     section = doc.split("## Arguments", 1)[1].split("##", 1)[0]
-    for name, param in inspect.signature(ArmTossEnv.__init__).parameters.items():
+    parameters = inspect.signature(ArmTossEnv.__init__).parameters
+    for name, param in parameters.items():
         if name == "self":
             continue
         if name in ("width", "height"):
-            assert f"({ArmTossEnv.__init__.__defaults__[-2]}, {ArmTossEnv.__init__.__defaults__[-1]})" in section
+            assert f"({parameters['width'].default}, {parameters['height'].default})" in section
             continue
         assert f"``{name}`` ({param.default!r}" in section, name
