@@ -172,8 +172,8 @@ class RolloutEngine:
         exc = validate_excitations(excitations, t.n_controls, t.n_muscles)
         state0, state, sens = self.raw(exc, initial_state, variants=True)
         by_variant = self.variant_metrics(state0, state, sens)
-        every = len(by_variant)
-        state0, state, sens = state0[::every], state[::every], sens[::every]  # the nominal model's
+        n_variants = len(by_variant)
+        state0, state, sens = state0[::n_variants], state[::n_variants], sens[::n_variants]  # the nominal model's
         s = self._slices
         q_path = self.q_path(state0, state)
 
@@ -198,7 +198,7 @@ class RolloutEngine:
             activation=activation, fiber_length=fiber, tendon_length=length, muscle_force=force,
             hand_pos=at[:, :, self._sensor["hand_pos"]], hand_vel=at[:, :, self._sensor["hand_vel"]],
             wrist_pos=at[:, :, self._sensor["wrist_pos"]], wrist_vel=at[:, :, self._sensor["wrist_vel"]],
-            metrics=metrics, variant_metrics=by_variant if every > 1 else None)
+            metrics=metrics, variant_metrics=by_variant if n_variants > 1 else None)
 
     def failures(self, state: np.ndarray, state0: np.ndarray) -> list:
         """Per rollout None, or why it failed (MuJoCo warning/reset, non-finite state, divergence)."""

@@ -30,9 +30,8 @@ excitations drive every model from the same start state.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-
 import copy
+from dataclasses import asdict, dataclass, field
 
 import mujoco
 import numpy as np
