@@ -1,6 +1,9 @@
-"""Property-based checks (hypothesis) of the input rules: the excitation-file reader and the env's
-action validation, over generated files and arrays rather than a few hand-picked ones."""
+"""Property-based checks (hypothesis) of the input rules and the run folders: the excitation-file
+reader, the env's action validation and the run-folder lifecycle, over generated files, arrays and
+action sequences rather than a few hand-picked ones."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -108,3 +111,62 @@ def test_an_action_is_stepped_or_rejected_by_its_own_rule(env, action):
     else:
         env.step(a)
         np.testing.assert_array_equal(env.unwrapped.data.ctrl[: a.size], np.clip(a, 0.0, 1.0))
+
+
+# ---- run folders: any sequence of starts, writes and ends ------------------------------------
+RUN_ACTIONS = st.lists(st.one_of(
+    st.tuples(st.just("start"), st.sampled_from(["a", "b"]), st.booleans()),
+    st.tuples(st.just("write"), st.sampled_from(["result.json", "history.csv", "plot.png"])),
+    st.tuples(st.just("resume")),
+    st.sampled_from([("finish",), ("interrupt",)])), min_size=1, max_size=12)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(actions=RUN_ACTIONS)
+def test_a_run_folder_never_mixes_two_runs(tmp_path, actions):
+    """Whatever the order of starts (of two configs, with or without --overwrite), result writes,
+    resumes, completions and interruptions: a folder holds the files of one run only, a start of
+    another run without --overwrite changes nothing, and the status is the last one set."""
+    import tempfile
+
+    from envs.records import (config_digest, finish_run, interrupt_run, reopen_run, require_complete, run_digest,
+                              run_status, start_run)
+
+    out = Path(tempfile.mkdtemp(dir=tmp_path))
+    configs = {name: {"method": name, "options": {"seed": i}} for i, name in enumerate("ab")}
+    digests = {name: config_digest(c) for name, c in configs.items()}
+    run, written, status = None, set(), None  # the model of the folder
+    for action in actions:
+        before = sorted(p.name for p in out.iterdir())
+        if action[0] == "start":
+            _, name, overwrite = action
+            if run is not None and run != name and not overwrite:
+                with pytest.raises(ValueError, match="holds another run"):
+                    start_run(out, configs[name], overwrite=overwrite)
+                assert sorted(p.name for p in out.iterdir()) == before  # nothing lost
+                continue
+            assert start_run(out, configs[name], overwrite=overwrite) == digests[name]
+            run, written, status = name, set(), "running"
+        elif run is None:
+            continue  # no run to write to or end
+        elif action[0] == "write":
+            (out / action[1]).write_text(run)
+            written.add(action[1])
+        elif action[0] == "resume":
+            reopen_run(out, run_digest(out))
+            written.discard("result.json")
+            status = "running"
+        elif action[0] == "finish":
+            finish_run(out, digests[run])
+            status = "complete"
+        else:
+            interrupt_run(out, digests[run], RuntimeError("killed"))
+            status = "interrupted"
+        assert sorted(p.name for p in out.iterdir()) == sorted({"config.json", "status.json"} | written)
+        assert all((out / f).read_text() == run for f in written)  # every result is this run's
+        assert run_digest(out) == digests[run] and run_status(out)["status"] == status
+        if status == "complete":
+            require_complete(out)
+        else:
+            with pytest.raises(ValueError, match=f"status is '{status}'"):
+                require_complete(out)
