@@ -9,15 +9,15 @@ from envs import wrap_fit as wf
 from envs.models import ARM26, ARM28, MjWrap
 
 WRAPS = [(d, w.name) for d in (ARM28, ARM26) for w in d.wrap_objects if w.mujoco is not None]
+# Every stand-in in the tilted frame; the untilted frame only for stand-ins along z (it has no tilt).
+FRAMES = [(d, w, tilt) for d, w in WRAPS for tilt in (False, True)
+          if tilt or np.linalg.norm(np.cross(d.wrap_object(w).mujoco.axis, (0, 0, 1))) == 0]
 
 
-@pytest.mark.parametrize("definition, wrap", WRAPS, ids=[w for _, w in WRAPS])
-@pytest.mark.parametrize("tilt", [False, True])
+@pytest.mark.parametrize("definition, wrap, tilt", FRAMES, ids=[f"{w}-{'tilt' if t else 'z'}" for _, w, t in FRAMES])
 def test_parameters_round_trip(definition, wrap, tilt):
     standin = definition.wrap_object(wrap).mujoco
     reference = replace(standin, axis=(0.0, 0.0, 1.0)) if tilt else standin
-    if not tilt and np.linalg.norm(np.cross(standin.axis, (0, 0, 1))) > 0:
-        pytest.skip("a tilted stand-in is parametrised with tilt")
     frame = wf.StandinFrame(reference, tilt)
     again = frame.standin(frame.parameters(standin))
     np.testing.assert_allclose(again.center, standin.center, atol=2e-6)
