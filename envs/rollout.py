@@ -155,14 +155,17 @@ class RolloutEngine:
         s = self._slices["qpos"]
         return np.concatenate([state0[:, None, s], state[:, :-1, s]], axis=1)
 
-    def variant_metrics(self, state0: np.ndarray, state: np.ndarray, sensordata: np.ndarray) -> dict[str, TaskMetrics]:
-        """Variant name -> task metrics of the rollouts of :meth:`raw` with ``variants=True``."""
+    def variant_metrics(self, state0: np.ndarray, state: np.ndarray, sensordata: np.ndarray,
+                        q_path: np.ndarray | None = None) -> dict[str, TaskMetrics]:
+        """Variant name -> task metrics of the rollouts of :meth:`raw` with ``variants=True``
+        (``q_path``: their :meth:`q_path`, if the caller has it)."""
         names = list(self.task.variants)
         point = "hand" if self.task.task.objective_point == "hand" else "wrist"
         failure = self.failures(state, state0)
         if len(names) > 1:
             failure = [None if f is None else f"{names[i % len(names)]} model: {f}" for i, f in enumerate(failure)]
-        metrics = self.task.metrics(self.q_path(state0, state), sensordata[:, -1, self._sensor[f"{point}_pos"]],
+        q_path = self.q_path(state0, state) if q_path is None else q_path
+        metrics = self.task.metrics(q_path, sensordata[:, -1, self._sensor[f"{point}_pos"]],
                                     sensordata[:, -1, self._sensor[f"{point}_vel"]], failure)
         return {name: metrics.take(slice(k, None, len(names))) for k, name in enumerate(names)}
 
@@ -171,11 +174,12 @@ class RolloutEngine:
         t = self.task
         exc = validate_excitations(excitations, t.n_controls, t.n_muscles)
         state0, state, sens = self.raw(exc, initial_state, variants=True)
-        by_variant = self.variant_metrics(state0, state, sens)
-        n_variants = len(by_variant)
-        state0, state, sens = state0[::n_variants], state[::n_variants], sens[::n_variants]  # the nominal model's
-        s = self._slices
         q_path = self.q_path(state0, state)
+        by_variant = self.variant_metrics(state0, state, sens, q_path)
+        n_variants = len(by_variant)
+        nominal = slice(None, None, n_variants)  # rollout b on the nominal model is row b * K
+        state0, state, sens, q_path = state0[nominal], state[nominal], sens[nominal], q_path[nominal]
+        s = self._slices
 
         idx = np.arange(t.n_controls + 1) * t.n_substeps
         at = sens[:, idx]

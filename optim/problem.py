@@ -281,8 +281,9 @@ class ShootingProblem:
 
     def _simulate(self, X: np.ndarray, keys: list[bytes]):
         state0, state, sens = self.engine.raw(self.spline.excitations(X), variants=True)
-        metrics = worst_case(list(self.engine.variant_metrics(state0, state, sens).values()))
-        rows = self._rows(self.engine.q_path(state0, state), sens[:, -1, self._point_pos][:, 0])
+        q_path = self.engine.q_path(state0, state)
+        metrics = worst_case(list(self.engine.variant_metrics(state0, state, sens, q_path).values()))
+        rows = self._rows(q_path, sens[:, -1, self._point_pos][:, 0])
         rows = rows.reshape(len(X), -1)  # rollout b's variants side by side
         rows[metrics.failed] = np.nan
         for i, k in enumerate(keys):
