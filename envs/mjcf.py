@@ -103,7 +103,8 @@ class ModelOptions:
     """Thelen fibre integration (``envs.thelen.MODES``); None: ``continuous`` under RK4, else ``implicit``."""
     path_tables: bool = True
     """Thelen muscles follow OpenSim's own tabulated paths where the model has them
-    (``envs.path_tables``: the deltoids of Arm28); False: MuJoCo's wrap stand-ins."""
+    (``envs.path_tables``: Arm28's deltoids, Arm26's long heads of biceps and triceps); False:
+    MuJoCo's wrap stand-ins."""
 
     def __post_init__(self):
         get_definition(self.model)
@@ -224,7 +225,7 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
             lines.append(f"{indent}</body>")
         return "\n".join(line for line in lines if line)
 
-    tendons, actuators, sensors, numerics = [], [], [], []
+    tendons, actuators, sensors, numerics, companions = [], [], [], [], []
     tables = used_path_tables(definition, options)
     for muscle in definition.muscles:
         path = [f'<site site="{muscle.name}_p1"/>']
@@ -242,10 +243,21 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
             # A tabulated muscle's tendon is drawn only: its actuator acts on the table's joint.
             tendons.append(f'<spatial name="{muscle.name}" width="0.004" rgba="0.8 0.15 0.15 1">'
                            + "".join(path) + "</spatial>")
-            table = tables.get(muscle.name)
-            if table is not None:
-                numerics.append(f'<numeric name="{muscle.name}_path" data="{_vec17(table.data())}"/>')
-            actuators.append(_thelen_actuator_xml(muscle, options, table, len(numerics) - 1 if table else -1))
+            muscle_path = tables.get(muscle.name)
+            if muscle_path is None:
+                actuators.append(_thelen_actuator_xml(muscle, options, None, -1, -1))
+            else:
+                first = len(numerics)
+                for part in muscle_path.parts:
+                    numerics.append(f'<numeric name="{muscle.name}_path_{part.coordinate}" '
+                                    f'data="{_vec17(part.data())}"/>')
+                companion = -1
+                if len(muscle_path.parts) == 2:
+                    companion = len(definition.muscles) + len(companions)
+                    companions.append(_companion_actuator_xml(muscle, muscle_path.parts[1], len(actuators), first + 1))
+                elif len(muscle_path.parts) > 2:
+                    raise ValueError(f"{muscle.name}'s path has {len(muscle_path.parts)} parts; at most two are supported")
+                actuators.append(_thelen_actuator_xml(muscle, options, muscle_path.parts[0], first, companion))
         else:
             mj = thelen_to_mujoco(muscle, options.tausmooth)
             # The tendon's spring (beyond a dead band) is the stiff part of the passive force-length.
@@ -260,6 +272,7 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
             )
         sensors.append(f'<tendonpos name="{muscle.name}_length" tendon="{muscle.name}"/>')
         sensors.append(f'<actuatorfrc name="{muscle.name}_force" actuator="{muscle.name}"/>')
+    actuators += companions
     if load.is_device:
         actuators.append(_device_actuator_xml(load, load_anchor))
         sites["ground"].append(f'<site name="load_anchor" pos="{_vec(load_anchor if load_anchor is not None else (0, 0, 0))}" size="0.005"/>')
@@ -309,7 +322,7 @@ def arm_mjcf(definition: ArmDefinition, options: ModelOptions, stop_solref: dict
 
 
 def used_path_tables(definition: ArmDefinition, options: ModelOptions) -> dict:
-    """Muscle name -> the :class:`envs.path_tables.PathTable` its actuator follows in this model."""
+    """Muscle name -> the :class:`envs.path_tables.MusclePath` its actuators follow in this model."""
     if options.muscle != "thelen" or not options.path_tables:
         return {}
     return path_tables.tables(definition.name)
@@ -319,13 +332,21 @@ def _vec17(v) -> str:
     return " ".join(repr(float(x)) for x in v)
 
 
-def _thelen_actuator_xml(muscle, options: ModelOptions, table, numeric: int) -> str:
+def _thelen_actuator_xml(muscle, options: ModelOptions, table, numeric: int, companion: int) -> str:
     mode = options.fiber_mode or ("continuous" if options.integrator == "RK4" else "implicit")
-    dyn, gain, bias = thelen.actuator_params(muscle, options.tausmooth, mode, numeric)
+    dyn, gain, bias = thelen.actuator_params(muscle, options.tausmooth, mode, numeric, companion)
     transmission = f'joint="{table.coordinate}"' if table is not None else f'tendon="{muscle.name}"'
     return (f'<general name="{muscle.name}" {transmission} dyntype="user" actdim="2" '
             f'gaintype="fixed" biastype="user" dynprm="{_vec(dyn)}" gainprm="{_vec(gain)}" '
             f'biasprm="{_vec(bias)}" ctrllimited="true" ctrlrange="0 1" actlimited="false"/>')
+
+
+def _companion_actuator_xml(muscle, table, actuator: int, numeric: int) -> str:
+    """The actuator that applies a two-joint tabulated muscle's torque on its second joint (no
+    control: its force is the native bias, the muscle's tendon force times the table's moment arm)."""
+    return (f'<general name="{muscle.name}_{table.coordinate}" joint="{table.coordinate}" gaintype="fixed" '
+            f'gainprm="0" biastype="user" dynprm="{_vec(thelen.companion_params(actuator, numeric))}" '
+            'ctrllimited="false"/>')
 
 
 def _load_body_xml(load: HandLoad, at, indent: str) -> list[str]:

@@ -13,7 +13,7 @@ Task (report section 3, with the report's later joint stops):
 - maximise the vertical velocity (m/s) at ``T = duration`` of the forearm-hand body's mass centre
   (``objective_point="hand"``, the point of the report's own code) or of the wrist marker;
 - subject to, each as ``g >= 0``:
-  ``hand_anterior``: hand x at T (ground frame, x anterior) minus ``anterior_limit``;
+  ``hand_anterior``: the objective point's x at T (ground frame, x anterior) minus ``anterior_limit``;
   ``elbow_hyperextension``: min over time of the elbow angle minus ``hyperextension_limit`` (0);
   ``<coordinate>_lower`` / ``<coordinate>_upper``: every joint within its range at every instant
   (path constraints, by default the model's coordinate ranges; the report's IPOPT runs used elbow
@@ -215,8 +215,9 @@ class CompiledTask:
         """Each compliant muscle's parameter row for ``envs.thelen``'s functions."""
         tables = used_path_tables(definition, self.model_options)
         self.path_tables = {i: tables[m] for i, m in enumerate(self.muscles) if m in tables}
-        """Muscle index -> the OpenSim path table its actuator follows (``envs.path_tables``)."""
-        self._table_qadr = {i: int(self.model.joint(t.coordinate).qposadr[0]) for i, t in self.path_tables.items()}
+        """Muscle index -> the OpenSim path (``envs.path_tables.MusclePath``) its actuators follow."""
+        self._table_qadr = {i: [int(self.model.joint(c).qposadr[0]) for c in t.coordinates]
+                            for i, t in self.path_tables.items()}
         self.start_pose = np.array([(task.start_pose or {}).get(n, joints[n].default) for n in self.coordinates])
         self.initial_activation = (self._static_activations() if task.start_activation is None
                                    else np.full(self.n_muscles, float(task.start_activation)))
@@ -291,8 +292,8 @@ class CompiledTask:
         """The muscles' path lengths (..., n_muscles): the model's tendon lengths (``tendon_length``,
         the ``<muscle>_length`` sensors), with the tabulated paths' lengths from ``qpos`` (..., nq)."""
         out = np.array(tendon_length, dtype=float, copy=True)
-        for i, table in self.path_tables.items():
-            out[..., i] = table.evaluate(qpos[..., self._table_qadr[i]])[0]
+        for i, path in self.path_tables.items():
+            out[..., i] = path.evaluate(qpos[..., self._table_qadr[i]])[0]
         return out
 
     def tendon_forces(self, activation: np.ndarray, fiber_length: np.ndarray, length: np.ndarray) -> np.ndarray:

@@ -50,6 +50,9 @@ MODE_SLOT = 4
 """The ``dynprm`` entry that holds the mode."""
 TABLE_SLOT = 5
 """The ``dynprm`` entry that holds the index of the path table's custom numeric (-1: the tendon)."""
+COMPANION_SLOT = 6
+"""The ``dynprm`` entry that holds the index of the muscle's companion actuator (-1: none), which
+applies a two-joint tabulated muscle's torque on its second joint (``envs/native/thelen.c``)."""
 N_PARAMS = mujoco.mjNDYN + mujoco.mjNGAIN + mujoco.mjNBIAS
 
 _double_p = ctypes.POINTER(ctypes.c_double)
@@ -70,6 +73,7 @@ def library() -> ctypes.CDLL:
         raise RuntimeError(f"the native Thelen muscle was built against MuJoCo {built} but MuJoCo {running} "
                            "is running; reinstall predkin to rebuild it")
     lib.predkin_thelen_tag.restype = ctypes.c_double
+    lib.predkin_thelen_companion_tag.restype = ctypes.c_double
     lib.predkin_thelen_chain.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
     lib.predkin_thelen_eval.argtypes = [_double_p, ctypes.c_int] + [_double_p] * 6
     lib.predkin_thelen_equilibrium.argtypes = [_double_p, ctypes.c_int] + [_double_p] * 3
@@ -117,15 +121,18 @@ def install_for(model: mujoco.MjModel) -> None:
 
 
 def actuator_params(muscle: Muscle, tausmooth: float, mode: str = "implicit",
-                    table: int = -1) -> tuple[tuple, tuple, tuple]:
+                    table: int = -1, companion: int = -1) -> tuple[tuple, tuple, tuple]:
     """(dynprm, gainprm, biasprm) of the MuJoCo actuator for ``muscle`` (layout: envs/native/thelen.c);
-    ``table``: the index of the custom numeric that holds the muscle's path table, -1 for none."""
+    ``table``: the index of the custom numeric that holds the muscle's (first) path table, -1 for
+    none; ``companion``: the index of the actuator that applies its torque on a second joint, -1 for
+    none."""
     if mode not in MODES:
         raise ValueError(f"unknown fibre integration mode {mode!r}; choose one of {sorted(MODES)}")
     dyn = [0.0] * mujoco.mjNDYN
     dyn[:4] = (muscle.activation_time_constant, muscle.deactivation_time_constant, tausmooth, MIN_ACTIVATION)
     dyn[MODE_SLOT] = MODES[mode]
     dyn[TABLE_SLOT] = float(table)
+    dyn[COMPANION_SLOT] = float(companion)
     dyn[9] = tag()
     gain = [0.0] * mujoco.mjNGAIN
     gain[1:5] = (muscle.flen, FV_EXTRAPOLATION_THRESHOLD, MAX_PENNATION, FV_BLEND)
@@ -133,6 +140,16 @@ def actuator_params(muscle: Muscle, tausmooth: float, mode: str = "implicit",
             muscle.pennation_angle, muscle.max_contraction_velocity, muscle.fmax_tendon_strain,
             muscle.fmax_muscle_strain, muscle.kshape_active, muscle.kshape_passive, muscle.af)
     return tuple(dyn), tuple(gain), bias
+
+
+def companion_params(muscle_actuator: int, table: int) -> tuple:
+    """dynprm of the companion actuator of the muscle actuator ``muscle_actuator`` whose path's
+    second part is the custom numeric ``table`` (its gain is zero and its bias the native one)."""
+    dyn = [0.0] * mujoco.mjNDYN
+    dyn[0] = float(muscle_actuator)
+    dyn[TABLE_SLOT] = float(table)
+    dyn[9] = float(library().predkin_thelen_companion_tag())
+    return tuple(dyn)
 
 
 def is_thelen(model: mujoco.MjModel) -> np.ndarray:

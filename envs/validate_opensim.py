@@ -105,6 +105,12 @@ class CaseResult:
     of OpenSim's RMS force (compliant muscle model only; :func:`forces_along`)."""
     torque_rms_pct: dict | None = None
     """Per coordinate: the net muscle torque likewise, in % of OpenSim's RMS net muscle torque."""
+    glitch_crossings: dict | None = None
+    """Per tabulated muscle whose OpenSim path glitches (``envs.path_tables``): the times (s) at
+    which OpenSim's motion crossed a glitch."""
+    force_rms_pct_off_glitches: dict | None = None
+    """:attr:`force_rms_pct` over the samples not within ``GLITCH_AFTERMATH`` after a crossing."""
+    torque_rms_pct_off_glitches: dict | None = None
 
     @property
     def within_goal(self) -> bool:
@@ -182,8 +188,41 @@ def forces_along(task, os_run) -> dict:
     def pct(a, b):
         return 100.0 * _rms(a - b) / np.maximum(_rms(b), 1e-12)
 
+    crossings = glitch_crossings(task, os_run.times, os_run.q)
+    off = np.ones(len(os_run.times), bool)
+    for times in crossings.values():
+        for t in times:
+            off &= ~((os_run.times >= t - h) & (os_run.times <= t + GLITCH_AFTERMATH))
     return {"force_rms_pct": per(pct(force, os_run.tendon_force), task.muscles),
-            "torque_rms_pct": per(pct(torque, torque_os), task.coordinates)}
+            "torque_rms_pct": per(pct(torque, torque_os), task.coordinates),
+            "glitch_crossings": crossings,
+            "force_rms_pct_off_glitches": per(pct(force[off], os_run.tendon_force[off]), task.muscles),
+            "torque_rms_pct_off_glitches": per(pct(torque[off], torque_os[off]), task.coordinates)}
+
+
+GLITCH_AFTERMATH = 0.1
+"""s: how long after crossing a glitch of its path OpenSim's muscle is off its own course (its
+path length spikes by up to 87 mm, the fibre is stretched and the tendon then goes slack while it
+recovers: Arm26's TRIlong, 8.5 mm, recovers to 0.01 % within 50 ms)."""
+
+
+def glitch_crossings(task, times: np.ndarray, q: np.ndarray) -> dict:
+    """Per tabulated muscle with bridged glitches: the times at which the motion ``q`` (K, nq),
+    sampled at ``times``, crossed one (from one sample to the next its coordinate passed into or
+    through the glitch). Muscles without a crossing are left out."""
+    out = {}
+    for i, path in task.path_tables.items():
+        for part in path.parts:
+            column = task.coordinates.index(part.coordinate)
+            lo = np.minimum(q[:-1, column], q[1:, column])
+            hi = np.maximum(q[:-1, column], q[1:, column])
+            for a, b in part.bridged:
+                hit = np.flatnonzero((hi >= a) & (lo <= b))
+                if hit.size:
+                    # one crossing per run of consecutive samples in the glitch
+                    first = hit[np.concatenate([[True], np.diff(hit) > 1])]
+                    out.setdefault(path.muscle, []).extend(float(times[k + 1]) for k in first)
+    return {m: sorted(t) for m, t in out.items()}
 
 
 # -- static checks ------------------------------------------------------------------------------
@@ -196,10 +235,10 @@ def _mujoco_lengths_and_moment_arms(task, poses: np.ndarray) -> tuple[np.ndarray
     lengths, arms = paths.lengths, paths.moment_arms
     # Tabulated paths: the tables' lengths and moment arms (their tendons are drawn only).
     lengths = task.muscle_lengths(poses, lengths)
-    for i, table in task.path_tables.items():
-        dof = m.joint(table.coordinate).dofadr[0]
+    for i, path in task.path_tables.items():
+        joints = [m.joint(c) for c in path.coordinates]
         arms[:, i, :] = 0.0
-        arms[:, i, dof] = -table.evaluate(poses[:, m.joint(table.coordinate).qposadr[0]])[1]
+        arms[:, i, [j.dofadr[0] for j in joints]] = path.evaluate(poses[:, [j.qposadr[0] for j in joints]])[1]
     return lengths, arms
 
 
@@ -414,6 +453,12 @@ def run(args) -> int:
             forces = "" if result.force_rms_pct is None else (
                 f"; force error max {max(result.force_rms_pct.values()):.2f} %, torque "
                 + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct.values()) + " %")
+            if result.glitch_crossings:
+                forces += (f" (OpenSim's path glitches crossed: "
+                           + ", ".join(f"{m} at {', '.join(f'{t:.3f}' for t in ts)} s"
+                                       for m, ts in result.glitch_crossings.items())
+                           + f"; off them force {max(result.force_rms_pct_off_glitches.values()):.2f} %, torque "
+                           + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct_off_glitches.values()) + " %)")
             print(f"{name:6s} {case.name:12s} RMS joint-angle error (deg): {worst}{forces}; "
                   f"OpenSim {result.opensim_wall_s:.2f} s, MuJoCo {1e3 * result.mujoco_wall_s:.1f} ms")
         engine.close()

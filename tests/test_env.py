@@ -43,7 +43,8 @@ def test_gymnasium_and_sb3_checks(env_id):
     compliant = e.unwrapped.task.compliant  # the default muscle: activation and fibre length each
     assert compliant
     assert e.action_space.shape == (n,) and e.observation_space.shape == (2 * 2 + 2 * n + 7,)
-    assert e.unwrapped.model.nu == n and e.unwrapped.model.na == 2 * n
+    companions = 2 if env_id.startswith("Arm26") else 0  # Arm26's two-joint tabulated muscles (envs.path_tables)
+    assert e.unwrapped.model.nu == n + companions and e.unwrapped.model.na == 2 * n
     e.close()
 
 

@@ -16,8 +16,11 @@ from envs.task import TossTask
 def test_model_counts_and_names(definition, n, muscle, states):
     """A compliant muscle has two states (activation, fibre length), a rigid one its activation."""
     m = build_model(ModelOptions(model=definition.name, muscle=muscle))
-    assert (m.nq, m.nv, m.nu, m.na, m.ntendon) == (2, 2, n, states * n, n)
-    assert [m.actuator(i).name for i in range(m.nu)] == list(definition.muscle_names)
+    # Arm26's compliant two-joint muscles follow OpenSim's tables, with a companion actuator each
+    # on their second joint (envs.path_tables).
+    companions = ["TRIlong_r_elbow_flex", "BIClong_r_elbow_flex"] if (definition, muscle) == (ARM26, "thelen") else []
+    assert (m.nq, m.nv, m.nu, m.na, m.ntendon) == (2, 2, n + len(companions), states * n, n)
+    assert [m.actuator(i).name for i in range(m.nu)] == list(definition.muscle_names) + companions
     assert [m.joint(i).name for i in range(m.njnt)] == ["r_shoulder_elev", "r_elbow_flex"]
     for name in ("hand_pos", "hand_vel", "wrist_pos", "wrist_vel"):
         assert m.sensor(name).dim[0] == 3
@@ -84,27 +87,31 @@ def test_force_length_curves_follow_thelen(name):
 
 def _moment_arms(task, q):
     """d(path length)/dq per muscle and coordinate: negative for a muscle that flexes the joint
-    when it shortens. A tabulated muscle's actuator acts on its table's coordinate with gear 1,
-    its path's slope is the table's (OpenSim's moment arm, negated)."""
+    when it shortens. A tabulated muscle's actuators (its own and a two-joint muscle's companion)
+    act on their tables' coordinates with gear 1, its path's slopes are the tables' (OpenSim's
+    moment arms, negated)."""
     m = task.model
     d = mujoco.MjData(m)
     d.qpos[:] = q
     mujoco.mj_fwdPosition(m, d)
     moment = np.zeros((m.nu, m.nv))
     mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
-    for i, table in task.path_tables.items():
-        j = m.joint(table.coordinate).qposadr[0]
-        slope = thelen.table_path(table.data(), np.array([q[j]]))[1][0]
-        assert moment[i, j] == 1.0 and slope != 0.0
-        moment[i, j] = slope
-    return moment
+    for i, path in task.path_tables.items():
+        actuators = [i] + [m.actuator(f"{path.muscle}_{c}").id for c in path.coordinates[1:]]
+        moment[i] = 0.0
+        for actuator, part in zip(actuators, path.parts):
+            j = m.joint(part.coordinate).qposadr[0]
+            slope = thelen.table_path(part.data(), np.array([q[j]]))[1][0]
+            assert m.actuator_trnid[actuator, 0] == m.joint(part.coordinate).id and slope != 0.0
+            moment[i, j] = slope
+    return moment[: task.n_muscles]
 
 
 @pytest.mark.parametrize("muscle", ["thelen", "rigid"])
 @pytest.mark.parametrize("model", ["arm28", "arm26"])
 def test_moment_arms_have_anatomical_signs(model, muscle):
     task = TossTask(model=model, muscle=muscle).compile()
-    assert bool(task.path_tables) == (model == "arm28" and muscle == "thelen")
+    assert bool(task.path_tables) == (muscle == "thelen")
     shoulder, elbow = 0, 1
     flexors, extensors = ("BIClong", "BICshort", "BRA"), ("TRIlong", "TRIlat", "TRImed")
     lo_s, hi_s = task.ranges["r_shoulder_elev"]
@@ -217,3 +224,4 @@ def test_spring_load_is_relaxed_in_the_start_pose():
     mujoco.mj_forward(spring.model, d)
     assert d.actuator_force[-1] > 1.0
     assert (d.qfrc_actuator - _muscle_torque(spring.model, d))[0] < -0.1
+

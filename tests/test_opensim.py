@@ -14,27 +14,40 @@ from envs.validate_opensim import Case
 
 opensim_test = pytest.mark.opensim
 
-# Path length and moment arms, MuJoCo tendon vs OpenSim path, on a 25 x 25 grid of the coordinate
-# ranges (mm). Muscles without wraps are the same polyline in both (measured < 1e-12 mm). With
-# wraps the MuJoCo stand-ins replace OpenSim's ellipsoids (fitted by envs.wrap_fit; the TRI
-# cylinder is kept). Bounds: about 10 % above the measured values given per muscle.
-# Length max, measured: Arm28 DeltAnt 0.861, DeltPost 1.708 (the rigid model's length-fitted
-# cylinders; the compliant model's tables: tests/test_path_tables.py); Arm26 TRIlong 2.760, BIClong
-# 0.487, BRA 0.0237, TRIlat/TRImed 0.00214.
+# Path length and moment arms, MuJoCo vs OpenSim path, on a 25 x 25 grid of the coordinate ranges
+# (mm), per (model, muscle model). Muscles without wraps are the same polyline in both (measured
+# < 1e-12 mm). Rigid: MuJoCo's stand-ins replace OpenSim's ellipsoids (fitted by envs.wrap_fit; the
+# TRI cylinder is kept). Compliant: the ellipsoid-wrapped muscles follow OpenSim's tabulated paths
+# (envs.path_tables), the others MuJoCo's (TRI cylinder). Bounds: about 10 % above the measured
+# values given per muscle.
+# Length max, measured. Rigid: Arm28 DeltAnt 0.861, DeltPost 1.708; Arm26 TRIlong 2.760, BIClong
+# 0.487, BRA 0.0237, TRIlat/TRImed 0.00214. Compliant: Arm28 DeltAnt 1.05e-4, DeltPost 1.43e-4;
+# Arm26 TRIlong 2.09e-4, BIClong 2.01e-3, BRA and TRIlat/TRImed as rigid.
 PATH_TOLERANCE_MM = {
-    "arm28": {"DeltAnt": 0.95, "DeltPost": 1.9},
-    "arm26": {"TRIlong": 3.0, "BIClong": 0.54, "BRA": 0.026, "TRIlat": 0.0024, "TRImed": 0.0024},
+    ("arm28", "rigid"): {"DeltAnt": 0.95, "DeltPost": 1.9},
+    ("arm26", "rigid"): {"TRIlong": 3.0, "BIClong": 0.54, "BRA": 0.026, "TRIlat": 0.0024, "TRImed": 0.0024},
+    ("arm28", "thelen"): {"DeltAnt": 1.2e-4, "DeltPost": 1.6e-4},
+    ("arm26", "thelen"): {"TRIlong": 2.3e-4, "BIClong": 2.2e-3, "BRA": 0.026, "TRIlat": 0.0024, "TRImed": 0.0024},
 }
-# Moment arm (RMS, max) per coordinate, measured: Arm28 shoulder DeltAnt 2.303, 11.24 (4.7 % of its
-# RMS), DeltPost 2.773, 13.42 (5.8 %); Arm26 shoulder TRIlong 5.644, 12.95 (23 %: its stand-in is
-# fitted to lengths, see envs.models), BIClong 0.112, 0.464 (0.7 %); Arm26 elbow BRA 0.0691, 0.2145,
-# TRIlat/TRImed 0.00787, 0.0229, TRIlong 0.00043, 0.00104 (the kept TRI cylinder's small error);
-# every other (muscle, coordinate) < 1e-9.
+# Moment arm (RMS, max) per coordinate, measured. Rigid: Arm28 shoulder DeltAnt 2.303, 11.24 (4.7 %
+# of its RMS), DeltPost 2.773, 13.42 (5.8 %); Arm26 shoulder TRIlong 5.644, 12.95 (23 %: its
+# stand-in is fitted to lengths, see envs.models), BIClong 0.112, 0.464 (0.7 %); Arm26 elbow BRA
+# 0.0691, 0.2145, TRIlat/TRImed 0.00787, 0.0229, TRIlong 0.00043, 0.00104 (the kept TRI cylinder's
+# small error). Compliant: Arm28 shoulder DeltAnt 8.8e-5, 3.8e-4, DeltPost 9.2e-5, 4.3e-4; Arm26
+# shoulder TRIlong 3.4e-5, 1.7e-4, BIClong 3.8e-3, 0.0192 (at -78.75 deg, by OpenSim's step at
+# -78.43), elbow TRIlong 4.5e-6, 2.2e-5, BRA and TRIlat/TRImed as rigid. Every other (muscle,
+# coordinate) < 1e-9.
 MOMENT_ARM_TOLERANCE_MM = {
-    "arm28": {("DeltAnt", "r_shoulder_elev"): (2.55, 12.4), ("DeltPost", "r_shoulder_elev"): (3.05, 14.8)},
-    "arm26": {("TRIlong", "r_shoulder_elev"): (6.2, 14.2), ("BIClong", "r_shoulder_elev"): (0.125, 0.52),
-              ("BRA", "r_elbow_flex"): (0.076, 0.236), ("TRIlong", "r_elbow_flex"): (0.0005, 0.0012),
-              ("TRIlat", "r_elbow_flex"): (0.0087, 0.025), ("TRImed", "r_elbow_flex"): (0.0087, 0.025)},
+    ("arm28", "rigid"): {("DeltAnt", "r_shoulder_elev"): (2.55, 12.4), ("DeltPost", "r_shoulder_elev"): (3.05, 14.8)},
+    ("arm26", "rigid"): {("TRIlong", "r_shoulder_elev"): (6.2, 14.2), ("BIClong", "r_shoulder_elev"): (0.125, 0.52),
+                         ("BRA", "r_elbow_flex"): (0.076, 0.236), ("TRIlong", "r_elbow_flex"): (0.0005, 0.0012),
+                         ("TRIlat", "r_elbow_flex"): (0.0087, 0.025), ("TRImed", "r_elbow_flex"): (0.0087, 0.025)},
+    ("arm28", "thelen"): {("DeltAnt", "r_shoulder_elev"): (1e-4, 4.2e-4),
+                          ("DeltPost", "r_shoulder_elev"): (1e-4, 4.8e-4)},
+    ("arm26", "thelen"): {("TRIlong", "r_shoulder_elev"): (3.8e-5, 1.9e-4), ("BIClong", "r_shoulder_elev"): (4.2e-3, 0.021),
+                          ("BIClong", "r_elbow_flex"): (1e-7, 1e-7),
+                          ("BRA", "r_elbow_flex"): (0.076, 0.236), ("TRIlong", "r_elbow_flex"): (5e-6, 2.5e-5),
+                          ("TRIlat", "r_elbow_flex"): (0.0087, 0.025), ("TRImed", "r_elbow_flex"): (0.0087, 0.025)},
 }
 EXACT_MM = 1e-9
 
@@ -96,15 +109,17 @@ def test_generated_model_follows_definition(osim, model, request):
 
 
 @opensim_test
+@pytest.mark.parametrize("muscle", ["thelen", "rigid"])
 @pytest.mark.parametrize("model", ["arm28", "arm26"])
-def test_path_lengths_match_mujoco_tendons(osim, model, request):
+def test_path_lengths_match_mujoco_tendons(osim, model, muscle):
+    from envs.task import TossTask
     from envs.validate_opensim import path_check
 
-    result = path_check(request.getfixturevalue(model), n_grid=25)
+    result = path_check(TossTask(model=model, muscle=muscle).compile(), n_grid=25)
     for name, r in result["muscles"].items():
-        assert r["length_max_mm"] <= PATH_TOLERANCE_MM[model].get(name, EXACT_MM), (name, r)
+        assert r["length_max_mm"] <= PATH_TOLERANCE_MM[model, muscle].get(name, EXACT_MM), (name, r)
         for coordinate, rms in r["moment_arm_rms_mm"].items():
-            rms_bound, max_bound = MOMENT_ARM_TOLERANCE_MM[model].get((name, coordinate), (EXACT_MM, EXACT_MM))
+            rms_bound, max_bound = MOMENT_ARM_TOLERANCE_MM[model, muscle].get((name, coordinate), (EXACT_MM, EXACT_MM))
             assert rms <= rms_bound and r["moment_arm_max_mm"][coordinate] <= max_bound, (name, coordinate, r)
 
 

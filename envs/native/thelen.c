@@ -8,7 +8,8 @@
  * Parameters of one actuator (MJCF `general`, dyntype="user" actdim="2" gaintype="fixed"
  * biastype="user"; envs/thelen.py packs them):
  *   dynprm:  0 tau_act, 1 tau_deact, 2 tausmooth, 3 minimum activation, 4 mode, 5 path table
- *            (the index of a custom numeric, or -1: the transmission's own tendon), 9 tag
+ *            (the index of a custom numeric, or -1: the transmission's own tendon), 6 the
+ *            companion actuator (its index, or -1: none), 9 tag
  *   gainprm: 0 zero (the fixed gain: the force is all bias), 1 Flen, 2 fv extrapolation
  *            threshold, 3 maximum pennation angle, 4 half-width of the force-velocity blend at
  *            isometric (fraction of the isometric active force)
@@ -21,7 +22,12 @@
  * it), or a table of the path length over one joint coordinate, for paths MuJoCo's wrapping cannot
  * follow: the actuator then acts on that joint (gear 1), the path length and OpenSim's moment arm r
  * are cubic Hermite interpolations of the table (table_path; linear beyond its ends), the
- * lengthening speed is -r qdot and the force is the joint torque F_T r.
+ * lengthening speed is -r qdot and the force is the joint torque F_T r. A muscle that crosses two
+ * joints with a path separable in them (l = l1(q1) + l2(q2), as where a via point on the bone
+ * between the joints fixes it) has a table per joint: its actuator acts on the first joint, and a
+ * companion actuator on the second (dynprm: 0 the muscle's actuator index, 5 its table, 9
+ * PREDKIN_COMPANION_TAG; no activation, a zero gain, biastype "user") applies F_T r2 there; the
+ * lengthening speed is -(r1 qdot1 + r2 qdot2).
  *
  * mode 0: act_dot is the continuous derivative (for collocation and RK4). mode 1: the fibre
  * state is integrated implicitly within the actuator: act_dot[adr + 1] is the secant (y1 - y0) / h
@@ -36,6 +42,7 @@
 #include <mujoco/mujoco.h>
 
 #define PREDKIN_THELEN_TAG 2003.0
+#define PREDKIN_COMPANION_TAG 2004.0
 #define NEWTON_ITERATIONS 40
 
 static mjfAct previous_dyn = 0, previous_bias = 0;
@@ -254,13 +261,33 @@ static double table_path(const mjtNum* t, double q, double* slope) {
   return hermite(start, step, n, v, v + n, q);
 }
 
+static int companion_of(const mjModel* m, int id) {
+  return (int)m->actuator_dynprm[id * mjNDYN + 6];
+}
+
+static int is_companion(const mjModel* m, int id) {
+  return m->actuator_dynprm[id * mjNDYN + 9] == PREDKIN_COMPANION_TAG && m->actuator_actnum[id] == 0;
+}
+
+/* The tabulated part of actuator id's path at its joint: length, and in *slope minus the moment arm. */
+static double table_of(const mjModel* m, const mjData* d, int id, double* slope) {
+  int table = (int)m->actuator_dynprm[id * mjNDYN + 5];
+  return table_path(m->numeric_data + m->numeric_adr[table], d->actuator_length[id], slope);
+}
+
 /* The muscle's path length, lengthening speed and dl/d(actuator length) (1 for a tendon). */
 static double path(const mjModel* m, const mjData* d, int id, double* speed, double* slope) {
   int table = (int)m->actuator_dynprm[id * mjNDYN + 5];
   double q = d->actuator_length[id];
   if (table < 0) { *slope = 1.0; *speed = d->actuator_velocity[id]; return q; }
-  double l = table_path(m->numeric_data + m->numeric_adr[table], q, slope);
+  double l = table_of(m, d, id, slope);
   *speed = *slope * d->actuator_velocity[id];
+  int other = companion_of(m, id);
+  if (other >= 0) {
+    double slope2;
+    l += table_of(m, d, other, &slope2);
+    *speed += slope2 * d->actuator_velocity[other];
+  }
   return l;
 }
 
@@ -296,19 +323,32 @@ mjtNum predkin_thelen_act_dyn(const mjModel* m, const mjData* d, int id) {
   return 0.0;
 }
 
-mjtNum predkin_thelen_act_bias(const mjModel* m, const mjData* d, int id) {
-  if (!ours(m, id)) return previous_bias ? previous_bias(m, d, id) : 0.0;
+/* The muscle's tendon force at the current state. */
+static double tendon_force_now(const mjModel* m, const mjData* d, int id, double* slope) {
   Thelen p;
   params(m, id, &p);
   int adr = m->actuator_actadr[id];
-  double vmt, slope, lmt = path(m, d, id, &vmt, &slope);
-  return -fiber(&p, d->act[adr], d->act[adr + 1], lmt).tendon_force * slope;
+  double vmt, lmt = path(m, d, id, &vmt, slope);
+  return fiber(&p, d->act[adr], d->act[adr + 1], lmt).tendon_force;
+}
+
+mjtNum predkin_thelen_act_bias(const mjModel* m, const mjData* d, int id) {
+  if (is_companion(m, id)) {
+    int muscle = (int)m->actuator_dynprm[id * mjNDYN];
+    double slope, slope2, force = tendon_force_now(m, d, muscle, &slope);
+    table_of(m, d, id, &slope2);
+    return -force * slope2;
+  }
+  if (!ours(m, id)) return previous_bias ? previous_bias(m, d, id) : 0.0;
+  double slope, force = tendon_force_now(m, d, id, &slope);
+  return -force * slope;
 }
 
 /* --- the library's interface (ctypes) --------------------------------------------------------- */
 
 int predkin_thelen_mj_version(void) { return mjVERSION_HEADER; }
 double predkin_thelen_tag(void) { return PREDKIN_THELEN_TAG; }
+double predkin_thelen_companion_tag(void) { return PREDKIN_COMPANION_TAG; }
 
 /* The callbacks that were installed before ours; ours delegate foreign actuators to them. */
 void predkin_thelen_chain(void* dyn, void* bias) {
