@@ -388,6 +388,7 @@ def build_model(options: ModelOptions | None = None) -> mujoco.MjModel:
     quantities of the compiled model: ``dof_invweight0`` and the hand's start position)."""
     options = options or ModelOptions()
     definition = get_definition(options.model)
+    thelen.log_to_console()
     if options.muscle == "thelen":
         thelen.install()
     first = mujoco.MjModel.from_xml_string(arm_mjcf(definition, options))

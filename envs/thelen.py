@@ -82,6 +82,29 @@ def library() -> ctypes.CDLL:
     return lib
 
 
+class _LogConfig(ctypes.Structure):
+    """MuJoCo's ``mjLogConfig``."""
+
+    _fields_ = [("logto_console", ctypes.c_ubyte), ("logto_file", ctypes.c_ubyte),
+                ("logfile", ctypes.c_char * 1024), ("topics", ctypes.c_int)]
+
+
+@lru_cache(maxsize=None)
+def log_to_console() -> None:
+    """Send MuJoCo's warnings to the console only, not also to ``MUJOCO_LOG.TXT`` in the working
+    directory (MuJoCo's process-wide default), through the MuJoCo library the bindings load."""
+    here = Path(mujoco.__file__).parent
+    path = next((p for pattern in ("libmujoco.so*", "libmujoco*.dylib", "mujoco*.dll") for p in here.glob(pattern)), None)
+    if path is None:
+        raise RuntimeError(f"the MuJoCo library is not in {here}")
+    lib = ctypes.CDLL(str(path))
+    lib.mju_getLogConfig.restype = _LogConfig
+    lib.mju_setLogConfig.argtypes = [_LogConfig]
+    config = lib.mju_getLogConfig()
+    config.logto_file = 0
+    lib.mju_setLogConfig(config)
+
+
 def tag() -> float:
     """The ``dynprm[9]`` value that marks an actuator as predkin's Thelen muscle."""
     return float(library().predkin_thelen_tag())

@@ -225,3 +225,14 @@ def test_spring_load_is_relaxed_in_the_start_pose():
     assert d.actuator_force[-1] > 1.0
     assert (d.qfrc_actuator - _muscle_torque(spring.model, d))[0] < -0.1
 
+
+def test_mujoco_warnings_leave_no_log_file_in_the_working_directory(tmp_path, monkeypatch):
+    """MuJoCo's default log appends every warning to MUJOCO_LOG.TXT in the working directory of the
+    process; predkin's models send MuJoCo's warnings to the console only."""
+    monkeypatch.chdir(tmp_path)
+    m = build_model(ModelOptions(muscle="rigid"))
+    d = mujoco.MjData(m)
+    d.qvel[:] = 1e12  # a diverged state: MuJoCo warns and resets it
+    mujoco.mj_step(m, d)
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number > 0
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
