@@ -48,15 +48,18 @@ def test_gymnasium_and_sb3_checks(env_id):
 
 
 def test_env_and_engine_give_the_same_trajectory(env):
+    """README, The rollout engine: the same actions give the same trajectory to the last bit, so
+    every comparison here is exact equality: angles, activations, fibre lengths, metrics."""
     task = env.unwrapped.task
     actions = np.random.default_rng(7).uniform(0, 1, (task.n_controls, task.n_muscles))
     qpos, act, _, _, _, info = _episode(env, actions)
     r = RolloutEngine(task).simulate(actions)
-    np.testing.assert_allclose(qpos, r.q[0], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(act[:, task.activation_index], r.activation[0], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(act[:, task.fiber_index], r.fiber_length[0], rtol=0, atol=1e-10)
-    assert info["objective_mps"] == pytest.approx(r.metrics.objective[0], abs=1e-10)
-    assert info["violation"] == pytest.approx(r.metrics.violation[0], abs=1e-10)
+    np.testing.assert_array_equal(qpos, r.q[0])
+    np.testing.assert_array_equal(act[:, task.activation_index], r.activation[0])
+    np.testing.assert_array_equal(act[:, task.fiber_index], r.fiber_length[0])
+    assert info["objective_mps"] == r.metrics.objective[0]
+    assert info["violation"] == r.metrics.violation[0] > 0  # these random actions break a constraint
+    assert info["constraints"] == {name: values[0] for name, values in r.metrics.constraints.items()}
 
 
 def test_episode_terminates_at_T_with_the_documented_reward(env):
@@ -141,10 +144,15 @@ def test_a_failure_termination_ends_the_episode_until_reset():
 
 
 def test_out_of_range_actions_are_clipped(env):
+    """predkin clips the action before MuJoCo sees it: the control it writes is the clipped value
+    (MuJoCo's own ctrlrange clamp works on a copy and leaves ``data.ctrl`` as written), and the step
+    is the one of the clipped action."""
+    action = np.array([3.0, -2.0, 0.5, 1.0, 0.0, 1.5, -0.1, 0.7])
     env.reset(seed=0)
-    a, *_ = env.step(np.full(8, 3.0))
+    a, *_ = env.step(action)
+    np.testing.assert_array_equal(env.unwrapped.data.ctrl[:8], np.clip(action, 0.0, 1.0))
     env.reset(seed=0)
-    b, *_ = env.step(np.ones(8))
+    b, *_ = env.step(np.clip(action, 0.0, 1.0))
     np.testing.assert_array_equal(a, b)
 
 
