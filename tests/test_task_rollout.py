@@ -110,9 +110,20 @@ def test_bad_excitations_raise(engine28, bad, message):
         engine28.simulate(bad)
 
 
-def test_out_of_range_excitations_are_clipped(arm28, engine28):
+def test_out_of_range_excitations_are_clipped(arm28, engine28, monkeypatch):
+    """The engine clips before MuJoCo sees the controls: the control series it hands to
+    ``mujoco.rollout`` and the excitations it records lie in [0, 1] (MuJoCo's own ctrlrange clamp
+    would give the same trajectory whether or not predkin clipped, so the trajectory alone proves nothing)."""
     exc = np.random.default_rng(1).uniform(-0.5, 1.5, (arm28.n_controls, arm28.n_muscles))
-    np.testing.assert_array_equal(engine28.simulate(exc).q, engine28.simulate(np.clip(exc, 0, 1)).q)
+    handed = []
+    controls = engine28.controls
+    monkeypatch.setattr(engine28, "controls", lambda e: handed.append(controls(e)) or handed[-1])
+    r = engine28.simulate(exc)
+    clipped = np.clip(exc, 0, 1)
+    np.testing.assert_array_equal(r.excitation[0], clipped)
+    (ctrl,) = handed
+    np.testing.assert_array_equal(ctrl[0, :-1, : arm28.n_muscles], np.repeat(clipped, arm28.n_substeps, axis=0))
+    np.testing.assert_array_equal(r.q, engine28.simulate(clipped).q)
 
 
 def test_a_failing_rollout_is_reported_and_does_not_spoil_the_batch(arm28, engine28):
@@ -173,6 +184,16 @@ def test_task_round_trips_through_a_dict():
 
 
 def test_wrist_objective_and_ranges_change_the_metrics():
-    task = TossTask(objective_point="wrist", ranges={"r_elbow_flex": (np.radians(15), np.radians(130))}).compile()
+    """``objective_point="wrist"``: the objective is the wrist marker's vertical velocity at T, not
+    the hand's (on a moving toss they differ); ``ranges`` move the range constraints."""
+    ranges = {"r_elbow_flex": (np.radians(15), np.radians(130))}
+    task = TossTask(objective_point="wrist", ranges=ranges).compile()
     r = RolloutEngine(task).simulate(task.static_excitations())
     assert r.metrics.constraints["r_elbow_flex_lower"][0] == pytest.approx(np.radians(5), abs=1e-9)
+    exc = np.random.default_rng(0).uniform(0, 1, (task.n_controls, task.n_muscles))
+    wrist = RolloutEngine(task).simulate(exc)
+    hand = RolloutEngine(TossTask(ranges=ranges).compile()).simulate(exc)
+    np.testing.assert_array_equal(wrist.q, hand.q)  # the same toss, judged at two points
+    assert wrist.metrics.objective[0] == wrist.wrist_vel[0, -1, 1]
+    assert hand.metrics.objective[0] == hand.hand_vel[0, -1, 1]
+    assert abs(wrist.metrics.objective[0] - hand.metrics.objective[0]) > 0.01
