@@ -178,7 +178,14 @@ def test_cli_writes_tables_and_plots(tmp_path, capsys):
 
 
 def test_cli_solves_the_arm_at_its_start_pose(tmp_path):
-    """The arm's static pose (the toss's initial activations) through the same solver and command."""
+    """``static-opt --model arm28``: minimum sum of squared activations on [0, 1] whose muscle
+    torques equal the gravity torques at the toss's start pose (``static_pose_problem``, the
+    compliant muscles linearised about the activation floor; unlike the toss's start, no floor of
+    0.01). Checked against an independent solver, SciPy's SLSQP on the same problem: measured
+    3e-6 apart at most (IPOPT's interior point holds the zero bounds about 1e-6 off), so 1e-5; the
+    muscles that hold the pose (biceps, brachialis, posterior deltoid) are each well above that."""
+    from scipy.optimize import minimize
+
     from envs.task import TossTask
 
     assert cli.main(["static-opt", "--model", "arm28", "--criterion", "activation", "--p", "2",
@@ -186,12 +193,19 @@ def test_cli_solves_the_arm_at_its_start_pose(tmp_path):
     row = read_csv(tmp_path / "activations.csv")[0]
     assert row["status"] == "Solve_Succeeded"
     task = TossTask().compile()
-    # Bounds differ (the toss floors activation at 0.01), so compare muscle by muscle loosely only
-    # where the toss's floor is inactive: the extensors that hold the pose.
-    for name in ("TRIlong", "TRIlat", "TRImed"):
-        ours = task.initial_activation[task.muscles.index(name)]
-        key = next(k for k in row if k.startswith(name))
-        assert float(row[key]) == pytest.approx(ours, abs=0.011), name
+    problem = task.static_pose_problem()
+    ours = np.array([float(row[next(k for k in row if k.startswith(name))]) for name in task.muscles])
+    torque_per_activation = problem.moment_arms * problem.max_forces
+    np.testing.assert_allclose(torque_per_activation @ ours, problem.targets, rtol=0, atol=1e-6)  # N m
+    independent = minimize(lambda a: a @ a, np.full(task.n_muscles, 0.1), jac=lambda a: 2 * a, method="SLSQP",
+                           bounds=[(0.0, 1.0)] * task.n_muscles, options={"ftol": 1e-15, "maxiter": 500},
+                           constraints=[{"type": "eq", "fun": lambda a: torque_per_activation @ a - problem.targets,
+                                         "jac": lambda a: torque_per_activation}])
+    assert independent.success, independent.message
+    np.testing.assert_allclose(ours, independent.x, rtol=0, atol=1e-5)
+    holding = [task.muscles.index(name) for name in ("BIClong", "BICshort", "BRA", "DeltPost")]
+    assert np.all(independent.x[holding] > 5e-4)
+    assert np.all(np.delete(independent.x, holding) < 1e-5)  # the triceps and the anterior deltoid rest
 
 
 def test_cli_rejects_bad_input(tmp_path, capsys):
