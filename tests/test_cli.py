@@ -87,6 +87,7 @@ def test_simulate_rejects_a_missing_file_and_bad_constant(tmp_path, capsys):
     assert main(["simulate", "--excitations", str(tmp_path / "nope.csv"), "--out", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["simulate", "--constant", "1.5", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == "predkin simulate: error: --constant must be in [0, 1], got 1.5\n"
 
 
 def test_bench_writes_its_figures(tmp_path):

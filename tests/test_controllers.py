@@ -56,7 +56,7 @@ def test_unknown_controllers_are_rejected(tmp_path):
         load_controller(bad, kind="rocket")
 
 
-def test_evaluate_and_render_commands(spline_run, tmp_path):
+def test_evaluate_and_render_commands(spline_run, tmp_path, capsys):
     out, objective = spline_run
     assert main(["evaluate", str(out), "--out", str(tmp_path / "eval")]) == 0
     record = json.loads((tmp_path / "eval" / "result.json").read_text())
@@ -64,7 +64,9 @@ def test_evaluate_and_render_commands(spline_run, tmp_path):
     assert main(["render", str(out), "--out", str(tmp_path / "toss.gif"), "--width", "64", "--height", "48",
                  "--every", "50"]) == 0
     assert (tmp_path / "toss.gif").stat().st_size > 0
+    capsys.readouterr()
     assert main(["render", str(out), "--out", str(tmp_path / "toss.avi")]) == 2
+    assert "video file must end in .gif or .mp4, got toss.avi" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("n_knots, n_params, message", [

@@ -120,7 +120,7 @@ def test_invalid_values_are_caught_before_training(tmp_path):
             train(TrainOptions(algo="ppo", timesteps=256, out=str(tmp_path / "bad"), config=path, progress_bar=False))
 
 
-def test_missing_section_and_unknown_algorithm(tmp_path):
+def test_missing_section_and_unknown_algorithm(tmp_path, capsys):
     path = write_config(tmp_path / "other.yaml", SMALL["ppo"], env_id="Arm26Toss-v0")
     with pytest.raises(ValueError, match="no section for 'Arm28Toss-v0'"):
         load_config("ppo", ENV, path)
@@ -133,6 +133,7 @@ def test_missing_section_and_unknown_algorithm(tmp_path):
     with pytest.raises(SystemExit) as err:
         main(["train", "--algo", "dqn"])
     assert err.value.code == 2
+    assert "predkin train: error: argument --algo: invalid choice: 'dqn' (choose from 'ppo', 'sac')" in capsys.readouterr().err
 
 
 def test_packaged_configs_are_valid():

@@ -224,4 +224,5 @@ def test_a_command_that_fails_on_bad_input_leaves_no_empty_folder(tmp_path, caps
     (tmp_path / "kept").mkdir()
     (tmp_path / "kept" / "notes.txt").write_text("mine")
     assert predkin(["simulate", "--excitations", "empty.csv", "--out", "kept"]) == 2
+    assert "empty.csv: no column header (the file is empty)" in capsys.readouterr().err
     assert (tmp_path / "kept" / "notes.txt").read_text() == "mine"
