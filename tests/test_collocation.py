@@ -13,6 +13,8 @@ from optim.hs051 import REPORT_ITERATIONS, SOLUTION, solve_hs051
 from optim.pendulum import (AnalyticTorque, MujocoTorque, ReportPendulum, pendulum_problem,
                             solve_pendulum, solve_report)
 
+from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
+
 # Analytic and MuJoCo-numeric solve the same NLP; they differ by MuJoCo's I = 1 + 1e-9 and
 # finite-difference rounding, seen at ~1e-8.
 MODE_ANGLE_TOL = 1e-6  # rad
@@ -108,40 +110,24 @@ def test_control_bounds_hold():
 
 
 # ---- derivative checks ------------------------------------------------------------------------
-def _dense_jacobian(fun, z, step=1e-6):
-    """Central differences, column by column."""
-    columns = []
-    for j in range(z.size):
-        e = np.zeros_like(z)
-        e[j] = step
-        columns.append((np.asarray(fun(z + e)) - np.asarray(fun(z - e))) / (2 * step))
-    return np.stack(columns, axis=-1)
-
-
-def _sparse_to_dense(structure, values, shape):
-    dense = np.zeros(shape)
-    np.add.at(dense, structure, values)
-    return dense
-
-
 def _check_derivatives(nlp, z, lagrange, n_constraints, tol):
-    jac = _sparse_to_dense(nlp.jacobianstructure(), nlp.jacobian(z), (n_constraints, z.size))
-    reference = _dense_jacobian(nlp.constraints, z)
-    covered = _sparse_to_dense(nlp.jacobianstructure(), np.ones(len(nlp.jacobianstructure()[0])), jac.shape) > 0
+    jac = sparse_to_dense(nlp.jacobianstructure(), nlp.jacobian(z), (n_constraints, z.size))
+    reference = dense_jacobian(nlp.constraints, z)
+    covered = sparse_to_dense(nlp.jacobianstructure(), np.ones(len(nlp.jacobianstructure()[0])), jac.shape) > 0
     assert np.abs(reference[~covered]).max(initial=0) < 1e-7, "a non-zero outside the Jacobian structure"
     np.testing.assert_allclose(jac, reference, rtol=0, atol=tol * max(1.0, np.abs(reference).max()))
-    np.testing.assert_allclose(nlp.gradient(z), _dense_jacobian(nlp.objective, z), rtol=0, atol=tol)
+    np.testing.assert_allclose(nlp.gradient(z), dense_jacobian(nlp.objective, z), rtol=0, atol=tol)
 
     def lagrangian_gradient(y):
-        return 0.7 * nlp.gradient(y) + lagrange @ _sparse_to_dense(
+        return 0.7 * nlp.gradient(y) + lagrange @ sparse_to_dense(
             nlp.jacobianstructure(), nlp.jacobian(y), (n_constraints, y.size))
 
-    reference_hessian = _dense_jacobian(lagrangian_gradient, z, step=1e-5)
+    reference_hessian = dense_jacobian(lagrangian_gradient, z, step=1e-5)
     rows, cols = nlp.hessianstructure()
     assert np.all(rows >= cols), "the Hessian structure must be the lower triangle"
-    lower = _sparse_to_dense((rows, cols), nlp.hessian(z, lagrange, 0.7), reference_hessian.shape)
+    lower = sparse_to_dense((rows, cols), nlp.hessian(z, lagrange, 0.7), reference_hessian.shape)
     hessian = lower + np.tril(lower, -1).T
-    covered = _sparse_to_dense((rows, cols), np.ones(rows.size), hessian.shape) > 0
+    covered = sparse_to_dense((rows, cols), np.ones(rows.size), hessian.shape) > 0
     covered |= covered.T
     scale = max(1.0, np.abs(reference_hessian).max())
     assert np.abs(reference_hessian[~covered]).max(initial=0) < 1e-4 * scale, "a non-zero outside the Hessian"

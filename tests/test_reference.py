@@ -25,7 +25,8 @@ from envs.task import TossTask
 from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
                              cache_key, load_reference, muscle_step_derivatives, reference)
 from optim.spline import SplineParameterization
-from test_collocation import _dense_jacobian, _sparse_to_dense
+
+from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
@@ -408,15 +409,15 @@ def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences,
     structure = problem.jacobianstructure()
 
     def jacobian(zz):
-        return _sparse_to_dense(structure, problem.jacobian(zz), (problem.m, problem.n))
+        return sparse_to_dense(structure, problem.jacobian(zz), (problem.m, problem.n))
 
     J = jacobian(z)
-    assert np.abs(J - _dense_jacobian(problem.constraints, z)).max() < jacobian_tol * max(1.0, np.abs(J).max())
-    np.testing.assert_allclose(problem.gradient(z), _dense_jacobian(problem.objective, z), atol=1e-9)
+    assert np.abs(J - dense_jacobian(problem.constraints, z)).max() < jacobian_tol * max(1.0, np.abs(J).max())
+    np.testing.assert_allclose(problem.gradient(z), dense_jacobian(problem.objective, z), atol=1e-9)
     lam, sigma = rng.normal(size=problem.m), 0.7
-    H = _sparse_to_dense(problem.hessianstructure(), problem.hessian(z, lam, sigma), (problem.n, problem.n))
+    H = sparse_to_dense(problem.hessianstructure(), problem.hessian(z, lam, sigma), (problem.n, problem.n))
     H = H + np.tril(H, -1).T
-    numeric = _dense_jacobian(lambda zz: sigma * problem.gradient(zz) + jacobian(zz).T @ lam, z, 1e-4)
+    numeric = dense_jacobian(lambda zz: sigma * problem.gradient(zz) + jacobian(zz).T @ lam, z, 1e-4)
     numeric = 0.5 * (numeric + numeric.T)
     assert np.abs(H - numeric).max() < 2e-3 * np.abs(numeric).max()
     problem.close()
