@@ -25,9 +25,3 @@ def engine28(arm28):
     engine = RolloutEngine(arm28)
     yield engine
     engine.close()
-
-
-@pytest.fixture(scope="session")
-def reference_cache(tmp_path_factory):
-    """One reference cache for the session: the short toss's references are solved once."""
-    return tmp_path_factory.mktemp("reference-cache")

@@ -23,8 +23,9 @@ METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
 
 
 @pytest.fixture(scope="module")
-def compared(tmp_path_factory, reference_cache):
-    out, cache = tmp_path_factory.mktemp("compare"), reference_cache
+def compared(tmp_path_factory):
+    """(output folder, reference cache, summary) of the short comparison; the cache is this module's own."""
+    out, cache = tmp_path_factory.mktemp("compare"), tmp_path_factory.mktemp("reference-cache")
     options = CompareOptions(out=str(out), methods=METHODS, task=SHORT, cache=str(cache), budget_override=TINY)
     return out, cache, compare(options)
 

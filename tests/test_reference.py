@@ -30,32 +30,47 @@ from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_chec
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
+REPLAYS_TO = 1e-7
+"""docs/results.md: the multiple-shooting references are trajectories of the simulator and replay to
+1e-7 (the replayed objective's relative error against the method's own). Measured on the short
+references below: rigid (b) 2e-9, (a) 1e-12; compliant (b) 9e-9, (a) 4e-8."""
+ROBUST_REPLAYS_TO = 1e-4
+"""On a model-error set the method's objective is the epigraph variable of the worst case, which
+IPOPT's barrier keeps just below the chains' minimum: the short robust (b) replays 1.5e-5 above it."""
+FROZEN = {("rigid", "spline"): 7.060395, ("rigid", "free"): 7.293469, ("rigid", "robust spline"): 6.978602,
+          ("thelen", "spline"): 9.217024, ("thelen", "free"): 9.263520}
+"""Objectives (m/s) of the short references: a frozen copy of this code's output at commit 237ff95 (a
+regression check, not an independent value), to be met to FROZEN_TOL."""
+FROZEN_TOL = 1e-3
+"""The method's own confirm_tol: solves this close count as one optimum."""
 
 
 @pytest.fixture(scope="module")
-def short(reference_cache):
-    """(cache folder, reference (b), reference (a)) of the short toss; (a) starts from (b) too."""
-    cache = reference_cache
+def short(tmp_path_factory):
+    """(cache folder, reference (b), reference (a)) of the short toss; (a) starts from (b) too. The
+    cache is this module's own, so the checks below see the solves whatever else ran."""
+    cache = tmp_path_factory.mktemp("reference-cache")
     spline = reference(SHORT, replace(FAST, spline=True), cache, workers=1)
     free = reference(SHORT, FAST, cache, workers=1)
     return cache, spline, free
 
 
-def _check_replay(ref):
+def _check_replay(ref, tol=REPLAYS_TO):
+    """Feasible, and its open-loop replay gives the method's objective to ``tol`` (relative)."""
     result, replay = ref.result, ref.result.extra["replay"]
     assert result.feasible and result.violation == 0.0
     assert replay["feasible"] and replay["within_tolerance"]
-    assert replay["relative_error"] < REPLAY_TOL
+    assert tol <= REPLAY_TOL and replay["relative_error"] <= tol
     method, replayed = replay["objective_method_mps"], replay["objective_replayed_mps"]
-    assert abs(replayed - method) <= REPLAY_TOL * abs(method)
+    assert abs(replayed - method) <= tol * abs(method)
     assert result.objective_mps == replayed == ref.rollouts.metrics.objective[0]
 
 
 def test_short_references_replay_their_objective_and_are_feasible(short):
     _, spline, free = short
-    for ref in (spline, free):
+    for ref, kind in ((spline, "spline"), (free, "free")):
         _check_replay(ref)
-        assert ref.result.objective_mps > 5.0  # a toss, not the resting arm
+        assert ref.result.objective_mps == pytest.approx(FROZEN["rigid", kind], rel=FROZEN_TOL)
         assert ref.result.extra["max_defect"] <= ITERATE_TOL  # a trajectory, its nodes joined
     # The free reference is the upper one: it had the spline optimum among its guesses.
     assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
@@ -82,10 +97,11 @@ def test_spline_reference_params_are_a_valid_knot_vector(short):
 
 def test_a_robust_reference_holds_on_every_variant(short):
     """Reference (b) of the short toss on its model-error set: one chain per variant, the worst
-    case maximised (measured: 6.979 m/s robust against 7.060 nominal)."""
+    case maximised (FROZEN: 6.979 m/s robust against 7.060 nominal)."""
     cache, nominal, _ = short
     robust = reference(replace(SHORT, model_error=0.05), replace(FAST, spline=True), cache, workers=1)
-    _check_replay(robust)
+    _check_replay(robust, ROBUST_REPLAYS_TO)
+    assert robust.result.objective_mps == pytest.approx(FROZEN["rigid", "robust spline"], rel=FROZEN_TOL)
     variants = robust.result.variants
     assert set(variants) == {"nominal", "abrupt_switch", "weaker", "stronger"}
     assert all(v["feasible"] for v in variants.values())
@@ -353,11 +369,17 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
         assert (out / name).exists()
 
 
-def test_command_rejects_bad_arm_options(tmp_path, capsys):
-    for extra in (["--scheme", "report"], ["--scheme", "trapezoid", "--spline"], ["--derivatives", "analytic"], ["--nodes", "7"],
-                  ["--guesses", "0"], ["--extra-guesses", "-1"]):
-        assert predkin(["collocate", "arm28", *extra, "--out", str(tmp_path)]) == 2
-        assert "error" in capsys.readouterr().err
+@pytest.mark.parametrize("extra, message", [
+    (["--scheme", "report"], "arm28: --scheme report is the pendulum's formulation"),
+    (["--scheme", "trapezoid", "--spline"], "arm28 takes none of --spline"),
+    (["--derivatives", "analytic"], "arm28: only numeric derivatives (MuJoCo's) are offered"),
+    (["--nodes", "7"], "--nodes must be 1 + a divisor of the 200 control intervals, got 7"),
+    (["--guesses", "0"], "n_guesses >= 1"), (["--extra-guesses", "-1"], "extra_guesses >= 0")])
+def test_command_rejects_bad_arm_options(extra, message, tmp_path, capsys):
+    """Exit 2 with one line that names the bad option."""
+    assert predkin(["collocate", "arm28", *extra, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("predkin collocate: error: ") and message in err and err.count("\n") == 1, err
 
 
 @pytest.mark.parametrize("bad", [
@@ -592,16 +614,18 @@ def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
 
 
 # ---- the compliant muscle (the default) -----------------------------------------------------
-def test_short_compliant_references_replay_their_objective_and_are_feasible(reference_cache):
+def test_short_compliant_references_replay_their_objective_and_are_feasible(tmp_path):
+    """Solved into a fresh cache (tmp_path), so the solve itself is checked, never a cache entry."""
     task = TossTask(duration=0.2)
     assert task.muscle == "thelen"
     settings = replace(FAST, fit_free_round=False)  # two guesses each, confirmed or not
-    spline = reference(task, replace(settings, spline=True), reference_cache, workers=1)
-    free = reference(task, settings, reference_cache, workers=1)
-    for ref in (spline, free):
+    spline = reference(task, replace(settings, spline=True), tmp_path, workers=1)
+    free = reference(task, settings, tmp_path, workers=1)
+    assert not spline.from_cache and free.result.extra["warm_start"]["from_cache"]
+    for ref, kind in ((spline, "spline"), (free, "free")):
         _check_replay(ref)
         assert ref.result.extra["spread"]["n"] == 2 + (ref is free)
-        assert ref.result.objective_mps > 5.0
+        assert ref.result.objective_mps == pytest.approx(FROZEN["thelen", kind], rel=FROZEN_TOL)
         assert ref.result.extra["max_defect"] <= ITERATE_TOL
         assert ref.rollouts.fiber_length.shape[-1] == task.compile().n_muscles
     assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
@@ -641,7 +665,7 @@ def test_compliant_segment_jacobians_against_differences_of_the_segment_map(diff
 def test_full_arm28_references(spline, tmp_path_factory):
     cache = tmp_path_factory.getbasetemp() / "full-reference"
     ref = reference(TossTask(), ReferenceSettings(spline=spline), cache)
-    _check_replay(ref)
+    _check_replay(ref)  # docs/results.md's table: (b) 9e-9, (a) 9e-8
     assert ref.result.extra["spread"]["n"] >= 5
     if spline:
         assert ref.params.shape == (32,)
@@ -662,7 +686,7 @@ def test_bench_reference_reports_both_times():
     out = bench_reference("arm28", ReferenceSettings(n_guesses=2))
     for key in ("spline_b", "free_a"):
         assert out[key]["wall_s"] > 0 and out[key]["feasible"]
-        assert out[key]["replay_relative_error"] < REPLAY_TOL and isinstance(out[key]["confirmed"], bool)
+        assert out[key]["replay_relative_error"] <= REPLAYS_TO and isinstance(out[key]["confirmed"], bool)
         n = out[key]["guesses"]
         assert len(out[key]["per_guess_iterations"]) == len(out[key]["per_guess_search_wall_s"]) == n
         assert 0 < out[key]["seconds_per_iteration"] < max(out[key]["per_guess_wall_s"])
