@@ -182,6 +182,9 @@ def test_collocation_layout_and_scaling():
 
 # ---- command --------------------------------------------------------------------------------
 def test_cli_pendulum_writes_result(tmp_path):
+    """The command's record of the report's pendulum (T = 3 s, N = 100). The cost 36.733 and the
+    peak torque between 5 and 7 N m (5.81) are a frozen copy of this code's output (analytic and
+    MuJoCo-numeric derivatives agree to 3e-10): a regression check, with no independent source here."""
     out = tmp_path / "pendulum"
     assert main(["collocate", "pendulum", "--duration", "3", "--derivatives", "both", "--out", str(out)]) == 0
     record = json.loads((out / "result.json").read_text())

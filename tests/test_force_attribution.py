@@ -70,8 +70,10 @@ def test_cylinder_stand_in_keeps_axis_and_side():
 
 
 def test_deltant_wrap_release_found():
-    """Arm28's DeltAnt slips off its ellipsoid near -70.9 deg of shoulder elevation (measured
-    -70.887 deg, 0.2470 -> 0.1342 m); states below it are the flagged side."""
+    """Arm28's DeltAnt slips off its ellipsoid near -70.9 deg of shoulder elevation; states below it
+    are the flagged side. Expected: OpenSim 4.6's own release, by bisection of its path length
+    (docs/decisions.md, Where Arm28's paths stop being valid: -70.8865 deg, 0.2471 -> 0.1343 m);
+    this search measured -70.887 deg, 0.2470 -> 0.1342 m."""
     releases = [r for r in find_wrap_releases(ARM28) if r.muscle == "DeltAnt"]
     assert len(releases) == 1
     r = releases[0]

@@ -88,6 +88,9 @@ def test_standin_paths_are_continuous_over_the_ranges(definition):
 
 
 def test_arm28_path_limits_are_outside_the_ranges_and_the_task_stops_inside():
+    """The deltoids' path limits are OpenSim 4.6's wrap releases, located by bisection of its path
+    length (docs/decisions.md, Where Arm28's paths stop being valid: -70.8865 and 161.0274 deg),
+    stored rounded inward to 1e-6 rad (envs/models.py: 2.810457 rad is 161.0273 deg)."""
     lower, upper = ARM28.path_valid_range("r_shoulder_elev")
     assert np.degrees(lower) == pytest.approx(-70.8865, abs=1e-4)
     assert np.degrees(upper) == pytest.approx(161.0273, abs=1e-4)
