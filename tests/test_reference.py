@@ -35,8 +35,9 @@ REPLAYS_TO = 1e-7
 1e-7 (the replayed objective's relative error against the method's own). Measured on the short
 references below: rigid (b) 2e-9, (a) 1e-12; compliant (b) 9e-9, (a) 4e-8."""
 ROBUST_REPLAYS_TO = 1e-4
-"""On a model-error set the method's objective is the epigraph variable of the worst case, which
-IPOPT's barrier keeps just below the chains' minimum: the short robust (b) replays 1.5e-5 above it."""
+"""On a model-error set the method's objective is the epigraph variable t of the worst case, which
+IPOPT's barrier keeps below the chains' minimum: measured on the short robust (b), the chains'
+minimum replays to 4e-8, and t lies 1.5e-5 below it."""
 FROZEN = {("rigid", "spline"): 7.060395, ("rigid", "free"): 7.293469, ("rigid", "robust spline"): 6.978602,
           ("thelen", "spline"): 9.217024, ("thelen", "free"): 9.263520}
 """Objectives (m/s) of the short references: a frozen copy of this code's output at commit 237ff95 (a
