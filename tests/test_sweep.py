@@ -115,7 +115,10 @@ def test_without_gravity_the_same_muscles_toss_faster(earth_and_weightless):
     assert earth_and_weightless[2][0]["muscle"] == "rigid"
     _, _, (earth, weightless) = earth_and_weightless
     assert weightless["reference_mps"] > earth["reference_mps"] + 0.1
-    assert earth["reference_mps"] > 5.0  # a toss, not the resting arm
+    # The measured values above are a frozen copy of this code's output (a regression check), to
+    # the references' confirm_tol; Earth's is the short rigid reference (b) of test_reference too.
+    assert earth["reference_mps"] == pytest.approx(7.060, rel=1e-3)
+    assert weightless["reference_mps"] == pytest.approx(7.330, rel=1e-3)
     for row in (earth, weightless):
         assert row["onset_s"] is not None and 0.0 <= row["onset_s"] <= row["peak_velocity_s"] <= SHORT_DURATION
         assert row["hand_rise_m"] > 0
