@@ -71,14 +71,20 @@ def test_interval_excitations_are_the_means_of_the_collocated_controls(short_tas
     assert np.allclose(played[:, 2:], 0.3)
 
 
+COLLOCATED_MPS = {"trapezoid": 10.290, "hermite-simpson": 10.227}
+"""The short toss's collocation objectives (21 nodes): a frozen copy of this code's output at commit
+237ff95 (a regression check), met to 1e-3. Like the full toss's (docs/results.md) they lie above
+the short reference (a), 9.264 m/s, as they satisfy their own discretisation, not the 1-ms steps."""
+
+
 @pytest.mark.parametrize("scheme", ["trapezoid", "hermite-simpson"])
 def test_short_toss_collocates_and_replays_close(short_task, scheme):
     """Over 0.2 s the unstable arm drifts little: the replay of the collocated excitations is
-    feasible and near the collocation's own objective (over 2 s it is not: README)."""
+    feasible and near the collocation's own objective (over 2 s it is not: docs/results.md)."""
     traj, excitations = solve_toss(short_task, nodes=21, scheme=scheme)
     assert traj.success and traj.max_violation < 1e-6
     own = -traj.objective
-    assert own > 5.0  # a toss, not the start pose (the short reference (a) reaches 7.29 m/s)
+    assert own == pytest.approx(COLLOCATED_MPS[scheme], rel=1e-3)
     assert np.all((traj.controls >= -1e-8) & (traj.controls <= 1 + 1e-8))
     record = replay(short_task, excitations).metrics.record(0)
     assert record["feasible"]
