@@ -28,7 +28,7 @@ from envs.plotting import pyplot
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction, Trajectory
-from optim.record import RunResult, write_config, write_run
+from optim.record import RunResult, run_config, write_config, write_run
 from optim.reference import Endpoint, ShootingScales, angle_bounds, node_state_index, replay_summary, without_sensors
 
 DEFAULT_NODES = 201
@@ -123,14 +123,24 @@ def replay(task: CompiledTask, excitations: np.ndarray):
         return engine.simulate(excitations[None])
 
 
+MAX_ITER = 3000
+
+
+def collocation_config(task: CompiledTask, nodes: int = DEFAULT_NODES, scheme: str = "trapezoid",
+                       max_iter: int = MAX_ITER) -> dict:
+    """The config.json of :func:`collocate_toss`'s run folder."""
+    return run_config(f"collocation/{scheme}", task, {"nodes": int(nodes), "scheme": scheme, "max_iter": int(max_iter)})
+
+
 def collocate_toss(task: CompiledTask, out, nodes: int = DEFAULT_NODES, scheme: str = "trapezoid",
-                   max_iter: int = 3000) -> dict:
+                   max_iter: int = MAX_ITER) -> dict:
     """Solve, replay and write a run folder in ``out`` (``optim.record.write_run``: the replay's
-    record, trajectory and plots, plus ``collocation_vs_replay.png``); returns the record with
-    the collocation's own numbers in ``extra``."""
+    record, trajectory and plots, plus ``collocation_vs_replay.png``, and config.json:
+    :func:`collocation_config`); returns the record with the collocation's own numbers in ``extra``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_config(out, f"collocation/{scheme}", task, {"nodes": int(nodes), "scheme": scheme, "max_iter": int(max_iter)})
+    config = collocation_config(task, nodes, scheme, max_iter)
+    write_config(out, config["method"], task, config["options"])
     trajectory, excitations = solve_toss(task, nodes, scheme, max_iter)
     rollouts = replay(task, excitations)
     own = -trajectory.objective

@@ -15,8 +15,10 @@ spline's knots. The reference comes from (and goes to) the cache under ``--cache
 fields above, the trajectory (CSV, .mot, .sto) and plots of joint angles, excitations and
 activations.
 
-Models are entries of :data:`MODELS` (name -> runner); a runner takes the parsed arguments and
-the output folder and returns the record to write. Other models register the same way.
+Models are entries of :data:`MODELS` (name -> runner); a runner takes the parsed arguments, the
+output folder and ``start``, which it calls with its run's config once its options are checked and
+before it solves (``envs.records.start_run``: a folder holding another run is refused unless
+``--overwrite``), and returns the record to write. Other models register the same way.
 """
 from __future__ import annotations
 
@@ -72,7 +74,14 @@ def _reject(model: str, args: argparse.Namespace, names: tuple[str, ...]) -> Non
         raise ValueError(f"{model} takes none of --{', --'.join(given)}")
 
 
-def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
+def _problem_config(model: str, options: dict) -> dict:
+    """The config.json of a run that is not an arm toss (no task)."""
+    from envs.records import machine_info
+
+    return {"method": f"collocation/{model}", "model": model, "options": options, "machine": machine_info()}
+
+
+def _run_pendulum(args: argparse.Namespace, out: Path, start: Callable[[dict], None]) -> dict:
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, solve_pendulum
 
     _reject("pendulum", args, ("spline", "guesses", "recompute", "muscle", "start_activation", "angle_margin",
@@ -83,6 +92,7 @@ def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
     nodes = 100 if args.nodes is None else args.nodes
     scheme = args.scheme or "report"
     modes = DERIVATIVES if args.derivatives in (None, "both") else (args.derivatives,)
+    start(_problem_config("pendulum", {"duration": duration, "nodes": nodes, "scheme": scheme, "derivatives": list(modes)}))
     runs = [solve_pendulum(duration, nodes, scheme, mode) for mode in modes]
     for run in runs:
         print(f"{run.method}: {run.wall_s:.4f} s, {run.n_iter} iterations, {run.status_name}, "
@@ -101,11 +111,12 @@ def _run_pendulum(args: argparse.Namespace, out: Path) -> dict:
     return record
 
 
-def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
+def _run_hs051(args: argparse.Namespace, out: Path, start: Callable[[dict], None]) -> dict:
     from optim.hs051 import REPORT_ITERATIONS, solve_hs051
 
     _reject("hs051", args, ("duration", "nodes", "scheme", "derivatives", "spline", "guesses", "recompute",
                             "muscle", "start_activation", "angle_margin", "position_margin", "model_error"))
+    start(_problem_config("hs051", {}))
     result = solve_hs051()
     print(f"HS051: {result.status_name}, {result.n_iter} iterations (report: {REPORT_ITERATIONS}), "
           f"f = {result.objective:.3e}")
@@ -116,11 +127,12 @@ def _run_hs051(args: argparse.Namespace, out: Path) -> dict:
     }
 
 
-def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
-    def run_arm(args: argparse.Namespace, out: Path) -> dict:
-        from dataclasses import replace
+def _run_arm(model: str) -> Callable[[argparse.Namespace, Path, Callable[[dict], None]], dict]:
+    def run_arm(args: argparse.Namespace, out: Path, start: Callable[[dict], None]) -> dict:
+        from dataclasses import asdict, replace
 
         from envs.task import TossTask
+        from optim.record import run_config
         from optim.reference import ReferenceSettings, reference, write_reference_run
 
         if args.derivatives not in (None, "numeric"):
@@ -133,7 +145,7 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
                                              ("model_error", args.model_error)) if v is not None})
         compiled = task.compile()
         if args.scheme in ("trapezoid", "hermite-simpson"):
-            return _collocate_arm(model, compiled, args, out)
+            return _collocate_arm(model, compiled, args, out, start)
         if args.scheme == "report":
             raise ValueError(f"{model}: --scheme report is the pendulum's formulation; choose multiple-shooting "
                              "(the reference, default), trapezoid or hermite-simpson")
@@ -148,6 +160,9 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
             settings = replace(settings, n_guesses=args.guesses)
         if args.extra_guesses is not None:
             settings = replace(settings, extra_guesses=args.extra_guesses)
+        settings.validate()
+        # the config write_reference_run writes too, so that the folder's digest stays the run's
+        start(run_config("multiple-shooting/" + ("spline" if settings.spline else "free"), compiled, asdict(settings)))
         ref = reference(task, settings, args.cache, recompute=args.recompute, compiled=compiled)
         result, extra = ref.result, ref.result.extra
         write_reference_run(out, ref)
@@ -175,15 +190,16 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path], dict]:
     return run_arm
 
 
-def _collocate_arm(model: str, compiled, args: argparse.Namespace, out: Path) -> dict:
+def _collocate_arm(model: str, compiled, args: argparse.Namespace, out: Path, start: Callable[[dict], None]) -> dict:
     """``--scheme trapezoid|hermite-simpson`` on an arm: collocation of MuJoCo's continuous dynamics
     (free excitations) and its open-loop replay (``optim.arm_collocation``); not a reference.
     Success: IPOPT ended at a point that meets its own constraints (the limited-memory solve can
     end there with a failed step computation), whatever the replay gives."""
-    from optim.arm_collocation import DEFAULT_NODES, collocate_toss
+    from optim.arm_collocation import DEFAULT_NODES, collocate_toss, collocation_config
 
     _reject(model, args, ("spline", "guesses", "extra_guesses", "recompute"))
     nodes = DEFAULT_NODES if args.nodes is None else args.nodes
+    start(collocation_config(compiled, nodes, args.scheme))
     record = collocate_toss(compiled, out, nodes, args.scheme)
     extra, replay = record["extra"], record["extra"]["replay"]
     print(f"{record['method']} on {model}, {nodes} nodes: {extra['objective_collocation_mps']:.4f} m/s by its own "
@@ -198,7 +214,7 @@ def _collocate_arm(model: str, compiled, args: argparse.Namespace, out: Path) ->
     return record
 
 
-MODELS: dict[str, Callable[[argparse.Namespace, Path], dict]] = {
+MODELS: dict[str, Callable[[argparse.Namespace, Path, Callable[[dict], None]], dict]] = {
     "pendulum": _run_pendulum,
     "hs051": _run_hs051,
     "arm28": _run_arm("arm28"),
@@ -241,16 +257,31 @@ def register(subparsers) -> None:
     parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                         help="arm: reference cache folder (default runs/reference)")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace a run of another config in --out")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from envs.records import check_output_folder, write_json
+    from envs.records import check_output_folder, finish_run, interrupt_run, start_run, write_json
 
     runner = MODELS.get(args.model)
     if runner is None:
         raise ValueError(f"unknown model {args.model!r}; choose from {', '.join(MODELS)}")
     out = check_output_folder(args.out)
-    record = runner(args, out)
-    print(f"wrote {write_json(out / 'result.json', record)}")
+    opened: list[str] = []
+
+    def start(config: dict) -> None:
+        opened.append(start_run(out, config, args.overwrite))
+
+    try:
+        record = runner(args, out, start)
+        if not opened:
+            raise RuntimeError(f"the {args.model} runner did not open its run folder")
+        path = write_json(out / "result.json", record)
+    except BaseException as err:
+        if opened:
+            interrupt_run(out, opened[0], err)
+        raise
+    finish_run(out, opened[0])
+    print(f"wrote {path}")
     return 0 if record["success"] else 1

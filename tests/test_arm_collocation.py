@@ -11,6 +11,7 @@ import pytest
 
 from agents.cli import main as predkin
 from envs import thelen
+from envs.records import config_digest, run_status
 from envs.task import TossTask
 from optim.arm_collocation import MujocoDynamics, interval_excitations, replay, solve_toss
 from optim.collocation import Trajectory
@@ -107,4 +108,6 @@ def test_command_writes_the_collocation_and_its_replay(tmp_path, capsys):
         abs(record["objective_mps"] - record["objective"]) / record["objective"])
     for name in record["plots"]:
         assert (out / name).stat().st_size > 10_000, name
-    assert (out / "trajectory.csv").exists() and (out / "config.json").exists()
+    assert (out / "trajectory.csv").exists()
+    status, config = run_status(out), json.loads((out / "config.json").read_text())
+    assert status["status"] == "complete" and status["digest"] == config["digest"] == config_digest(config)

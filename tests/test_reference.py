@@ -20,6 +20,7 @@ import pytest
 
 import optim.reference as ref_module
 from agents.cli import main as predkin
+from envs.records import config_digest, run_status
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
 from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
@@ -368,6 +369,10 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
     assert record["params"] == spline.result.params
     for name in record["plots"]:
         assert (out / name).exists()
+    # one transaction: the config evaluate reads is the one the run opened with
+    status, config = run_status(out), json.loads((out / "config.json").read_text())
+    assert status["status"] == "complete" and status["digest"] == config["digest"] == config_digest(config)
+    assert config["method"] == "multiple-shooting/spline" and config["task"]["duration"] == 0.2
 
 
 @pytest.mark.parametrize("extra, message", [

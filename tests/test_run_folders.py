@@ -106,6 +106,26 @@ def test_optimize_refuses_to_mix_two_runs_in_one_folder(tmp_path, capsys):
     assert run_status(tmp_path / "D")["status"] == "complete"
 
 
+def test_collocate_refuses_to_mix_two_runs_in_one_folder(tmp_path, capsys):
+    """``collocate`` opens its folder like every run command: the same problem again replaces its
+    own run, another problem is refused until --overwrite, and the folder's config digest is the
+    one its status holds (an arm reference's config is the one evaluate reads)."""
+    out = str(tmp_path / "D")
+    assert predkin(["collocate", "hs051", "--out", out]) == 0
+    assert predkin(["collocate", "hs051", "--out", out]) == 0
+    first = json.loads((tmp_path / "D" / "result.json").read_text())
+    capsys.readouterr()
+    pendulum = ["collocate", "pendulum", "--nodes", "20", "--derivatives", "analytic", "--out", out]
+    assert predkin(pendulum) == 2
+    assert f"--out {out} holds another run" in capsys.readouterr().err
+    assert json.loads((tmp_path / "D" / "result.json").read_text()) == first
+    assert predkin([*pendulum, "--overwrite"]) == 0
+    assert json.loads((tmp_path / "D" / "result.json").read_text())["model"] == "pendulum"
+    assert (tmp_path / "D" / "pendulum.png").exists()
+    status, config = run_status(tmp_path / "D"), json.loads((tmp_path / "D" / "config.json").read_text())
+    assert status["status"] == "complete" and status["digest"] == config["digest"] == config_digest(config)
+
+
 def test_resume_refuses_a_checkpoint_of_another_run(tmp_path, capsys):
     from optim.population import read_checkpoint, write_checkpoint
 
