@@ -433,18 +433,31 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
 
 
 def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSettings = SweepSettings(),
-          log=print) -> list[dict]:
-    """Solve every condition into ``out/<condition>/``; write the tables, plots and result.json; return the rows."""
+          log=print, overwrite: bool = False) -> list[dict]:
+    """Solve every condition into ``out/<condition>/``; write the tables, plots and result.json; return the rows.
+    ``out`` is opened as a run folder (``envs.records.start_run``): one holding another sweep is
+    refused unless ``overwrite``."""
     if not condition_list:
         raise ValueError("a sweep needs at least one condition")
     names = [c.name for c in condition_list]
     if len(set(names)) < len(names):
         raise ValueError(f"conditions repeat: {names}")
     settings.validate()
-    from envs.records import machine_info, write_json
+    from envs.records import machine_info, running, start_run, write_json
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    config = {"command": "sweep", "model": settings.model, "duration_s": settings.duration,
+              "task_options": settings.task_options(), "reference_settings": asdict(settings.resolved_reference()),
+              "cmaes": {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed},
+              "loads": {c.name: asdict(c.load) for c in condition_list}, "machine": machine_info()}
+    digest = start_run(out, config, overwrite)
+    with running(out, digest):
+        return _sweep(condition_list, out, settings, log)
+
+
+def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, log) -> list[dict]:
+    from envs.records import machine_info, write_json
+
     start, solved = time.perf_counter(), []
     for k, condition in enumerate(condition_list, 1):
         log(f"[{k}/{len(condition_list)}] {condition.label}: solving ...", flush=True)
@@ -501,6 +514,7 @@ def register(subparsers) -> None:
     p.add_argument("--cache", type=Path, default=Path("runs") / "reference",
                    help="reference cache folder (default runs/reference)")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace a sweep of other settings in --out")
     p.set_defaults(func=run)
 
 
@@ -518,5 +532,5 @@ def run(args: argparse.Namespace) -> int:
                              model_error=args.model_error,
                              reference=replace(reference, seed=args.seed),
                              cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
-    rows = sweep(condition_list, out, settings)
+    rows = sweep(condition_list, out, settings, overwrite=args.overwrite)
     return 0 if all(row["feasible"] for row in rows) else 1

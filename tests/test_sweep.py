@@ -14,6 +14,7 @@ import pytest
 import agents.cli as cli
 import optim.sweep as sweep_module
 from envs.mjcf import LOAD_KINDS, HandLoad
+from envs.records import run_status
 from optim.reference import ReferenceSettings
 from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, SweepSettings, conditions, judge,
                          parse_gravities, parse_loads, sweep)
@@ -197,3 +198,19 @@ def test_the_model_error_reaches_every_condition(tmp_path):
     assert (task.model_error, task.muscle) == (0.02, "rigid")
     with pytest.raises(ValueError, match="model_error must be a number in"):
         _short_settings(tmp_path, model_error=0.7).validate()
+
+
+def test_a_sweep_folder_holds_one_sweep(earth_and_weightless, tmp_path):
+    """The sweep's folder is a run folder (envs.records.start_run): another sweep is refused and
+    leaves it as it was, --overwrite replaces it whole, and its status says the sweep completed."""
+    _, cache, _ = earth_and_weightless
+    out, quiet = tmp_path / "S", (lambda *a, **k: None)
+    weightless, earth = Condition(0.0), Condition(EARTH)
+    sweep([weightless], out, _short_settings(cache), log=quiet)
+    assert run_status(out)["status"] == "complete"
+    with pytest.raises(ValueError, match="holds another run"):
+        sweep([earth], out, _short_settings(cache), log=quiet)
+    assert [r["condition"] for r in json.loads((out / "result.json").read_text())["conditions"]] == [weightless.name]
+    sweep([earth], out, _short_settings(cache), log=quiet, overwrite=True)
+    assert not (out / weightless.name).exists() and (out / earth.name / "reference" / "result.json").exists()
+    assert run_status(out)["status"] == "complete"
