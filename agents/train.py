@@ -107,12 +107,16 @@ class TrainOptions:
     """Decision steps between deterministic evaluations (None: the config's)."""
     progress_bar: bool = True
     """Show a tqdm progress bar."""
+    overwrite: bool = False
+    """Replace the run in ``out`` (of any config) instead of refusing it."""
     model_error: float = 0.0
     """The env's ``model_error`` (``TossTask.model_error``): > 0 trains on the model-error set, one
     variant per episode; overrides the config's."""
 
     def __post_init__(self):
         check_algo(self.algo)
+        if self.resume and self.overwrite:
+            raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one of them")
         for name in ("timesteps", "n_envs", "eval_freq"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
@@ -547,10 +551,9 @@ def train(options: TrainOptions) -> "RunResult":
     """Train, keep the best evaluated snapshot, replay it through the engine; writes the run folder."""
     import torch
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecNormalize
 
-    from agents.evaluate import evaluate_controller, load_controller
-    from optim.record import write_config, write_run
+    from envs.records import config_digest, reopen_run, run_digest, running, start_run
+    from optim.record import run_config
 
     out = Path(options.out)
     cls = algorithm_class(options.algo)
@@ -561,15 +564,8 @@ def train(options: TrainOptions) -> "RunResult":
         config.env_kwargs = {**config.env_kwargs, "model_error": options.model_error}
     total = options.timesteps or config.n_timesteps
     checkpoint = _latest_checkpoint(out / "checkpoints")
-    if options.resume:
-        if checkpoint is None:
-            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        saved = json.loads((out / "config.json").read_text())["options"]
-        now = json.loads(json.dumps(asdict(config)))  # as config.json holds it (tuples as lists)
-        if saved["algo"] != options.algo or saved["env"] != options.env or saved["config"] != now:
-            raise ValueError(f"--resume: {out} was trained with other options: {saved}")
-    elif checkpoint is not None or (out / "best_model.zip").exists():
-        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if options.resume and checkpoint is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
     torch.set_num_threads(1)  # small networks: the cores are better spent on the environments
     set_random_seed(options.seed)
     meta = {"algo": options.algo, "env_id": options.env, "env_kwargs": config.env_kwargs,
@@ -581,6 +577,37 @@ def train(options: TrainOptions) -> "RunResult":
     eval_env = make_eval_env(meta, None, {**config.normalize, "gamma": gamma})
     task = eval_env.venv.envs[0].unwrapped.task
     meta["task"] = task.task.to_dict()
+    # The run's identity: what it trains, not how long or how it is shown (a resume may train longer).
+    identity = {k: v for k, v in asdict(options).items() if k not in ("timesteps", "resume", "progress_bar", "out",
+                                                                        "overwrite")}
+    run = run_config(options.algo, task, {**identity, "config": asdict(config)})
+    if options.resume:
+        digest = run_digest(out)
+        if digest != config_digest(run):
+            raise ValueError(f"--resume: {out} was trained with other options (config digest {digest}; this run's "
+                             f"is {config_digest(run)}); pass --overwrite to start again")
+        reopen_run(out, digest)
+    else:
+        if not options.overwrite and (checkpoint is not None or (out / "best_model.zip").exists()):
+            raise ValueError(f"{out} already holds a run; pass --resume to continue it, --overwrite to start "
+                             "again, or choose another --out")
+        try:
+            digest = start_run(out, run, options.overwrite)
+        except ValueError:
+            eval_env.close()
+            raise
+    with running(out, digest):
+        return _learn(options, cls, config, out, checkpoint, meta, eval_env, total, gamma)
+
+
+def _learn(options: TrainOptions, cls, config, out: Path, checkpoint, meta: dict, eval_env, total: int,
+           gamma: float) -> "RunResult":
+    """:func:`train`'s training and writing, in its opened run folder."""
+    import torch
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.evaluate import evaluate_controller, load_controller
+    from optim.record import write_run
     venv = make_vec_env(options.env, config, config.n_envs)
     if options.resume:
         venv = VecNormalize.load(f"{checkpoint}.vecnormalize.pkl", venv)
@@ -598,7 +625,6 @@ def train(options: TrainOptions) -> "RunResult":
         best = read_snapshot_meta(out / "best_model").get("evaluation") if has_best else None
         episodes, wall_before = progress["episodes"], progress["wall_s"]
     else:
-        write_config(out, options.algo, task, {**asdict(options), "config": asdict(config)})
         policy_kwargs = dict(config.policy_kwargs)
         if "activation_fn" in policy_kwargs:
             policy_kwargs["activation_fn"] = getattr(torch.nn, ACTIVATIONS[policy_kwargs["activation_fn"]])
@@ -648,6 +674,7 @@ def register(subparsers):
     p.add_argument("--out", default=None, help="run folder (default runs/<algo>)")
     p.add_argument("--config", default=None, help="YAML config replacing agents/configs/<algo>.yaml")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in --out instead of refusing it")
     p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default: the config's)")
     p.add_argument("--eval-freq", type=int, default=None,
                    help="decision steps between evaluations (default: the config's)")
@@ -665,7 +692,7 @@ def run(args) -> int:
         check_output_folder(args.out)
     options = TrainOptions(algo=args.algo, env=args.env, timesteps=args.timesteps, seed=args.seed, out=args.out,
                            config=args.config, resume=args.resume, n_envs=args.n_envs, eval_freq=args.eval_freq,
-                           progress_bar=not args.no_progress, model_error=args.model_error)
+                           progress_bar=not args.no_progress, model_error=args.model_error, overwrite=args.overwrite)
     result = train(options)
     print(f"{result.method} on {result.model}: best snapshot {result.objective_mps} m/s, feasible {result.feasible}, "
           f"{result.n_rollouts} training episodes, {result.wall_s:.0f} s")

@@ -7,6 +7,7 @@ import yaml
 
 from agents import evaluate as ev
 from agents.train import HoldAction, TrainOptions, load_config, read_curve, train
+from envs.records import run_status
 
 ENV = "Arm28Toss-v0"
 SMALL = {
@@ -86,6 +87,24 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
     # The episodes in progress at the checkpoint are lost: fresh environments start at reset.
     assert first.n_rollouts < resumed.n_rollouts <= 2 * (2048 // 2 // 40)
     assert json.loads((out / "model.json").read_text())["num_timesteps"] == 2048
+
+
+def test_a_training_folder_is_one_run(tmp_path):
+    """train opens its folder as a run folder (envs.records): a finished run says so; a resume with
+    other options is refused, naming both digests; --overwrite starts again from nothing."""
+    out, _ = small_run(tmp_path, "ppo", 1024)
+    assert run_status(out)["status"] == "complete"
+    first_checkpoints = {p.name for p in (out / "checkpoints").glob("step_*.json")}
+    with pytest.raises(ValueError, match=r"--resume: .* was trained with other options \(config digest [0-9a-f]{16}; "
+                                         r"this run's is [0-9a-f]{16}\)"):
+        small_run(tmp_path, "ppo", 1024, resume=True, model_error=0.01)
+    with pytest.raises(ValueError, match="give one of them"):
+        TrainOptions(algo="ppo", resume=True, overwrite=True)
+    _, again = small_run(tmp_path, "ppo", 512, overwrite=True, model_error=0.01)
+    assert run_status(out)["status"] == "complete" and again.extra["timesteps"] == 512
+    assert json.loads((out / "config.json").read_text())["options"]["model_error"] == 0.01
+    # nothing of the first run is left: its later checkpoints are gone
+    assert first_checkpoints - {p.name for p in (out / "checkpoints").glob("step_*.json")}
 
 
 def test_resume_needs_a_checkpoint(tmp_path):
