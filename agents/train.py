@@ -324,12 +324,17 @@ def make_vec_env(env_id: str, config: RLConfig, n_envs: int):
 # Snapshots: <stem>.zip (policy), <stem>.vecnormalize.pkl, <stem>.json (what it is and how far it got)
 # ------------------------------------------------------------------------------------------------
 def save_snapshot(model, stem: Path, meta: dict, replay_buffer: bool = False) -> Path:
+    """The model, its VecNormalize statistics (and replay buffer) and ``meta`` at ``stem``; each file
+    is written to a temporary name and renamed (a kill never leaves half a file), the .json last:
+    it marks the snapshot as whole."""
+    from envs.records import atomic_write, write_json
+
     stem.parent.mkdir(parents=True, exist_ok=True)
-    model.save(f"{stem}.zip")
-    model.get_vec_normalize_env().save(f"{stem}.vecnormalize.pkl")
+    atomic_write(Path(f"{stem}.zip"), lambda tmp: model.save(tmp))
+    atomic_write(Path(f"{stem}.vecnormalize.pkl"), lambda tmp: model.get_vec_normalize_env().save(tmp))
     if replay_buffer and hasattr(model, "replay_buffer"):
-        model.save_replay_buffer(f"{stem}.replay.pkl")
-    Path(f"{stem}.json").write_text(json.dumps(meta, indent=2) + "\n")
+        atomic_write(Path(f"{stem}.replay.pkl"), lambda tmp: model.save_replay_buffer(tmp))
+    write_json(Path(f"{stem}.json"), meta)
     return stem
 
 
