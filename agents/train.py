@@ -552,6 +552,30 @@ def _latest_checkpoint(folder: Path) -> Path | None:
     return stems[-1] if stems else None
 
 
+def _load_checkpoint(checkpoint: Path, cls, venv, out: Path):
+    """(VecNormalize, model) of the checkpoint at ``checkpoint``; a damaged file is one clear error
+    naming it."""
+    import pickle
+    import zipfile
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    path = Path(f"{checkpoint}.vecnormalize.pkl")
+    try:
+        venv = VecNormalize.load(str(path), venv)
+        path = Path(f"{checkpoint}.zip")
+        model = cls.load(str(path), env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+        path = Path(f"{checkpoint}.replay.pkl")
+        if path.exists():
+            model.load_replay_buffer(str(path))
+    except (zipfile.BadZipFile, pickle.UnpicklingError, EOFError, KeyError, ValueError, OSError,
+            AssertionError) as err:  # SB3 asserts on a zip without its data
+        venv.close()
+        raise ValueError(f"--resume: the checkpoint file {path} is damaged ({type(err).__name__}: {err}); "
+                         "pass --overwrite to start again") from None
+    return venv, model
+
+
 def train(options: TrainOptions) -> "RunResult":
     """Train, keep the best evaluated snapshot, replay it through the engine; writes the run folder."""
     import torch
@@ -613,17 +637,15 @@ def _learn(options: TrainOptions, cls, config, out: Path, checkpoint, meta: dict
 
     from agents.evaluate import evaluate_controller, load_controller
     from optim.record import write_run
+
     venv = make_vec_env(options.env, config, config.n_envs)
     if options.resume:
-        venv = VecNormalize.load(f"{checkpoint}.vecnormalize.pkl", venv)
+        venv, model = _load_checkpoint(checkpoint, cls, venv, out)
     else:
         venv = VecNormalize(venv, gamma=gamma, **config.normalize)
 
     # The model: new, or the last checkpoint with its replay buffer.
     if options.resume:
-        model = cls.load(f"{checkpoint}.zip", env=venv, device="cpu", tensorboard_log=str(out / "tb"))
-        if Path(f"{checkpoint}.replay.pkl").exists():
-            model.load_replay_buffer(f"{checkpoint}.replay.pkl")
         progress = read_snapshot_meta(checkpoint)
         curve = [r for r in read_curve(out / "learning_curve.csv") if r["timesteps"] <= model.num_timesteps]
         has_best = (out / "best_model.json").exists()

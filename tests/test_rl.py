@@ -1,5 +1,7 @@
 """Learned controllers: training smoke runs of PPO and SAC, evaluation through the engine, resume, strict configs."""
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,6 +107,16 @@ def test_a_training_folder_is_one_run(tmp_path):
     assert json.loads((out / "config.json").read_text())["options"]["model_error"] == 0.01
     # nothing of the first run is left: its later checkpoints are gone
     assert first_checkpoints - {p.name for p in (out / "checkpoints").glob("step_*.json")}
+
+
+@pytest.mark.parametrize("damaged", ["zip", "vecnormalize.pkl"])
+def test_resume_from_a_damaged_checkpoint_names_the_file(tmp_path, damaged):
+    out, _ = small_run(tmp_path, "ppo", 512)
+    latest = sorted((out / "checkpoints").glob("step_*.json"))[-1].with_suffix("")
+    target = Path(f"{latest}.{damaged}")
+    target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
+    with pytest.raises(ValueError, match=f"the checkpoint file {re.escape(str(target))} is damaged .*--overwrite"):
+        small_run(tmp_path, "ppo", 1024, resume=True)
 
 
 def test_resume_needs_a_checkpoint(tmp_path):
