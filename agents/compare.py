@@ -226,12 +226,35 @@ class CompareOptions:
 
 
 def compare(options: CompareOptions) -> dict:
-    """Run every method of ``options``; write the table, the plots and ``result.json``; -> summary."""
+    """Run every method of ``options``; write the table, the plots and ``result.json``; -> summary.
+    ``options.out`` is opened as a run folder (``envs.records``): a folder of another comparison
+    (another task or per-run budget) is refused unless ``overwrite`` (which clears it); ``resume``
+    continues only a comparison of the same config, with any methods and seeds, its old summary
+    removed first."""
+    from envs.records import config_digest, machine_info, reopen_run, run_digest, running, start_run
+
+    out, task = Path(options.out), options.task
+    # What a comparison's runs depend on; a resume may add methods and seeds.
+    per_run = {k: v for k, v in asdict(options.budget).items() if k != "seeds"}
+    config = {"command": "compare", "model": options.model, "task": task.to_dict(), "budget": per_run,
+              "machine": machine_info()}
+    if options.resume and (out / "config.json").exists():
+        digest = run_digest(out)
+        if digest != config_digest(config):
+            raise ValueError(f"--resume: {out} holds another comparison (config digest {digest}; this one's is "
+                             f"{config_digest(config)}); pass --overwrite to start again")
+        reopen_run(out, digest)
+    else:
+        digest = start_run(out, config, options.overwrite)
+    with running(out, digest):
+        return _compare(options, out)
+
+
+def _compare(options: CompareOptions, out: Path) -> dict:
     from envs.records import machine_info, write_json
 
-    out, budget, task = Path(options.out), options.budget, options.task
+    budget, task = options.budget, options.task
     compiled = task.compile()  # once, for every method and plot
-    out.mkdir(parents=True, exist_ok=True)
     cache = None if options.cache is None else Path(options.cache)
     start = time.perf_counter()
     runs: list[MethodRun] = []

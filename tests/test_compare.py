@@ -15,6 +15,7 @@ from PIL import Image
 
 from agents.cli import main as predkin
 from agents.compare import Budget, CompareOptions, compare
+from envs.records import run_status
 from envs.task import TossTask
 
 SHORT = TossTask(duration=0.2)
@@ -81,6 +82,17 @@ def test_plots_and_video_are_written(compared):
     assert json.loads((out / "result.json").read_text())["files"]["video"].endswith("toss.gif")
 
 
+def test_a_comparison_folder_holds_one_comparison(compared, tmp_path):
+    """The comparison's folder is a run folder: complete when done; another comparison (here another
+    task) is refused without --overwrite."""
+    out, cache, _ = compared
+    assert run_status(out)["status"] == "complete"
+    with pytest.raises(ValueError, match="holds another run"):
+        compare(CompareOptions(out=str(out), methods=("cmaes",), task=TossTask(duration=0.3), cache=str(cache),
+                               budget_override=TINY, render=False))
+    assert run_status(out)["status"] == "complete" and (out / "result.json").exists()
+
+
 def test_resume_reuses_finished_runs(compared, capsys):
     out, cache, summary = compared
     again = compare(CompareOptions(out=str(out), methods=METHODS, task=SHORT, cache=str(cache),
@@ -109,7 +121,8 @@ def test_learned_methods_need_the_default_toss(tmp_path):
 def test_resume_refuses_the_runs_of_another_task(compared):
     """A folder of the nominal comparison is not reused by a robust one (its worst case differs)."""
     out, cache, _ = compared
-    with pytest.raises(ValueError, match="a run of another task .*model_error"):
+    with pytest.raises(ValueError, match=r"--resume: .* holds another comparison \(config digest [0-9a-f]{16}; "
+                                         r"this one's is [0-9a-f]{16}\); pass --overwrite"):
         compare(CompareOptions(out=str(out), methods=("cmaes",), task=TossTask(duration=0.2, model_error=0.01),
                                cache=str(cache), budget_override=TINY, resume=True, render=False))
 
