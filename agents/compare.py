@@ -231,7 +231,7 @@ def compare(options: CompareOptions) -> dict:
     (another task or per-run budget) is refused unless ``overwrite`` (which clears it); ``resume``
     continues only a comparison of the same config, with any methods and seeds, its old summary
     removed first."""
-    from envs.records import config_digest, machine_info, reopen_run, run_digest, running, start_run
+    from envs.records import machine_info, resume_run, running, start_run
 
     out, task = Path(options.out), options.task
     # What a comparison's runs depend on; a resume may add methods and seeds.
@@ -239,11 +239,7 @@ def compare(options: CompareOptions) -> dict:
     config = {"command": "compare", "model": options.model, "task": task.to_dict(), "budget": per_run,
               "machine": machine_info()}
     if options.resume and (out / "config.json").exists():
-        digest = run_digest(out)
-        if digest != config_digest(config):
-            raise ValueError(f"--resume: {out} holds another comparison (config digest {digest}; this one's is "
-                             f"{config_digest(config)}); pass --overwrite to start again")
-        reopen_run(out, digest)
+        digest = resume_run(out, config)
     else:
         digest = start_run(out, config, options.overwrite)
     with running(out, digest):

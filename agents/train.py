@@ -581,7 +581,7 @@ def train(options: TrainOptions) -> "RunResult":
     import torch
     from stable_baselines3.common.utils import set_random_seed
 
-    from envs.records import config_digest, reopen_run, run_digest, running, start_run
+    from envs.records import resume_run, running, start_run
     from optim.record import run_config
 
     out = Path(options.out)
@@ -611,11 +611,7 @@ def train(options: TrainOptions) -> "RunResult":
                                                                         "overwrite")}
     run = run_config(options.algo, task, {**identity, "config": asdict(config)})
     if options.resume:
-        digest = run_digest(out)
-        if digest != config_digest(run):
-            raise ValueError(f"--resume: {out} was trained with other options (config digest {digest}; this run's "
-                             f"is {config_digest(run)}); pass --overwrite to start again")
-        reopen_run(out, digest)
+        digest = resume_run(out, run)
     else:
         if not options.overwrite and (checkpoint is not None or (out / "best_model.zip").exists()):
             raise ValueError(f"{out} already holds a run; pass --resume to continue it, --overwrite to start "

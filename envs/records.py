@@ -185,6 +185,17 @@ def reopen_run(out, digest: str) -> None:
     _write_status(Path(out), "running", digest)
 
 
+def resume_run(out, config: dict) -> str:
+    """Reopen the run in ``out`` to continue it as ``config`` (:func:`reopen_run`) -> its digest;
+    ValueError naming both digests if the folder holds a run of another config."""
+    digest = run_digest(out)
+    if digest != config_digest(config):
+        raise ValueError(f"--resume: {out} holds a run of other options (config digest {digest}; this run's is "
+                         f"{config_digest(config)}); pass --overwrite to start again")
+    reopen_run(out, digest)
+    return digest
+
+
 def finish_run(out, digest: str) -> None:
     """Mark the run in ``out`` complete: call it after every output is written."""
     _write_status(Path(out), "complete", digest)

@@ -121,8 +121,8 @@ def test_learned_methods_need_the_default_toss(tmp_path):
 def test_resume_refuses_the_runs_of_another_task(compared):
     """A folder of the nominal comparison is not reused by a robust one (its worst case differs)."""
     out, cache, _ = compared
-    with pytest.raises(ValueError, match=r"--resume: .* holds another comparison \(config digest [0-9a-f]{16}; "
-                                         r"this one's is [0-9a-f]{16}\); pass --overwrite"):
+    with pytest.raises(ValueError, match=r"--resume: .* holds a run of other options \(config digest [0-9a-f]{16}; "
+                                         r"this run's is [0-9a-f]{16}\); pass --overwrite"):
         compare(CompareOptions(out=str(out), methods=("cmaes",), task=TossTask(duration=0.2, model_error=0.01),
                                cache=str(cache), budget_override=TINY, resume=True, render=False))
 

@@ -97,7 +97,7 @@ def test_a_training_folder_is_one_run(tmp_path):
     out, _ = small_run(tmp_path, "ppo", 1024)
     assert run_status(out)["status"] == "complete"
     first_checkpoints = {p.name for p in (out / "checkpoints").glob("step_*.json")}
-    with pytest.raises(ValueError, match=r"--resume: .* was trained with other options \(config digest [0-9a-f]{16}; "
+    with pytest.raises(ValueError, match=r"--resume: .* holds a run of other options \(config digest [0-9a-f]{16}; "
                                          r"this run's is [0-9a-f]{16}\)"):
         small_run(tmp_path, "ppo", 1024, resume=True, model_error=0.01)
     with pytest.raises(ValueError, match="give one of them"):
