@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.plotting import pyplot
+from envs.records import atomic_write
 
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
 SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
@@ -394,10 +395,13 @@ def _fmt(value, digits: int = 3) -> str:
 
 
 def write_table_csv(path: Path, rows: list[dict]) -> Path:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+    atomic_write(path, write)
     return path
 
 
@@ -443,7 +447,8 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
                   if options.opensim else "")
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |" + judged)
-    path.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    atomic_write(path, lambda tmp: tmp.write_text(text))
     return path
 
 
@@ -451,7 +456,7 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
 def _save(fig, path: Path, dpi: int) -> Path:
     plt = pyplot()
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi))
     plt.close(fig)
     return path
 

@@ -56,6 +56,7 @@ import numpy as np
 from envs.mjcf import LOAD_KINDS, MUSCLE_MODELS, HandLoad
 from envs.models import MODELS
 from envs.plotting import pyplot
+from envs.records import atomic_write
 
 EARTH = 9.80665
 DEFAULT_GRAVITIES = "9.81,3.71,1.62,0"
@@ -350,16 +351,20 @@ def _cell(row: dict, key, fmt: str) -> str:
 
 
 def write_tables(out: Path, rows: list[dict]) -> None:
-    with open(out / "table.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows({k: row.get(k) for k in COLUMNS} for row in rows)
+    """table.csv and table.md, each written to a temporary name and renamed."""
+    def write_csv(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS)
+            writer.writeheader()
+            writer.writerows({k: row.get(k) for k in COLUMNS} for row in rows)
+
+    atomic_write(out / "table.csv", write_csv)
     lines = ["| " + " | ".join(h for h, _, _ in MARKDOWN_COLUMNS) + " |",
              "|" + "---|" * len(MARKDOWN_COLUMNS)]
     lines += ["| " + " | ".join(_cell(row, key, fmt) for _, key, fmt in MARKDOWN_COLUMNS) + " |" for row in rows]
     notes = [f"- {row['condition']}: {row[key]}" for row in rows for key in ("warning", "error") if row.get(key)]
     text = "\n".join(lines) + "\n" + ("\nNotes:\n\n" + "\n".join(notes) + "\n" if notes else "")
-    (out / "table.md").write_text(text)
+    atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
 
 
 def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
@@ -386,7 +391,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     np.atleast_1d(axes)[0].legend(fontsize=7)
     fig.suptitle("predicted joint angles per condition (reference (b) solid, CMA-ES dashed)")
     fig.tight_layout()
-    fig.savefig(out / "sweep_joints.png", dpi=110)
+    atomic_write(out / "sweep_joints.png", lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -395,7 +400,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "sweep_hand_velocity.png", dpi=110)
+    atomic_write(out / "sweep_hand_velocity.png", lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
     muscles = next((s.muscles for s in solved if s.muscles), ())
@@ -414,7 +419,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
         ax.set_xlabel("time (s)")
     fig.suptitle("excitations of reference (b) per condition")
     fig.tight_layout()
-    fig.savefig(out / "sweep_excitations.png", dpi=110)
+    atomic_write(out / "sweep_excitations.png", lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(solved)), 4.5))
@@ -427,7 +432,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     ax.margins(y=0.25)  # room for the legend above the bars
     ax.legend(loc="upper right")
     fig.tight_layout()
-    fig.savefig(out / "sweep_objectives.png", dpi=110)
+    atomic_write(out / "sweep_objectives.png", lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
     return ["sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png"]
 
