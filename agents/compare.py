@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write
 
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
@@ -454,11 +454,8 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
 
 # ---- plots -------------------------------------------------------------------------------------
 def _save(fig, path: Path, dpi: int) -> Path:
-    plt = pyplot()
     fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi))
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=dpi)
 
 
 def _colours(methods) -> dict:

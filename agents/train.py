@@ -56,7 +56,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 
 if typing.TYPE_CHECKING:
     from optim.record import RunResult
@@ -430,8 +430,7 @@ def plot_curve(path: Path, rows: list[dict], title: str, reference_mps: float | 
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 

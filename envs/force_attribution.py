@@ -896,7 +896,7 @@ def markdown_table(summary: dict, scope: str = "trajectories") -> str:
 def plot_study(task, summary, chains, case_runs, releases, out: Path) -> list[Path]:
     """Bar charts of each step's RMS force and torque change; forces along each case; the wrapped
     paths' lengths over their coordinate with any release; joint angles of the forward runs."""
-    from envs.plotting import pyplot
+    from envs.plotting import pyplot, save_figure
 
     plt = pyplot()
     paths = []
@@ -916,8 +916,7 @@ def plot_study(task, summary, chains, case_runs, releases, out: Path) -> list[Pa
         ax.set_title(f"{task.task.model}: what each step toward predkin costs, along OpenSim trajectories")
         ax.legend(fontsize=7, ncol=3)
         fig.tight_layout()
-        fig.savefig(out / name, dpi=100)
-        plt.close(fig)
+        save_figure(fig, out / name, dpi=100)
         paths.append(out / name)
 
     show = ("opensim", "near_rigid", "mujoco_path", "predkin")
@@ -934,8 +933,7 @@ def plot_study(task, summary, chains, case_runs, releases, out: Path) -> list[Pa
         fig.suptitle(f"{task.task.model}, {case}: tendon force (N) at each level along OpenSim's trajectory")
         fig.tight_layout()
         name = f"forces_{case.replace(':', '_')}.png"
-        fig.savefig(out / name, dpi=90)
-        plt.close(fig)
+        save_figure(fig, out / name, dpi=90)
         paths.append(out / name)
 
     wrapped = [m.name for m in task.definition.muscles if m.wraps]
@@ -963,8 +961,7 @@ def plot_study(task, summary, chains, case_runs, releases, out: Path) -> list[Pa
         axes.flat[0].set_ylabel("path length (cm)")
         axes.flat[0].legend(fontsize=6)
         fig.tight_layout()
-        fig.savefig(out / "wrap_paths.png", dpi=100)
-        plt.close(fig)
+        save_figure(fig, out / "wrap_paths.png", dpi=100)
         paths.append(out / "wrap_paths.png")
 
     if case_runs:
@@ -977,7 +974,6 @@ def plot_study(task, summary, chains, case_runs, releases, out: Path) -> list[Pa
                 axes[r, j].set_title(f"{case}: {c} (deg)", fontsize=9)
         axes[0, 0].legend(fontsize=6)
         fig.tight_layout()
-        fig.savefig(out / "forward_joints.png", dpi=90)
-        plt.close(fig)
+        save_figure(fig, out / "forward_joints.png", dpi=90)
         paths.append(out / "forward_joints.png")
     return paths

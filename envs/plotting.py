@@ -13,3 +13,16 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, path, dpi: int):
+    """Write ``fig`` to ``path`` (format from its suffix) through a temporary file renamed over it, so
+    that a reader never sees half a PNG, then close it."""
+    from envs.records import atomic_write
+
+    plt = pyplot()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi))
+    finally:
+        plt.close(fig)
+    return path

@@ -12,6 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from envs.records import atomic_write
 from envs.rollout import Rollouts
 from envs.task import CompiledTask
 
@@ -58,16 +59,15 @@ def _stamp(frame: np.ndarray, text: str) -> np.ndarray:
 
 
 def write_video(frames: list[np.ndarray], path, fps: float) -> Path:
-    """Write frames as .gif or .mp4 (by the file's suffix)."""
+    """Write frames as .gif or .mp4 (by the file's suffix), to a temporary file renamed over ``path``."""
     import imageio.v3 as iio
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".gif":
-        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
+        options = {"duration": 1000.0 / fps, "loop": 0}
     elif path.suffix == ".mp4":
-        iio.imwrite(path, np.stack(frames), fps=fps)  # imageio-ffmpeg
+        options = {"fps": fps}  # imageio-ffmpeg
     else:
         raise ValueError(f"video file must end in .gif or .mp4, got {path.name}")
-    return path
+    return atomic_write(path, lambda tmp: iio.imwrite(tmp, np.stack(frames), **options))
 

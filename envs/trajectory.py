@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write
 from envs.rollout import Rollouts
 from envs.task import CompiledTask
@@ -115,8 +115,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     axes[0].set_title(title)
     fig.tight_layout()
     paths["plot_joints"] = out / f"{name}_joints.png"
-    atomic_write(paths["plot_joints"], lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, paths["plot_joints"], dpi=110)
 
     n = task.n_muscles
     fig, axes = plt.subplots((n + 1) // 2, 2, figsize=(9, 1.6 * ((n + 1) // 2) + 1), sharex=True, sharey=True)
@@ -132,8 +131,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     fig.suptitle(title)
     fig.tight_layout()
     paths["plot_excitations"] = out / f"{name}_excitations.png"
-    atomic_write(paths["plot_excitations"], lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, paths["plot_excitations"], dpi=110)
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for k, m in enumerate(task.muscles):
@@ -144,8 +142,7 @@ def plot_trajectory(task: CompiledTask, rollouts: Rollouts, out_dir, name: str =
     ax.set_title(title)
     fig.tight_layout()
     paths["plot_lengths"] = out / f"{name}_lengths.png"
-    atomic_write(paths["plot_lengths"], lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, paths["plot_lengths"], dpi=110)
     return paths
 
 

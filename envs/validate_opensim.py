@@ -30,7 +30,7 @@ import numpy as np
 from envs import thelen
 from envs.models import MODELS
 from envs.muscle import thelen_active_force_length, thelen_passive_force_length
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.simulate_cli import add_muscle_argument, add_start_arguments, start_options
 from envs.wrap_fit import mujoco_paths, opensim_paths
 
@@ -356,8 +356,7 @@ def plot_case(task, case: str, mj, os_run, out_dir: Path) -> list[Path]:
         fig.suptitle(f"{task.task.model}, {case}: OpenSim (blue) vs MuJoCo (red)")
         fig.tight_layout()
         path = out_dir / f"{stem}_{suffix}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        save_figure(fig, path, dpi=100)
         paths.append(path)
 
     fig, axes = plt.subplots(2, 2, figsize=(9, 5.5), sharex=True, squeeze=False)

@@ -24,7 +24,7 @@ import numpy as np
 
 from envs import thelen
 from envs.muscle import MIN_ACTIVATION
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction, Trajectory
@@ -185,5 +185,4 @@ def _plot_against_replay(path, task: CompiledTask, trajectory: Trajectory, rollo
     fig.suptitle(f"{trajectory.method}: {-trajectory.objective:.3f} m/s by its defects, "
                  f"{rollouts.metrics.record(0)['objective_mps']:.3f} m/s replayed")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from envs.mjcf import MUSCLE_MODELS
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 
 SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson", "multiple-shooting")
 FEASIBLE_VIOLATION = 1e-6
@@ -63,8 +63,7 @@ def _plot_pendulum(runs, path: Path, title: str) -> None:
         ax.grid(True)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def _reject(model: str, args: argparse.Namespace, names: tuple[str, ...]) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 
 INTEGRATORS = ("Euler", "implicitfast", "RK4")
 TIMESTEPS = (0.001, 0.0005)
@@ -134,8 +134,7 @@ def _plot(out: Path, summary: dict, sweep: np.ndarray, zoom: np.ndarray):
         ax.set_title(title)
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / name, dpi=110)
-        plt.close(fig)
+        save_figure(fig, out / name, dpi=110)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for t in summary["tasks"]:
         ax.loglog(t["forward_steps"], np.maximum(t["forward_abs_error"], 1e-16), marker=".", label=t["label"], lw=1)
@@ -144,8 +143,7 @@ def _plot(out: Path, summary: dict, sweep: np.ndarray, zoom: np.ndarray):
     ax.set_title(f"gradient error, {what}")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "fd_error.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "fd_error.png", dpi=110)
 
 
 def register(subparsers):

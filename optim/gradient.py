@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from optim.ipopt import solve_ipopt
 from optim.problem import RolloutFailed, ShootingProblem
 
@@ -237,5 +237,4 @@ def plot_call_order(path, call_log: list[tuple[str, int]], title: str):
     ax_vector.set_ylabel("vector id")
     ax_vector.set_xlabel("callback call")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, config_digest, machine_info, write_json
 from envs.rollout import Rollouts
 from envs.task import CompiledTask, TossTask
@@ -89,8 +89,7 @@ def plot_convergence(path, history, title: str) -> Path:
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return Path(path)
 
 

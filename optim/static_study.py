@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from optim.static import CRITERIA, LEG, StaticModel, StaticResult, holmberg_factor, solve_static
 
 P_VALUES = (2.0, 3.0, *np.geomspace(5.0, 50.0, 5).tolist())
@@ -299,8 +299,7 @@ def plot_cases(out: Path, model: StaticModel, study: Study) -> list[str]:
         note = "o: IPOPT success, x: failure" + (f", dashed: {level_name}" if levels is not None else "")
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / name, dpi=120)
-        plt.close(fig)
+        save_figure(fig, out / name, dpi=120)
         written.append(name)
 
     minmax = study.minmax if study.minmax is not None and study.minmax.success else None

@@ -55,7 +55,7 @@ import numpy as np
 
 from envs.mjcf import LOAD_KINDS, MUSCLE_MODELS, HandLoad
 from envs.models import MODELS
-from envs.plotting import pyplot
+from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write
 
 EARTH = 9.80665
@@ -391,8 +391,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     np.atleast_1d(axes)[0].legend(fontsize=7)
     fig.suptitle("predicted joint angles per condition (reference (b) solid, CMA-ES dashed)")
     fig.tight_layout()
-    atomic_write(out / "sweep_joints.png", lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, out / "sweep_joints.png", dpi=110)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     lines(ax, lambda r: (r.times, r.hand_vel[0, :, 1]))
@@ -400,8 +399,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    atomic_write(out / "sweep_hand_velocity.png", lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, out / "sweep_hand_velocity.png", dpi=110)
 
     muscles = next((s.muscles for s in solved if s.muscles), ())
     rows = max(1, (len(muscles) + 1) // 2)
@@ -419,8 +417,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
         ax.set_xlabel("time (s)")
     fig.suptitle("excitations of reference (b) per condition")
     fig.tight_layout()
-    atomic_write(out / "sweep_excitations.png", lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, out / "sweep_excitations.png", dpi=110)
 
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(solved)), 4.5))
     x = np.arange(len(solved))
@@ -432,8 +429,7 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     ax.margins(y=0.25)  # room for the legend above the bars
     ax.legend(loc="upper right")
     fig.tight_layout()
-    atomic_write(out / "sweep_objectives.png", lambda tmp: fig.savefig(tmp, dpi=110))
-    plt.close(fig)
+    save_figure(fig, out / "sweep_objectives.png", dpi=110)
     return ["sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png"]
 
 
@@ -448,7 +444,7 @@ def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSetti
     if len(set(names)) < len(names):
         raise ValueError(f"conditions repeat: {names}")
     settings.validate()
-    from envs.records import machine_info, running, start_run, write_json
+    from envs.records import machine_info, running, start_run
 
     out = Path(out)
     config = {"command": "sweep", "model": settings.model, "duration_s": settings.duration,

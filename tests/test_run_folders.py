@@ -246,3 +246,20 @@ def test_a_command_that_fails_on_bad_input_leaves_no_empty_folder(tmp_path, caps
     assert predkin(["simulate", "--excitations", "empty.csv", "--out", "kept"]) == 2
     assert "empty.csv: no column header (the file is empty)" in capsys.readouterr().err
     assert (tmp_path / "kept" / "notes.txt").read_text() == "mine"
+
+
+def test_a_failed_figure_write_leaves_the_old_png(tmp_path):
+    from envs.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    path = save_figure(fig, tmp_path / "plot.png", dpi=50)
+    before = path.read_bytes()
+    fig, ax = plt.subplots()
+    ax.text(0.5, 0.5, r"$\unknowncommand$")  # mathtext fails while the figure is drawn
+    with pytest.raises(ValueError):
+        save_figure(fig, path, dpi=50)
+    assert path.read_bytes() == before and before[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["plot.png"]
+    assert not plt.get_fignums()  # closed even when the write fails
