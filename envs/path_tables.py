@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -98,9 +98,13 @@ class PathTable:
     not jump (the path flips around its wrap, the length has a kink)."""
 
     def data(self) -> np.ndarray:
-        """The native muscle's layout: start, step, n, then n each of lengths, their slopes, moment
-        arms and their slopes: Catmull-Rom, one-sided at the two grid points around a jump, so that
-        a jump is interpolated within its own grid cell."""
+        """The native muscle's layout (read-only, built once per table): start, step, n, then n
+        each of lengths, their slopes, moment arms and their slopes: Catmull-Rom, one-sided at the
+        two grid points around a jump, so that a jump is interpolated within its own grid cell."""
+        return self._data
+
+    @cached_property
+    def _data(self) -> np.ndarray:
         r = np.asarray(self.moment_arm)
         dr = np.gradient(r, self.step)
         n = len(r)
@@ -110,7 +114,9 @@ class PathTable:
             if 1 <= k and k + 2 < n:
                 dr[k] = (r[k] - r[k - 1]) / self.step
                 dr[k + 1] = (r[k + 2] - r[k + 1]) / self.step
-        return np.concatenate([[self.start, self.step, n], self.length, self.slope, r, dr])
+        data = np.concatenate([[self.start, self.step, n], self.length, self.slope, r, dr])
+        data.flags.writeable = False
+        return data
 
     def evaluate(self, q) -> tuple[np.ndarray, np.ndarray]:
         """(length m, minus the moment arm m/rad) at coordinate values ``q``, as the native muscle
