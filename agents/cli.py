@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import sys
 
 COMMANDS = (
@@ -28,11 +29,17 @@ COMMANDS = (
 )
 
 
+def version() -> str:
+    """The installed distribution's version."""
+    return importlib.metadata.version("predkin")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="predkin",
         description="Predictive kinematics of the Arm28 ball toss: simulate, optimize, learn, compare.",
     )
+    parser.add_argument("--version", action="version", version=f"predkin {version()}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module_name in COMMANDS:
         importlib.import_module(module_name).register(subparsers)

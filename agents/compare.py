@@ -13,7 +13,7 @@ table's tosses hold in OpenSim too; ``--model-error 0`` judges them on the nomin
 
 Budgets (:data:`BUDGETS`): ``--quick`` (about 10 minutes on 2 cores) and the full one; the
 stochastic methods (CMA-ES, PSO, PPO, SAC) run ``--seeds`` seeds, the deterministic ones once.
-The references come from the cache (``--cache``, default ``runs/reference``) and are computed
+The references come from the cache (``--cache``, default ``envs.records.user_cache('reference')``) and are computed
 there if missing; a cached reference's ``wall_s`` is the time it took when it was computed.
 
 ``DIR`` gets one run folder per method and seed (``DIR/<method>/seed<k>/``: result.json,
@@ -38,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.train import missing_rl_packages, require_rl
 from envs.plotting import pyplot, save_figure
-from envs.records import atomic_write
+from envs.records import atomic_write, user_cache
 
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
 SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
@@ -183,7 +184,7 @@ class CompareOptions:
     methods: tuple = METHODS
     learned_runs: dict = field(default_factory=dict)
     """method -> finished ``predkin train`` folder to evaluate instead of training."""
-    cache: str | None = "runs/reference"
+    cache: str | None = field(default_factory=lambda: str(user_cache("reference")))
     resume: bool = False
     overwrite: bool = False
     """Replace a shooting method's run folder that holds a run of other options (else it is refused)."""
@@ -212,6 +213,9 @@ class CompareOptions:
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise ValueError(f"unknown or no methods {unknown}; choose from {', '.join(METHODS)}")
+        learned = [m for m in self.methods if m in LEARNED]
+        if learned:
+            require_rl(f"the learned methods ({', '.join(learned)})")
         if self.seeds is not None and (isinstance(self.seeds, bool) or int(self.seeds) != self.seeds
                                        or self.seeds < 1):
             raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
@@ -556,14 +560,17 @@ def register(subparsers):
     p.add_argument("--quick", action="store_true", help="the quick budgets (about 10 minutes on 2 cores)")
     p.add_argument("--seeds", type=int, default=None, help="seeds of the stochastic methods (default: the budget's)")
     p.add_argument("--model", choices=sorted(ENV_IDS), default="arm28", help="arm model (default arm28)")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--methods", default=None,
+                   help=f"comma-separated subset of {','.join(METHODS)} (default: all; without the rl extra, "
+                        "all but the learned ones)")
     p.add_argument("--ppo", default=None, help="a finished `predkin train --algo ppo` folder to evaluate, not train")
     p.add_argument("--sac", default=None, help="a finished `predkin train --algo sac` folder to evaluate, not train")
     p.add_argument("--model-error", type=float, default=PREDICTION_MODEL_ERROR, metavar="E",
                    help="judge every method on the model-error set (nominal, OpenSim's abrupt activation switch, "
                         "every muscle weaker and stronger by the fraction E), worst case (default "
                         f"{PREDICTION_MODEL_ERROR:g}: tosses that hold in OpenSim; 0: the nominal model alone)")
-    p.add_argument("--cache", default="runs/reference", help="reference cache folder (default runs/reference)")
+    p.add_argument("--cache", default=None,
+                   help="reference cache folder (default: $PREDKIN_CACHE/reference, else the user cache, ~/.cache/predkin/reference)")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out and continue the others")
     p.add_argument("--overwrite", action="store_true",
                    help="replace method run folders in --out that hold runs of other options (refused without it)")
@@ -584,13 +591,18 @@ def run(args) -> int:
     from envs.records import check_output_folder
 
     check_output_folder(args.out)
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if args.methods is None:
+        methods = METHODS if not missing_rl_packages() else REFERENCES + SHOOTING
+        if methods != METHODS:
+            print(f"[compare] {', '.join(LEARNED)} left out: the rl extra is not installed", flush=True)
+    else:
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     learned = {m: getattr(args, m) for m in LEARNED if getattr(args, m) is not None}
     from envs.task import TossTask
 
     options = CompareOptions(out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
                              task=TossTask(model=args.model, model_error=args.model_error),
-                             learned_runs=learned, cache=args.cache, resume=args.resume, overwrite=args.overwrite,
+                             learned_runs=learned, cache=args.cache or str(user_cache("reference")), resume=args.resume, overwrite=args.overwrite,
                              render=not args.no_render,
                              opensim=not args.no_opensim and _opensim_installed())
     summary = compare(options)

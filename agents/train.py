@@ -7,31 +7,15 @@ Hyperparameters come per algorithm and environment from ``agents/configs/<algo>.
 error). Timesteps are *decision* steps of the wrapper below, each of which holds its excitation for
 ``action_repeat`` 10-ms control intervals; ``n_rollouts`` of the result counts whole 2-s episodes.
 
-## Making the toss learnable without changing it
-- ``HoldAction`` holds each decision for k control intervals (k = 5: 50 ms, 40 decisions per
-  episode). The policy is still a 10-ms excitation series of the same task: evaluation replays
-  the 200 excitations it applied through the rollout engine.
-- Actions in [-1, 1] map to excitations piecewise linearly, -1 -> 0, 0 -> the static activations
-  that hold the start pose, 1 -> 1 (``action_centre: static``; 'mid' is (a + 1) / 2). The start
-  pose is a fine balance: 0.01 more excitation on every muscle throws the elbow into its stop.
-- The environment's dense reward (potential-based: the return of every trajectory equals the
-  sparse ``objective - penalty_weight * violation``) with gamma = 1, so the optimum is unchanged;
-  ``penalty_weight`` 50 rather than 10, so that violating is never worth its gain.
-- VecNormalize: observations normalised; rewards only scaled by a running return std (never
-  shifted). Its statistics are saved beside every model and loaded at evaluation with
-  ``training=False, norm_reward=False``.
-The deterministic score can drop sharply between evaluations, so the best evaluated snapshot
-(feasible first, then objective) is kept and is what the run reports.
-
-What was tried (PPO 64x64, seed 0, 4 envs, deterministic objective after 100k decision steps):
-hold 50 ms, centre 0.5, initial std 0.61, weight 10: 1.67 m/s, infeasible all along (elbow
-hyperextended into its stop from the first step); hold 100 ms: faster early (0.75 vs 0.38 at
-30k), same violation; centre static: the violation moved to the elbow's upper stop (0.09 rad)
-and stayed; sparse reward: no better (0.44; 1.69 best at 150k), though 1.5x cheaper per step;
-512 instead of 2048 decisions per update: 1.35; weight 50 or 200 with std 0.61: still
-infeasible; initial std 0.14 (``log_std_init: -2``): 2.32, faster, but pressed into the upper
-stop; std 0.14 with centre 0.5: 0.12, hyperextended. Std 0.14, centre static and weight 50
-together (the packaged config): feasible from 60k steps, 1.23 m/s at 100k, 3.05 at 150k.
+## The learnable setup
+``envs.wrappers.make_learnable``: each decision held for ``action_repeat`` control intervals,
+actions in [-1, 1] centred on the static activations, the environment's dense reward with
+gamma = 1. VecNormalize on top: observations normalised; rewards only scaled by a running return
+std (never shifted). Its statistics are saved beside every model and loaded at evaluation with
+``training=False, norm_reward=False``. The deterministic score can drop sharply between
+evaluations, so the best evaluated snapshot (feasible first, then objective) is kept and is what
+the run reports. Why the packaged config has its values: ``docs/decisions.md``, The learnable
+setup.
 
 ## Run folder (``optim.record``)
 ``config.json`` (task and options, before training), ``result.json`` (the best snapshot replayed
@@ -46,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
+import importlib.util
 import inspect
 import json
 import time
@@ -57,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.plotting import pyplot, save_figure
+from envs.wrappers import ACTION_CENTRES, make_learnable
 
 if typing.TYPE_CHECKING:
     from optim.record import RunResult
@@ -71,11 +57,29 @@ def check_algo(algo: str) -> str:
     return algo
 
 
+RL_PACKAGES = ("torch", "stable_baselines3", "tensorboard")
+"""What the learned controllers need: the ``rl`` extra (``pip install -e ".[rl]"``)."""
+
+
+def missing_rl_packages() -> list[str]:
+    """The packages of :data:`RL_PACKAGES` that are not installed."""
+    return [name for name in RL_PACKAGES if importlib.util.find_spec(name) is None]
+
+
+def require_rl(what: str) -> None:
+    """ValueError naming the missing packages and the extra, unless the ``rl`` extra is installed."""
+    missing = missing_rl_packages()
+    if missing:
+        raise ValueError(f"{what} needs the rl extra ({', '.join(missing)} not installed): "
+                         "pip install -e \".[rl]\"")
+
+
 def algorithm_class(algo: str):
     """The SB3 class of ``algo`` ('ppo' or 'sac')."""
+    check_algo(algo)
+    require_rl(f"the {algo} controller")
     import stable_baselines3
 
-    check_algo(algo)
     return getattr(stable_baselines3, algo.upper())
 
 
@@ -162,7 +166,6 @@ _YAML_TYPES = (bool, int, float, str, list, tuple, dict, type(None))
 ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "LeakyReLU"}
 RESERVED = {"policy", "env", "seed", "tensorboard_log", "verbose", "device", "policy_kwargs", "_init_setup_model"}
 NORMALIZE_KEYS = {"norm_obs", "norm_reward", "clip_obs", "clip_reward", "epsilon"}
-ACTION_CENTRES = ("static", "mid")
 
 
 def _check_type(where: str, key: str, value, annotation):
@@ -250,66 +253,13 @@ def load_config(algo: str, env_id: str, path: str | Path | None = None) -> RLCon
 
 
 # ------------------------------------------------------------------------------------------------
-# Environment: hold each decision for k control intervals, actions in [-1, 1]
+# Environment: the learnable setup of envs.wrappers, with SB3's episode statistics
 # ------------------------------------------------------------------------------------------------
-class HoldAction(gym.Wrapper):
-    """Holds each action for ``k`` control intervals; actions in [-1, 1] become excitations in [0, 1].
-
-    The map is linear on each side of 0: -1 -> 0, 0 -> ``centre``, 1 -> 1 (``centre`` 0.5 makes it
-    (a + 1) / 2; the static activations make a fresh policy hold the start pose). The wrapped env
-    still steps every ``control_dt``; rewards of the k steps are summed (gamma = 1 within a
-    decision). At the episode's end ``info['excitations']`` holds the (n_controls, n) excitations
-    applied, padded with the last one if a numerical failure ended it early (the engine fails the
-    same way when they are replayed).
-    """
-
-    def __init__(self, env: gym.Env, k: int, centre: str = "static"):
-        super().__init__(env)
-        task = env.unwrapped.task
-        self.n_controls = task.n_controls
-        if k < 1 or self.n_controls % k:
-            raise ValueError(f"action_repeat must divide the episode's {self.n_controls} control intervals, got {k}")
-        if centre not in ACTION_CENTRES:
-            raise ValueError(f"action centre must be one of {ACTION_CENTRES}, got {centre!r}")
-        self.k = k
-        self.centre = task.initial_activation.copy() if centre == "static" else np.full(task.n_muscles, 0.5)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(task.n_muscles,), dtype=np.float32)
-        self._applied: list[np.ndarray] = []
-
-    def excitation(self, action) -> np.ndarray:
-        a, c = np.clip(np.asarray(action, dtype=float), -1.0, 1.0), self.centre
-        return np.where(a >= 0.0, c + a * (1.0 - c), c * (1.0 + a))
-
-    def reset(self, **kwargs):
-        self._applied = []
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        excitation = self.excitation(action)
-        total = 0.0
-        for _ in range(self.k):
-            obs, reward, terminated, truncated, info = self.env.step(excitation)
-            self._applied.append(excitation)
-            total += reward
-            if terminated or truncated:
-                series = np.array(self._applied)
-                pad = np.repeat(series[-1:], self.n_controls - len(series), axis=0)
-                info = {**info, "excitations": np.vstack([series, pad])}
-                break
-        return obs, total, terminated, truncated, info
-
-
 def make_env(env_id: str, env_kwargs: dict, action_repeat: int, action_centre: str) -> gym.Env:
-    """One training or evaluation environment: the registered env, held actions, episode statistics."""
+    """One training or evaluation environment: ``envs.wrappers.make_learnable`` and SB3's episode statistics."""
     from stable_baselines3.common.monitor import Monitor
 
-    import envs  # noqa: F401  (registers the toss environments, also inside subprocesses)
-
-    try:
-        env = gym.make(env_id, **env_kwargs)
-    except TypeError as err:  # an env option of the wrong kind
-        raise ValueError(f"env_kwargs for {env_id}: {err}") from None
-    return Monitor(HoldAction(env, action_repeat, action_centre))
+    return Monitor(make_learnable(env_id, action_repeat, action_centre, **env_kwargs))
 
 
 def make_vec_env(env_id: str, config: RLConfig, n_envs: int):
@@ -577,6 +527,7 @@ def _load_checkpoint(checkpoint: Path, cls, venv, out: Path):
 
 def train(options: TrainOptions) -> "RunResult":
     """Train, keep the best evaluated snapshot, replay it through the engine; writes the run folder."""
+    require_rl("predkin train")
     import torch
     from stable_baselines3.common.utils import set_random_seed
 

@@ -1,7 +1,12 @@
 """Models, the toss task, the rollout engine and the Gymnasium environments of predkin.
 
-Importing this package registers ``Arm28Toss-v0`` and ``Arm26Toss-v0`` with Gymnasium. No
-``max_episode_steps`` is registered: the episode ends by itself at T with ``terminated=True``.
+Importing this package registers ``predkin/Arm28Toss-v0`` and ``predkin/Arm26Toss-v0`` with
+Gymnasium, and the same environments as ``Arm28Toss-v0`` and ``Arm26Toss-v0``. Gymnasium 1.x
+loads no plugins, so a process that has not imported ``envs`` names the module in the id:
+``gymnasium.make("envs:predkin/Arm28Toss-v0")`` (SB3's ``SubprocVecEnv`` workers too).
+``max_episode_steps`` is the default task's number of decisions (2 s at 10 ms); the episode ends
+by itself at T with ``terminated=True``, and a task with more decisions needs
+``gymnasium.make(..., max_episode_steps=N)`` (``envs.toss_env``, Registration).
 """
 import os
 
@@ -11,5 +16,10 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 from gymnasium.envs.registration import register  # noqa: E402
 
-register(id="Arm28Toss-v0", entry_point="envs.toss_env:ArmTossEnv", kwargs={"model": "arm28"})
-register(id="Arm26Toss-v0", entry_point="envs.toss_env:ArmTossEnv", kwargs={"model": "arm26"})
+EPISODE_STEPS = 200
+"""Decisions of the default toss (``TossTask``: 2 s at ``control_dt`` 10 ms)."""
+
+for _name, _model in (("Arm28Toss", "arm28"), ("Arm26Toss", "arm26")):
+    for _id in (f"predkin/{_name}-v0", f"{_name}-v0"):
+        register(id=_id, entry_point="envs.toss_env:ArmTossEnv", kwargs={"model": _model},
+                 max_episode_steps=EPISODE_STEPS)

@@ -46,6 +46,19 @@ def _plain(value):
     return value
 
 
+CACHE_VARIABLE = "PREDKIN_CACHE"
+"""An environment variable naming the folder for predkin's caches (a shared file system, say)."""
+
+
+def user_cache(kind: str) -> Path:
+    """The cache folder of ``kind`` (e.g. 'reference'): under ``$PREDKIN_CACHE`` when it is set,
+    else under the user's cache directory (``platformdirs``: ``~/.cache/predkin`` on Linux)."""
+    import platformdirs
+
+    root = os.environ.get(CACHE_VARIABLE) or platformdirs.user_cache_dir("predkin", appauthor=False)
+    return Path(root).expanduser() / kind
+
+
 def atomic_write(path, write: Callable[[Path], object]) -> Path:
     """``write(tmp)`` writes the file's content to ``tmp``, a unique sibling of ``path``, which is
     then renamed over ``path``; if ``write`` raises, ``path`` is untouched and ``tmp`` removed."""

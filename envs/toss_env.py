@@ -50,6 +50,13 @@ termination, and before the first ``reset()``, ``step()`` raises RuntimeError.
 ``TossTask`` instead of the individual task options), ``width`` and ``height`` of rendered frames
 (480, 480), ``model_error`` (0.0: ``TossTask.model_error``, see Model error).
 
+## Registration
+``predkin/Arm28Toss-v0`` and ``predkin/Arm26Toss-v0`` (also without the namespace), with
+``max_episode_steps`` 200: the default task's decisions, so that Gymnasium's ``TimeLimit`` also
+reports ``truncated=True`` on the step where the episode terminates at T. Gymnasium applies that
+limit outside the environment, where the environment cannot see it: with a ``control_dt`` below
+10 ms pass ``gymnasium.make(..., max_episode_steps=round(2 / control_dt))``.
+
 ## Version history
 v0: first version.
 """

@@ -11,7 +11,7 @@ collocation of MuJoCo's continuous dynamics and replay its excitations open loop
 otherwise (``multiple-shooting``, the default) the toss reference (``optim.reference``: multiple shooting on the
 simulator, so the result replays open loop): (a) free excitations, or (b) with ``--spline`` the
 spline's knots. The reference comes from (and goes to) the cache under ``--cache`` (default
-``runs/reference``); ``--recompute`` solves again. ``DIR`` gets the RunResult record plus the
+``envs.records.user_cache('reference')``); ``--recompute`` solves again. ``DIR`` gets the RunResult record plus the
 fields above, the trajectory (CSV, .mot, .sto) and plots of joint angles, excitations and
 activations.
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from envs.mjcf import MUSCLE_MODELS
 from envs.plotting import pyplot, save_figure
+from envs.records import user_cache
 
 SCHEME_CHOICES = ("report", "trapezoid", "hermite-simpson", "multiple-shooting")
 FEASIBLE_VIOLATION = 1e-6
@@ -162,7 +163,8 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path, Callable[[dict],
         settings.validate()
         # the config write_reference_run writes too, so that the folder's digest stays the run's
         start(run_config("multiple-shooting/" + ("spline" if settings.spline else "free"), compiled, asdict(settings)))
-        ref = reference(task, settings, args.cache, recompute=args.recompute, compiled=compiled)
+        ref = reference(task, settings, args.cache or user_cache("reference"), recompute=args.recompute,
+                        compiled=compiled)
         result, extra = ref.result, ref.result.extra
         write_reference_run(out, ref)
         spread = extra["spread"]
@@ -253,8 +255,9 @@ def register(subparsers) -> None:
                         help="arm: a robust reference, the worst case over the model-error set (nominal, "
                              "OpenSim's abrupt activation switch, every muscle weaker and stronger by the "
                              "fraction E); multiple-shooting only (default 0: the nominal model)")
-    parser.add_argument("--cache", type=Path, default=Path("runs") / "reference",
-                        help="arm: reference cache folder (default runs/reference)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="arm: reference cache folder (default: $PREDKIN_CACHE/reference, else the user "
+                             "cache, ~/.cache/predkin/reference)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--overwrite", action="store_true", help="replace a run of another config in --out")
     parser.set_defaults(func=run)

@@ -56,7 +56,7 @@ import numpy as np
 from envs.mjcf import LOAD_KINDS, MUSCLE_MODELS, HandLoad
 from envs.models import MODELS
 from envs.plotting import pyplot, save_figure
-from envs.records import atomic_write
+from envs.records import atomic_write, user_cache
 
 EARTH = 9.80665
 DEFAULT_GRAVITIES = "9.81,3.71,1.62,0"
@@ -204,7 +204,7 @@ class SweepSettings:
     """``optim.reference.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
     cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
     seed: int = 0
-    cache_dir: Path | None = Path("runs") / "reference"
+    cache_dir: Path | None = field(default_factory=lambda: user_cache("reference"))
     workers: int | None = None
     """Parallel reference guesses (None: one per core, up to the guesses)."""
 
@@ -512,8 +512,8 @@ def register(subparsers) -> None:
     p.add_argument("--cmaes-rollouts", type=int, default=None,
                    help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
-    p.add_argument("--cache", type=Path, default=Path("runs") / "reference",
-                   help="reference cache folder (default runs/reference)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="reference cache folder (default: $PREDKIN_CACHE/reference, else the user cache, ~/.cache/predkin/reference)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace a sweep of other settings in --out")
     p.set_defaults(func=run)
@@ -532,6 +532,7 @@ def run(args: argparse.Namespace) -> int:
     settings = SweepSettings(model=args.model, duration=args.duration, muscle=args.muscle,
                              model_error=args.model_error,
                              reference=replace(reference, seed=args.seed),
-                             cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache)
+                             cmaes_rollouts=budget, seed=args.seed,
+                             cache_dir=args.cache or user_cache("reference"))
     rows = sweep(condition_list, out, settings, overwrite=args.overwrite)
     return 0 if all(row["feasible"] for row in rows) else 1

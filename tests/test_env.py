@@ -67,7 +67,10 @@ def test_episode_terminates_at_T_with_the_documented_reward(env):
     task = env.unwrapped.task
     actions = np.random.default_rng(1).uniform(0, 1, (task.n_controls, task.n_muscles))
     _, _, rewards, terminated, truncated, info = _episode(env, actions)
-    assert terminated and not truncated
+    assert terminated and truncated  # gymnasium.make's TimeLimit (200 steps) marks the same last step
+    raw = ArmTossEnv()
+    assert _episode(raw, actions)[3:5] == (True, False)  # the environment itself: a terminal state
+    raw.close()
     assert np.all(rewards[:-1] == 0.0)
     expected = info["objective_mps"] - env.unwrapped.penalty_weight * info["violation"]
     assert rewards[-1] == pytest.approx(expected)

@@ -8,7 +8,8 @@ import pytest
 import yaml
 
 from agents import evaluate as ev
-from agents.train import HoldAction, TrainOptions, load_config, read_curve, train
+from agents.train import TrainOptions, load_config, read_curve, train
+from envs.wrappers import HoldAction
 from envs.records import run_status
 
 ENV = "Arm28Toss-v0"
@@ -194,6 +195,27 @@ def test_hold_action_wrapper_records_the_excitations():
     np.testing.assert_allclose(static.excitation(np.full(8, 0.5)), rest + 0.5 * (1 - rest))
     with pytest.raises(ValueError, match="must divide"):
         HoldAction(gym.make(ENV), 7)
+
+
+def test_make_learnable_rebuilds_the_env_ppo_trains_on():
+    """README, The environment: another RL library gets exactly the env of the packaged config."""
+    from agents.train import make_env
+    from envs.wrappers import make_learnable
+
+    config = load_config("ppo", ENV)
+    ours = make_env(ENV, config.env_kwargs, config.action_repeat, config.action_centre)
+    theirs = make_learnable("predkin/Arm28Toss-v0", config.action_repeat, config.action_centre, **config.env_kwargs)
+    actions = np.random.default_rng(3).uniform(-1, 1, (40, 8)).astype(np.float32)
+    for env in (ours, theirs):
+        env.reset(seed=0)
+    for a in actions:
+        step_ours, step_theirs = ours.step(a), theirs.step(a)
+        np.testing.assert_array_equal(step_ours[0], step_theirs[0])
+        assert step_ours[1:4] == step_theirs[1:4]
+    assert step_ours[2] and step_ours[1] != 0.0  # the dense reward paid something on the way
+    np.testing.assert_array_equal(step_ours[4]["excitations"], step_theirs[4]["excitations"])
+    with pytest.raises(ValueError, match="env_kwargs for predkin/Arm28Toss-v0"):
+        make_learnable(penalty_weight="heavy")
 
 
 def test_controller_registry_takes_new_kinds(tmp_path, arm28):

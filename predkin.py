@@ -1,0 +1,7 @@
+"""``python -m predkin``: the ``predkin`` command (``agents.cli``)."""
+import sys
+
+from agents.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""How predkin meets its ecosystem: Gymnasium ids in any process, the command's version and
+``python -m predkin``, and a core that runs without the ``rl`` extra."""
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+from envs.task import TossTask
+
+WITHOUT_RL = """
+import sys
+
+class Hidden:  # every finder, blind to the rl extra's packages: as if they were not installed
+    def __init__(self, finder):
+        self.finder = finder
+
+    def __getattr__(self, name):  # find_distributions and the rest, unchanged
+        return getattr(self.finder, name)
+
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in ("torch", "stable_baselines3", "tensorboard"):
+            return None
+        return self.finder.find_spec(name, path, target)
+
+sys.meta_path[:] = [Hidden(f) for f in sys.meta_path]
+from agents.cli import main
+code = main(sys.argv[1:])
+assert "torch" not in sys.modules
+sys.exit(code)
+"""
+
+
+def _python(*args, cwd=None):
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+@pytest.mark.parametrize("env_id", ["predkin/Arm28Toss-v0", "predkin/Arm26Toss-v0", "Arm28Toss-v0", "Arm26Toss-v0"])
+def test_the_registered_time_limit_is_the_default_tosses_decisions(env_id):
+    env = gym.make(env_id)
+    assert env.spec.max_episode_steps == envs.EPISODE_STEPS == TossTask().compile().n_controls
+    assert env.unwrapped.dt == TossTask().control_dt
+    env.close()
+
+
+def test_a_fresh_process_makes_the_env_by_its_module_qualified_id(tmp_path):
+    code = ("import sys, gymnasium as gym\n"
+            "env = gym.make('envs:predkin/Arm28Toss-v0')\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "assert 'envs' in sys.modules and obs.shape == env.observation_space.shape\n"
+            "print(env.spec.id)\n")
+    done = _python("-c", code, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "predkin/Arm28Toss-v0"
+
+
+def test_sb3_subprocess_workers_find_the_env_without_an_import():
+    """Spawned workers start from a fresh interpreter: only the module in the id registers it."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    venv = make_vec_env("envs:predkin/Arm28Toss-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv,
+                        vec_env_kwargs={"start_method": "spawn"})
+    try:
+        obs = venv.reset()
+        assert obs.shape == (2, *venv.observation_space.shape) and np.all(np.isfinite(obs))
+        for _ in range(envs.EPISODE_STEPS):
+            obs, reward, done, info = venv.step(np.full((2, 8), 0.05))
+        assert done.all() and all(not i["TimeLimit.truncated"] for i in info)  # terminated at T, not cut
+        assert all(np.isfinite(i["objective_mps"]) for i in info)
+    finally:
+        venv.close()
+
+
+def test_version_and_python_m_predkin(tmp_path):
+    from agents.cli import version
+
+    for command in (["-m", "predkin", "--version"], ["-m", "agents.cli", "--version"]):
+        done = _python(*command, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == f"predkin {version()}"
+    assert version().count(".") >= 2
+
+
+def test_the_core_runs_without_the_rl_extra(tmp_path):
+    out = tmp_path / "cmaes"
+    done = _python("-c", WITHOUT_RL, "optimize", "--method", "cmaes", "--max-rollouts", "16", "--popsize", "8",
+                   "--out", str(out), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert (out / "result.json").is_file()
+    done = _python("-c", WITHOUT_RL, "train", "--algo", "ppo", "--out", str(tmp_path / "ppo"), cwd=tmp_path)
+    assert done.returncode == 2
+    assert "predkin train needs the rl extra (torch, stable_baselines3, tensorboard not installed)" in done.stderr
+    assert not (tmp_path / "ppo").exists()
+
+
+def test_compare_leaves_out_the_learned_methods_only_when_the_rl_extra_is_missing(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    import agents.compare as compare
+
+    table = tmp_path / "table.md"
+    table.write_text("| method |\n")
+    seen = []
+    monkeypatch.setattr(compare, "compare", lambda options: seen.append(options.methods)
+                        or {"files": {"table_md": str(table)}})
+    parser = argparse.ArgumentParser()
+    compare.register(parser.add_subparsers())
+    args = parser.parse_args(["compare", "--quick", "--out", str(tmp_path / "run")])
+    for missing, methods in (([], compare.METHODS), (["torch"], compare.REFERENCES + compare.SHOOTING)):
+        monkeypatch.setattr(compare, "missing_rl_packages", lambda missing=missing: missing)
+        assert compare.run(args) == 0
+        assert seen[-1] == methods
+        assert ("ppo, sac left out: the rl extra is not installed" in capsys.readouterr().out) == bool(missing)
+    monkeypatch.setattr("agents.train.missing_rl_packages", lambda: ["torch"])
+    with pytest.raises(ValueError, match="the learned methods \\(ppo\\) needs the rl extra"):
+        compare.CompareOptions(out=tmp_path / "x", methods=("cmaes", "ppo"))
+
+
+def test_caches_go_to_predkin_cache_or_the_user_cache_directory(monkeypatch, tmp_path):
+    import platformdirs
+
+    from envs.records import CACHE_VARIABLE, user_cache
+
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "shared"))
+    assert user_cache("reference") == tmp_path / "shared" / "reference"
+    monkeypatch.delenv(CACHE_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert user_cache("reference") == Path(platformdirs.user_cache_dir("predkin")) / "reference"
+    assert user_cache("reference") == tmp_path / "xdg" / "predkin" / "reference"  # Linux
+
+
+def test_the_commands_default_to_the_user_cache(tmp_path):
+    import argparse
+
+    import agents.compare
+    import optim.collocate_cli
+    import optim.sweep
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    for module in (agents.compare, optim.collocate_cli, optim.sweep):
+        module.register(sub)
+    for command in (["compare"], ["collocate", "arm28"], ["sweep"]):
+        assert parser.parse_args([*command, "--out", "x"]).cache is None  # resolved to user_cache at run
+    assert Path(agents.compare.CompareOptions(out=tmp_path).cache) == user_cache_reference()
+    assert optim.sweep.SweepSettings().cache_dir == user_cache_reference()
+
+
+def user_cache_reference():
+    from envs.records import user_cache
+
+    return user_cache("reference")
