@@ -13,7 +13,7 @@ import sys
 
 COMMANDS = (
     "envs.simulate_cli",
-    "envs.bench",
+    "agents.bench_cli",
     "optim.collocate_cli",
     "optim.static_study",
     "agents.train",

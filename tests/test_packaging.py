@@ -154,3 +154,30 @@ def user_cache_reference():
     from envs.records import user_cache
 
     return user_cache("reference")
+
+
+def _project_imports(package: str) -> dict[str, set[str]]:
+    """Module -> the top-level project packages it imports anywhere (top level or in functions)."""
+    import ast
+
+    root = Path(__file__).resolve().parent.parent
+    found = {}
+    for path in sorted((root / package).rglob("*.py")):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {alias.name.split(".")[0] for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+        found[str(path.relative_to(root))] = names & {"envs", "optim", "agents"}
+    return found
+
+
+def test_the_layers_import_only_downward():
+    """optim imports envs only; envs imports nothing from agents, and from optim only the static
+    optimization of its start pose; agents may import both."""
+    upward = {module: names - {"envs", "optim"} for module, names in _project_imports("optim").items()
+              if names - {"envs", "optim"}}
+    assert upward == {}
+    envs = {module: names - {"envs"} for module, names in _project_imports("envs").items() if names - {"envs"}}
+    assert envs == {"envs/task.py": {"optim"}}
