@@ -30,11 +30,12 @@ def register(subparsers):
     p.add_argument("--duration", type=float, default=None, help="toss length in s (default: the task's 2 s)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--out", default="runs/attribute_forces", help="output folder (default runs/attribute_forces)")
+    p.add_argument("--overwrite", action="store_true", help="replace a study of other options in --out")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder
+    from envs.records import check_output_folder, study_folder
 
     check_output_folder(args.out)
     try:
@@ -43,14 +44,15 @@ def run(args) -> int:
         raise ValueError("attribute-forces needs the optional opensim package (pip install predkin[opensim])") from None
     from envs.force_attribution import attribute_forces, markdown_table
 
-    summary = attribute_forces(args.model, args.out, cases=args.cases, tendon_strain=args.tendon_strain,
-                               forward_strain=args.forward_strain, forward=not args.no_forward, n_grid=args.grid,
-                               path_grid=args.path_grid, duration=args.duration, plots=not args.no_plots)
-    print(markdown_table(summary))
-    for r in summary["wrap_releases"]:
-        where = (f"{r['at_deg']:.2f} to {r['until_deg']:.2f} deg" if r["until_deg"] is not None
-                 else f"{r['at_deg']:.2f} deg")
-        print(f"{r['muscle']} path jumps at {r['coordinate']} = {where} ({r['length_before_m']:.3f} -> "
-              f"{r['length_after_m']:.3f} m); states {r['beyond']} flagged")
-    print(f"wrote {args.out}/summary.json, attribution.csv and plots")
+    with study_folder(args):
+        summary = attribute_forces(args.model, args.out, cases=args.cases, tendon_strain=args.tendon_strain,
+                                   forward_strain=args.forward_strain, forward=not args.no_forward, n_grid=args.grid,
+                                   path_grid=args.path_grid, duration=args.duration, plots=not args.no_plots)
+        print(markdown_table(summary))
+        for r in summary["wrap_releases"]:
+            where = (f"{r['at_deg']:.2f} to {r['until_deg']:.2f} deg" if r["until_deg"] is not None
+                     else f"{r['at_deg']:.2f} deg")
+            print(f"{r['muscle']} path jumps at {r['coordinate']} = {where} ({r['length_before_m']:.3f} -> "
+                  f"{r['length_after_m']:.3f} m); states {r['beyond']} flagged")
+        print(f"wrote {args.out}/summary.json, attribution.csv and plots")
     return 0

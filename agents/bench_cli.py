@@ -48,6 +48,7 @@ def register(subparsers):
     p.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="rl: algorithm (default ppo)")
     p.add_argument("--timesteps", type=int, default=None, help="rl: training steps (default: the config's)")
     p.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
+    p.add_argument("--overwrite", action="store_true", help="replace a study of other options in --out")
     p.set_defaults(func=run)
 
 
@@ -56,43 +57,48 @@ def _spline_reference(args, model: str) -> float:
     if args.reference is not None:
         return args.reference
     from envs.task import TossTask
+    from envs.records import user_cache
     from optim.reference import ReferenceSettings, reference
 
-    return reference(TossTask(model=model), ReferenceSettings(spline=True)).result.objective_mps
+    return reference(TossTask(model=model), ReferenceSettings(spline=True),
+                     user_cache("reference")).result.objective_mps
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder, write_json
+    from envs.records import check_output_folder, study_folder, write_json
 
     check_output_folder(args.out)
-
-    if args.suite == "engine":
-        result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
-    elif args.suite == "collocation":
-        from optim.pendulum import bench_pendulum
-
-        result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
-        if not args.no_reference:
-            from optim.reference import bench_reference
-
-            result["reference"] = bench_reference(args.model)
-    elif args.suite == "shooting":
-        from optim.bench_shooting import DEFAULT_METHODS, bench_shooting
-
+    try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
-        reference_mps = _spline_reference(args, "arm28")
-        result = bench_shooting(DEFAULT_METHODS, args.max_rollouts, seeds, reference_mps, out=args.out)
-    else:
-        from agents.bench_rl import bench_rl
+    except ValueError:
+        raise ValueError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    with study_folder(args):
+        if args.suite == "engine":
+            result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+        elif args.suite == "collocation":
+            from optim.pendulum import bench_pendulum
 
-        result = bench_rl(args.algo, args.timesteps, out=args.out, reference=_spline_reference(args, "arm28"),
-                          progress_bar=True)
-    path = write_json(f"{args.out}/bench.json", result)
-    width = max(len(k) for k in result)
-    for key, value in result.items():
-        shown = f"{value:.4g}" if isinstance(value, float) else value
-        if isinstance(value, list):
-            shown = f"{len(value)} entries (see bench.json)"
-        print(f"{key:<{width}}  {shown}")
-    print(f"wrote {path}")
+            result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
+            if not args.no_reference:
+                from optim.reference import bench_reference
+
+                result["reference"] = bench_reference(args.model)
+        elif args.suite == "shooting":
+            from optim.bench_shooting import DEFAULT_METHODS, bench_shooting
+
+            reference_mps = _spline_reference(args, "arm28")
+            result = bench_shooting(DEFAULT_METHODS, args.max_rollouts, seeds, reference_mps, out=args.out)
+        else:
+            from agents.bench_rl import bench_rl
+
+            result = bench_rl(args.algo, args.timesteps, out=args.out, reference=_spline_reference(args, "arm28"),
+                              progress_bar=True)
+        path = write_json(f"{args.out}/bench.json", result)
+        width = max(len(k) for k in result)
+        for key, value in result.items():
+            shown = f"{value:.4g}" if isinstance(value, float) else value
+            if isinstance(value, list):
+                shown = f"{len(value)} entries (see bench.json)"
+            print(f"{key:<{width}}  {shown}")
+        print(f"wrote {path}")
     return 0

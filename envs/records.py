@@ -231,6 +231,24 @@ def running(out, digest: str):
     finish_run(out, digest)
 
 
+STUDY_FIELDS_LEFT_OUT = ("func", "out", "overwrite", "command")
+"""What of a study command's parsed options is not its identity."""
+
+
+@contextmanager
+def study_folder(args):
+    """A study command's ``--out`` (``args.out``) as a run folder of its options: refused when it
+    holds another study unless ``args.overwrite``; emptied first, so that no file of an earlier
+    study stays beside the new ones; ``running`` until the block ends, then ``complete`` or
+    ``interrupted``. Yields the folder."""
+    options = {k: str(v) if isinstance(v, Path) else v for k, v in sorted(vars(args).items())
+               if k not in STUDY_FIELDS_LEFT_OUT}
+    config = {"command": getattr(args, "command", None), "options": options, "machine": machine_info()}
+    digest = start_run(args.out, config, getattr(args, "overwrite", False))
+    with running(args.out, digest):
+        yield Path(args.out)
+
+
 def require_complete(folder) -> None:
     """ValueError unless the run in ``folder`` completed; a folder without status.json (assembled
     by hand, not by a predkin command) is taken as it is."""

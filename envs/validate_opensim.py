@@ -399,6 +399,7 @@ def register(subparsers):
     p.add_argument("--grid", type=int, default=25, help="values per coordinate in the static path check (default 25)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--out", default="runs/validate_opensim", help="output folder (default runs/validate_opensim)")
+    p.add_argument("--overwrite", action="store_true", help="replace a study of other options in --out")
     p.set_defaults(func=run)
 
 
@@ -421,14 +422,14 @@ def _summary_rows(results: list[CaseResult]) -> list[dict]:
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder
+    from envs.records import check_output_folder, study_folder
 
-    out = check_output_folder(args.out)
+    check_output_folder(args.out)
     try:
         import opensim
     except ImportError:
         raise ValueError("validate-opensim needs the optional opensim package (pip install predkin[opensim])") from None
-    from envs.records import machine_info, write_json
+    from envs.records import atomic_write, machine_info, write_json
     from envs.rollout import RolloutEngine
     from envs.task import TossTask
 
@@ -436,43 +437,48 @@ def run(args) -> int:
     if args.grid < 2:
         raise ValueError("--grid must be >= 2")
 
-    models = sorted(MODELS) if args.model == "all" else [args.model]
-    results, static = [], {}
-    for name in models:
-        task = TossTask(model=name, muscle=args.muscle, **start_options(args)).compile()
-        engine = RolloutEngine(task, nthread=1)
-        static[name] = {"paths": path_check(task, args.grid), "static_pose": force_length_check(task)}
-        for case in cases:
-            result, mj, os_run = compare_case(task, engine, case, tendon_strain=args.tendon_strain,
-                                              accuracy=args.accuracy)
-            results.append(result)
-            if not args.no_plots:
-                plot_case(task, case.name, mj, os_run, out)
-            worst = ", ".join(f"{c} {v:.2f}" for c, v in result.rms_deg.items())
-            forces = "" if result.force_rms_pct is None else (
-                f"; force error max {max(result.force_rms_pct.values()):.2f} %, torque "
-                + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct.values()) + " %")
-            if result.glitch_crossings:
-                forces += (f" (OpenSim's path glitches crossed: "
-                           + ", ".join(f"{m} at {', '.join(f'{t:.3f}' for t in ts)} s"
-                                       for m, ts in result.glitch_crossings.items())
-                           + f"; off them force {max(result.force_rms_pct_off_glitches.values()):.2f} %, torque "
-                           + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct_off_glitches.values()) + " %)")
-            print(f"{name:6s} {case.name:12s} RMS joint-angle error (deg): {worst}{forces}; "
-                  f"OpenSim {result.opensim_wall_s:.2f} s, MuJoCo {1e3 * result.mujoco_wall_s:.1f} ms")
-        engine.close()
-    rows = _summary_rows(results)
-    with open(out / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
-    write_json(out / "summary.json", {
-        "goal_rms_deg": GOAL_RMS_DEG, "all_within_goal": all(r.within_goal for r in results),
-        "settings": {"opensim_accuracy": args.accuracy, "opensim_integrator": "RungeKuttaMerson",
-                     "tendon_strain": args.tendon_strain, "muscle": args.muscle,
-                     "mujoco": "the task's defaults (Euler, 1 ms, 10-ms hold)"},
-        "cases": [asdict(r) | {"within_goal": r.within_goal} for r in results],
-        "static": static, "versions": machine_info() | {"opensim": opensim.__version__},
-    })
-    print(f"wrote {out / 'summary.csv'} and {out / 'summary.json'}")
+    with study_folder(args) as out:
+        models = sorted(MODELS) if args.model == "all" else [args.model]
+        results, static = [], {}
+        for name in models:
+            task = TossTask(model=name, muscle=args.muscle, **start_options(args)).compile()
+            engine = RolloutEngine(task, nthread=1)
+            static[name] = {"paths": path_check(task, args.grid), "static_pose": force_length_check(task)}
+            for case in cases:
+                result, mj, os_run = compare_case(task, engine, case, tendon_strain=args.tendon_strain,
+                                                  accuracy=args.accuracy)
+                results.append(result)
+                if not args.no_plots:
+                    plot_case(task, case.name, mj, os_run, out)
+                worst = ", ".join(f"{c} {v:.2f}" for c, v in result.rms_deg.items())
+                forces = "" if result.force_rms_pct is None else (
+                    f"; force error max {max(result.force_rms_pct.values()):.2f} %, torque "
+                    + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct.values()) + " %")
+                if result.glitch_crossings:
+                    forces += (f" (OpenSim's path glitches crossed: "
+                               + ", ".join(f"{m} at {', '.join(f'{t:.3f}' for t in ts)} s"
+                                           for m, ts in result.glitch_crossings.items())
+                               + f"; off them force {max(result.force_rms_pct_off_glitches.values()):.2f} %, torque "
+                               + ", ".join(f"{v:.2f}" for v in result.torque_rms_pct_off_glitches.values()) + " %)")
+                print(f"{name:6s} {case.name:12s} RMS joint-angle error (deg): {worst}{forces}; "
+                      f"OpenSim {result.opensim_wall_s:.2f} s, MuJoCo {1e3 * result.mujoco_wall_s:.1f} ms")
+            engine.close()
+        rows = _summary_rows(results)
+
+        def write_csv(tmp):
+            with open(tmp, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+                writer.writeheader()
+                writer.writerows(rows)
+
+        atomic_write(out / "summary.csv", write_csv)
+        write_json(out / "summary.json", {
+            "goal_rms_deg": GOAL_RMS_DEG, "all_within_goal": all(r.within_goal for r in results),
+            "settings": {"opensim_accuracy": args.accuracy, "opensim_integrator": "RungeKuttaMerson",
+                         "tendon_strain": args.tendon_strain, "muscle": args.muscle,
+                         "mujoco": "the task's defaults (Euler, 1 ms, 10-ms hold)"},
+            "cases": [asdict(r) | {"within_goal": r.within_goal} for r in results],
+            "static": static, "versions": machine_info() | {"opensim": opensim.__version__},
+        })
+        print(f"wrote {out / 'summary.csv'} and {out / 'summary.json'}")
     return 0

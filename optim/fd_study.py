@@ -162,11 +162,12 @@ def register(subparsers):
     p.add_argument("--timesteps", default=",".join(f"{t:g}" for t in TIMESTEPS),
                    help="comma-separated, s (default 0.001,0.0005)")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace a study of other options in --out")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder
+    from envs.records import check_output_folder, study_folder
 
     check_output_folder(args.out)
     params = None
@@ -179,6 +180,7 @@ def run(args) -> int:
             raise ValueError(f"{path} has no 'params'")
     timesteps = tuple(float(t) for t in args.timesteps.split(","))
     integrators = tuple(s.strip() for s in args.integrators.split(","))
-    fd_study(args.out, params, args.muscle, args.knot, args.span, args.points, integrators, timesteps, args.model)
-    print(f"wrote {args.out}/fd_study.csv, fd_summary.json, fig10_sweep.png, fig11_zoom.png, fd_error.png")
+    with study_folder(args):
+        fd_study(args.out, params, args.muscle, args.knot, args.span, args.points, integrators, timesteps, args.model)
+        print(f"wrote {args.out}/fd_study.csv, fd_summary.json, fig10_sweep.png, fig11_zoom.png, fd_error.png")
     return 0

@@ -340,30 +340,31 @@ def print_summary(model: StaticModel, cases: list[Case], columns: list[Table1Col
 
 def run(args: argparse.Namespace) -> int:
     """The study for ``args`` (see :func:`register`); writes into ``args.out``."""
-    from envs.records import check_output_folder
+    from envs.records import check_output_folder, study_folder
 
-    out = check_output_folder(args.out)
+    check_output_folder(args.out)
     if args.trials < 0:
         raise ValueError(f"--trials must be >= 0, got {args.trials}")
-    start = time.perf_counter()
-    entry = MODELS[args.model]
-    model = entry.build()
+    with study_folder(args) as out:
+        start = time.perf_counter()
+        entry = MODELS[args.model]
+        model = entry.build()
 
-    study = run_cases(model, args.criterion, args.p)
-    write_cases(out, model, study.cases)
-    if args.trials:
-        global_check(model, study.cases, args.trials, np.random.default_rng(args.seed))
-        write_global_check(out, study.cases, args.trials)
-    columns = table1(model, entry.split_muscle) if entry.split_muscle else []
-    if columns:
-        write_table1(out, columns, entry.split_muscle)
-    plots = plot_cases(out, model, study)
-    index = [f"# static-opt {model.name}", "", f"criteria: {', '.join(args.criterion)}; "
-             f"p: {', '.join(f'{p:.4g}' for p in args.p)}; trials: {args.trials}; seed: {args.seed}", ""]
-    index += [f"- {name}" + (f" (report {FIGURES[name]})" if name in FIGURES else "") for name in plots]
-    (out / "index.md").write_text("\n".join(index) + "\n")
-    print_summary(model, study.cases, columns)
-    print(f"wrote {out} in {time.perf_counter() - start:.1f} s")
+        study = run_cases(model, args.criterion, args.p)
+        write_cases(out, model, study.cases)
+        if args.trials:
+            global_check(model, study.cases, args.trials, np.random.default_rng(args.seed))
+            write_global_check(out, study.cases, args.trials)
+        columns = table1(model, entry.split_muscle) if entry.split_muscle else []
+        if columns:
+            write_table1(out, columns, entry.split_muscle)
+        plots = plot_cases(out, model, study)
+        index = [f"# static-opt {model.name}", "", f"criteria: {', '.join(args.criterion)}; "
+                 f"p: {', '.join(f'{p:.4g}' for p in args.p)}; trials: {args.trials}; seed: {args.seed}", ""]
+        index += [f"- {name}" + (f" (report {FIGURES[name]})" if name in FIGURES else "") for name in plots]
+        (out / "index.md").write_text("\n".join(index) + "\n")
+        print_summary(model, study.cases, columns)
+        print(f"wrote {out} in {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -381,4 +382,5 @@ def register(subparsers) -> None:
                         help="random initial guesses per converged case; 0 skips the global check (default: 100)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial guesses (default: 0)")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace a study of other options in --out")
     parser.set_defaults(func=run)

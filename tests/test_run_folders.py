@@ -263,3 +263,21 @@ def test_a_failed_figure_write_leaves_the_old_png(tmp_path):
     assert path.read_bytes() == before and before[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["plot.png"]
     assert not plt.get_fignums()  # closed even when the write fails
+
+
+def test_a_study_folder_holds_one_study(tmp_path, capsys):
+    """static-opt, like every study command: another study's folder is refused, --overwrite
+    replaces it whole, so no file of the first (its global check) stays beside the second."""
+    out = tmp_path / "study"
+    first = ["static-opt", "--criterion", "activation", "--p", "2", "--out", str(out)]
+    assert predkin([*first, "--trials", "2"]) == 0
+    checks = sorted(p.name for p in out.iterdir() if p.name.startswith("global_check"))
+    assert checks and json.loads((out / "status.json").read_text())["status"] == "complete"
+    capsys.readouterr()
+    assert predkin([*first, "--trials", "0"]) == 2
+    assert "holds another run" in capsys.readouterr().err and sorted(
+        p.name for p in out.iterdir() if p.name.startswith("global_check")) == checks
+    assert predkin([*first, "--trials", "0", "--overwrite"]) == 0
+    assert not [p for p in out.iterdir() if p.name.startswith("global_check")]
+    config = json.loads((out / "config.json").read_text())
+    assert config["command"] == "static-opt" and config["options"]["trials"] == 0
