@@ -341,12 +341,10 @@ def opensim_rollouts(task: "CompiledTask", excitation, *, accuracy: float = 1e-6
 
 def write_osim(task: "CompiledTask", path) -> "Path":
     """The task's OpenSim model (the definition with the task's gravity and its joint stops as
-    CoordinateLimitForces) written as an .osim file, to open predkin's .mot and .sto files against."""
-    from pathlib import Path
+    CoordinateLimitForces) written as an .osim file (to a temporary file renamed over ``path``), to
+    open predkin's .mot and .sto files against."""
+    from envs.records import atomic_write
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     model = build_opensim_model(task.definition, stops=task_stops(task), gravity=task.task.gravity)
     model.initSystem()
-    model.printToXML(str(path))
-    return path
+    return atomic_write(path, lambda tmp: model.printToXML(str(tmp)))
