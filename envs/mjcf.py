@@ -142,7 +142,7 @@ def _stop_solref(model: mujoco.MjModel, dof: int, stop: JointStop, impedance: fl
     return -stiffness, -damping
 
 
-STOP_IMPEDANCE = 0.5  # solimp d: 0.1 to 0.3 blew up at a 1-ms step in a probe, 0.5 is stable
+STOP_IMPEDANCE = 0.5  # solimp d: 0.1 to 0.3 are unstable at the 1-ms step, 0.5 is stable
 
 
 def _wrap_geometry(wrap: WrapObject) -> tuple[str, np.ndarray, float, np.ndarray | None, np.ndarray]:

@@ -273,7 +273,7 @@ def _muscles_arm26(root: str, bra_fmax: float, min_control: float) -> tuple[Musc
 # (differential evolution, then Nelder-Mead) to OpenSim 4.6's DeltAnt and DeltPost path lengths of
 # Arm28_Optimize over the shoulder range at elbow 20 deg. They sit at the humeral head, not where
 # the ellipsoids are: a cylinder there reproduces the path; one in the ellipsoid's place does not
-# (40 to 48 mm errors in a probe). Tilted cylinders fitted to the moment arms too (envs.wrap_fit)
+# (40 to 48 mm errors). Tilted cylinders fitted to the moment arms too (envs.wrap_fit)
 # halve the moment-arm error but roughen the rigid model's transition derivatives: not shipped
 # (docs/decisions.md, "Wrap stand-ins").
 

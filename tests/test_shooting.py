@@ -202,7 +202,7 @@ def test_diverged_rollout_is_reported_not_cached_as_numbers(short_task, monkeypa
 
 
 # SLSQP's first steps leave the feasible set; how soon it returns depends on the machine's floating
-# point (its path is chaotic): on one machine by 300 rollouts, on another (AMD EPYC) at 371.
+# point (its path is chaotic): between 300 and 371 rollouts on the machines measured.
 METHOD_BUDGETS = {"ipopt": 300, "slsqp": 600, "trust-constr": 300, "cmaes": 140, "pso": 100}
 
 
