@@ -181,3 +181,13 @@ def test_the_layers_import_only_downward():
     assert upward == {}
     envs = {module: names - {"envs"} for module, names in _project_imports("envs").items() if names - {"envs"}}
     assert envs == {"envs/task.py": {"optim"}}
+
+
+def test_the_readmes_python_example_runs(tmp_path):
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme[readme.index("## Python API"):]
+    start = section.index("```python\n") + len("```python\n")
+    code = section[start:section.index("\n```", start)]
+    done = _python("-c", code + "\nprint('objective', info['objective_mps'])\n", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "objective" in done.stdout
