@@ -11,7 +11,7 @@ and judged by the same task metrics. On the command line the task is robust by d
 learned controllers included, is judged by its worst case over the model-error set, so that the
 table's tosses hold in OpenSim too; ``--model-error 0`` judges them on the nominal model alone.
 
-Budgets (:data:`BUDGETS`): ``--quick`` (about 10 minutes on 2 cores) and the full one; the
+Budgets (:data:`BUDGETS`): ``--quick`` (about half an hour on 2 cores, with OpenSim replays) and the full one; the
 stochastic methods (CMA-ES, PSO, PPO, SAC) run ``--seeds`` seeds, the deterministic ones once.
 The references come from the cache (``--cache``, default ``envs.records.user_cache('reference')``) and are computed
 there if missing; a cached reference's ``wall_s`` is the time it took when it was computed.
@@ -557,7 +557,7 @@ def register(subparsers):
 
     p = subparsers.add_parser("compare", help="every method against the references: table.md/csv, plots, video",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="the quick budgets (about 10 minutes on 2 cores)")
+    p.add_argument("--quick", action="store_true", help="the quick budgets (about half an hour on 2 cores)")
     p.add_argument("--seeds", type=int, default=None, help="seeds of the stochastic methods (default: the budget's)")
     p.add_argument("--model", choices=sorted(ENV_IDS), default="arm28", help="arm model (default arm28)")
     p.add_argument("--methods", default=None,
