@@ -29,7 +29,8 @@ from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction, Trajectory
 from optim.record import RunResult, run_config, write_config, write_run
-from optim.reference import Endpoint, ShootingScales, angle_bounds, node_state_index, replay_summary, without_sensors
+from optim.reference import ShootingScales, angle_bounds, replay_summary
+from optim.segments import Endpoint, node_state_index, without_sensors
 
 DEFAULT_NODES = 201
 """One node per 10-ms control interval of the 2-s toss: coarser nodes cannot follow the 10-ms

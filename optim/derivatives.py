@@ -23,6 +23,8 @@ from typing import Callable
 
 import numpy as np
 
+from optim.segments import Endpoint, Segments
+
 DIFFERENCES = ("forward", "central")
 
 
@@ -96,19 +98,17 @@ class PathLinearization:
 
 class TransitionDerivatives:
     """Derivatives of a whole toss with respect to the knots from MuJoCo's one-step transition
-    derivatives (``optim.reference.Segments.linearize``: ``mjd_transitionFD`` at every physics step,
+    derivatives (``optim.segments.Segments.linearize``: ``mjd_transitionFD`` at every physics step,
     central, chained over ONE segment of the whole horizon from the static start), times the
     spline's basis. Accurate to ~1e-9 where finite differences of whole rollouts reach ~1e-5.
 
     The excitations are ``clip(W K, 0, 1)``: where the spline is clipped, its derivative is 0.
     Cost: the nominal rollout plus 2 nx perturbed steps per physics step (the excitation columns are
-    closed form, ``optim.reference.muscle_step_derivatives``; else 2 (nx + nu)), i.e. 25 rollouts of
+    closed form, ``optim.segments.muscle_step_derivatives``; else 2 (nx + nu)), i.e. 25 rollouts of
     Arm28 (:attr:`rollouts_per_call`), on one thread.
     """
 
     def __init__(self, spline):
-        from optim.reference import Endpoint, Segments  # lazily: reference imports the IPOPT stack
-
         task = spline.task
         self.spline = spline
         self.segments = Segments(task, block=task.n_controls, nthread=1, centered=True)

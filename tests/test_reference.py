@@ -23,8 +23,9 @@ from agents.cli import main as predkin
 from envs.records import config_digest, run_status
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
-from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, Segments,
-                             cache_key, load_reference, muscle_step_derivatives, reference)
+from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, cache_key,
+                             load_reference, reference)
+from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
 from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
