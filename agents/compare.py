@@ -91,7 +91,7 @@ def _rank(run: MethodRun) -> tuple:
 
 
 def reference_settings(budget: Budget, spline: bool):
-    from optim.reference import ReferenceSettings
+    from optim.reference.settings import ReferenceSettings
 
     # (a) also starts from the (b) of the same budget, one more guess; its own guesses can be fewer.
     settings = replace(ReferenceSettings(spline=spline), **budget.reference)
@@ -102,7 +102,8 @@ def reference_settings(budget: Budget, spline: bool):
 
 # ---- running the methods ---------------------------------------------------------------------
 def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
-    from optim.reference import reference, write_reference_run
+    from optim.reference.cache import write_reference_run
+    from optim.reference.multistart import reference
 
     ref = reference(compiled.task, reference_settings(budget, spline), cache, compiled=compiled)
     method = "reference-spline" if spline else "reference-free"
@@ -313,7 +314,7 @@ def _compare(options: CompareOptions, out: Path) -> dict:
 def reference_warning(runs: list[MethodRun], reference_mps: float | None) -> str | None:
     """Why reference (b) cannot be the yardstick, if it cannot: it is infeasible, or a shooting
     method found a better feasible toss in the same spline space (the reference solve failed)."""
-    from optim.reference import reference_doubt
+    from optim.reference.cache import reference_doubt
 
     spline_ref = next((r for r in runs if r.method == "reference-spline"), None)
     if spline_ref is None:

@@ -2,7 +2,7 @@
 
 Suite ``collocation``: the report's pendulum by direct collocation (analytic and MuJoCo-numeric
 derivatives, T = 1 and 3 s; ``optim.pendulum.bench_pendulum``), and the toss references (b) and
-(a) of ``--model`` solved from scratch, without the cache (``optim.reference.bench_reference``;
+(a) of ``--model`` solved from scratch, without the cache (``optim.reference.bench.bench_reference``;
 ``--no-reference`` skips them).
 
 Suite ``shooting``: every shooting method on the default Arm28 toss from the static pose, best
@@ -171,7 +171,8 @@ def _spline_reference(args, model: str) -> float:
     if args.reference is not None:
         return args.reference
     from envs.task import TossTask
-    from optim.reference import ReferenceSettings, reference
+    from optim.reference.multistart import reference
+    from optim.reference.settings import ReferenceSettings
 
     return reference(TossTask(model=model), ReferenceSettings(spline=True)).result.objective_mps
 
@@ -188,7 +189,7 @@ def run(args) -> int:
 
         result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
         if not args.no_reference:
-            from optim.reference import bench_reference
+            from optim.reference.bench import bench_reference
 
             result["reference"] = bench_reference(args.model)
     elif args.suite == "shooting":

@@ -29,7 +29,7 @@ from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import Collocation, EndpointFunction, OptimalControlProblem, PointFunction, Trajectory
 from optim.record import RunResult, run_config, write_config, write_run
-from optim.reference import ShootingScales, angle_bounds, replay_summary
+from optim.reference.nlp import ShootingScales, angle_bounds, replay_summary
 from optim.segments import Endpoint, node_state_index, without_sensors
 
 DEFAULT_NODES = 201

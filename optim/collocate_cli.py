@@ -132,7 +132,9 @@ def _run_arm(model: str) -> Callable[[argparse.Namespace, Path, Callable[[dict],
 
         from envs.task import TossTask
         from optim.record import run_config
-        from optim.reference import ReferenceSettings, reference, write_reference_run
+        from optim.reference.cache import write_reference_run
+        from optim.reference.multistart import reference
+        from optim.reference.settings import ReferenceSettings
 
         if args.derivatives not in (None, "numeric"):
             raise ValueError(f"{model}: only numeric derivatives (MuJoCo's) are offered")

@@ -87,7 +87,7 @@ def quick_reference_settings():
     """--quick's reference (b): 2 guesses (static, one CMA-ES search), no confirming rounds and no last
     round from a free reference, 500 IPOPT iterations (``optim.reference`` is imported lazily: the
     parser is built without it)."""
-    from optim.reference import ReferenceSettings
+    from optim.reference.settings import ReferenceSettings
 
     return ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=500, fit_free_round=False)
 
@@ -201,7 +201,7 @@ class SweepSettings:
     model_error: float = 0.0
     """The task's ``model_error``: > 0 solves every condition on its model-error set (worst case)."""
     reference: object = None
-    """``optim.reference.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
+    """``optim.reference.settings.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
     cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
     seed: int = 0
     cache_dir: Path | None = Path("runs") / "reference"
@@ -213,7 +213,7 @@ class SweepSettings:
         return {"model_error": self.model_error, **({} if self.muscle is None else {"muscle": self.muscle})}
 
     def resolved_reference(self):
-        from optim.reference import ReferenceSettings
+        from optim.reference.settings import ReferenceSettings
 
         settings = ReferenceSettings(spline=True) if self.reference is None else self.reference
         if not isinstance(settings, ReferenceSettings) or not settings.spline:
@@ -265,7 +265,8 @@ def _error(err: Exception) -> str:
 def solve_condition(condition: Condition, settings: SweepSettings, folder: Path) -> Solved:
     """Reference (b) and CMA-ES for one condition, into ``folder``; a failure becomes the row's ``error``."""
     from optim.optimize_cli import run_method
-    from optim.reference import reference, write_reference_run
+    from optim.reference.cache import write_reference_run
+    from optim.reference.multistart import reference
 
     folder.mkdir(parents=True, exist_ok=True)
     task = condition.task(settings.model, settings.duration, **settings.task_options())
@@ -308,8 +309,8 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
 
 def judge(row: dict) -> dict:
     """The row's verdict: ``feasible`` (the reference's), CMA-ES's fraction of it, or instead a ``warning``
-    when CMA-ES beats the reference in their common spline space (``optim.reference.reference_doubt``)."""
-    from optim.reference import reference_doubt
+    when CMA-ES beats the reference in their common spline space (``optim.reference.cache.reference_doubt``)."""
+    from optim.reference.cache import reference_doubt
 
     row["feasible"] = bool(row.get("reference_feasible"))
     if row["feasible"] and row.get("cmaes_feasible"):
@@ -521,7 +522,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from envs.records import check_output_folder
-    from optim.reference import ReferenceSettings
+    from optim.reference.settings import ReferenceSettings
 
     out = check_output_folder(args.out)
     condition_list = conditions(parse_gravities(args.gravity), parse_loads(args.load), args.product)

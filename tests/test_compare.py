@@ -139,7 +139,7 @@ def test_a_learned_run_of_another_algorithm_is_refused(tmp_path, capsys):
 def test_the_free_reference_starts_from_the_spline_reference_of_the_same_budget():
     """(a) may take fewer guesses of its own, but its warm start is the (b) the table shows (one cache entry)."""
     from agents.compare import BUDGETS, reference_settings
-    from optim.reference import cache_key
+    from optim.reference.cache import cache_key
 
     for budget in BUDGETS.values():
         free, spline = reference_settings(budget, spline=False), reference_settings(budget, spline=True)

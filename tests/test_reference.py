@@ -18,13 +18,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import optim.reference as ref_module
 from agents.cli import main as predkin
 from envs.records import config_digest, run_status
 from envs.rollout import RolloutEngine
 from envs.task import TossTask
-from optim.reference import (ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, MultipleShooting, ReferenceSettings, cache_key,
-                             load_reference, reference)
+from optim.reference import cache as reference_cache
+from optim.reference import multistart
+from optim.reference.cache import cache_key, load_reference
+from optim.reference.multistart import reference
+from optim.reference.nlp import MultipleShooting
+from optim.reference.settings import ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, SCREEN_RANK_VIOLATION, ReferenceSettings
 from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
@@ -150,7 +153,7 @@ def test_an_unconfirmed_best_gets_more_guesses(tmp_path):
     """One guess cannot confirm itself: rounds follow (a hop from the best, then a CMA-ES seed) until
     a second solve reaches the best (to confirm_tol) or extra_guesses are spent."""
     settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=2, fit_free_round=False)
-    extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
+    extra = multistart.compute_reference(SHORT, settings, workers=1).result.extra
     names = [g["guess"] for g in extra["guesses"]]
     assert names[0] == "static" and names[1].startswith("hop-1 of static (x")
     assert names[2:] in ([], ["cmaes-0"])
@@ -168,11 +171,11 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     """Every guess is screened; the best by its screen is polished, then the next ones until two
     independent solves agree; the others keep their screen's numbers and no trajectory."""
     settings = replace(FAST, spline=True, n_guesses=4, cmaes_guesses=1, polish_guesses=1)
-    extra = ref_module.compute_reference(SHORT, settings, workers=1).result.extra
+    extra = multistart.compute_reference(SHORT, settings, workers=1).result.extra
     guesses = extra["guesses"]
 
     def screened(g):
-        return max(g["screen_mps"] if g["screen_violation"] <= ref_module.SCREEN_RANK_VIOLATION else -np.inf,
+        return max(g["screen_mps"] if g["screen_violation"] <= SCREEN_RANK_VIOLATION else -np.inf,
                    g["guess_mps"] if g["guess_feasible"] else -np.inf)
 
     # result.json records the rank (None: neither the screen nor the start counts)
@@ -182,7 +185,7 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     assert 2 <= n <= 4 and [g["polished"] for g in order] == [True] * n + [False] * (4 - n)
     assert extra["confirmed"] or n == 4
     if n < 4:  # the last one polished confirmed the best
-        assert ref_module._confirmations([{"record": {"objective_mps": g["objective_mps"], "feasible": g["feasible"]},
+        assert multistart._confirmations([{"record": {"objective_mps": g["objective_mps"], "feasible": g["feasible"]},
                                            "method_objective_mps": g["method_objective_mps"], "polished": True,
                                            "independent": True, "origin": g["origin"]} for g in order[: n - 1]],
                                          settings.confirm_tol) < 2
@@ -202,16 +205,16 @@ def test_an_unconfirmed_spline_reference_also_starts_from_the_fits_of_a_free_one
     fits of that (a)'s best solves. A fit is as independent as its (a) solve's start: the one from (b)'s
     best is not, and one from a start (b) solved itself counts once with it."""
     settings = replace(FAST, spline=True, n_guesses=1, extra_guesses=0)
-    ref = ref_module.compute_reference(SHORT, settings, workers=1)
+    ref = multistart.compute_reference(SHORT, settings, workers=1)
     extra = ref.result.extra
     guesses = extra["guesses"]
     assert guesses[0]["guess"] == "static" and extra["extra_guesses_run"] == 0
     fits, round_ = guesses[1:], extra["fit_free_round"]
-    assert 1 <= len(fits) <= ref_module.FIT_FREE_STARTS and len(round_["fits"]) == len(fits)
+    assert 1 <= len(fits) <= multistart.FIT_FREE_STARTS and len(round_["fits"]) == len(fits)
     for fit, entry in zip(fits, round_["fits"]):
         assert fit["guess"] == f"spline fit of (a) from {entry['from']}" and entry["objective_mps"] == fit["objective_mps"]
         assert fit["independent"] == (entry["from"] != "best spline solve (b)") == entry["independent"]
-        assert entry["free_mps"] >= round_["free_objective_mps"] * (1 - ref_module.FIT_FREE_TOL)
+        assert entry["free_mps"] >= round_["free_objective_mps"] * (1 - multistart.FIT_FREE_TOL)
     # Every start here is the static guess or (b)'s own best: one origin, so (b) stays unconfirmed.
     assert {g["origin"] for g in guesses if g["independent"]} == {"static"}
     assert extra["confirmations"] == 1 and not extra["confirmed"] and round_["free_wall_s"] > 0
@@ -219,7 +222,7 @@ def test_an_unconfirmed_spline_reference_also_starts_from_the_fits_of_a_free_one
     assert round_["free_objective_mps"] >= guesses[0]["objective_mps"] - 1e-9
     assert ref.result.objective_mps == max(g["objective_mps"] for g in guesses if g["feasible"])
     # Without the round (or once confirmed) no free reference is solved.
-    off = ref_module.compute_reference(SHORT, replace(settings, fit_free_round=False), workers=1).result.extra
+    off = multistart.compute_reference(SHORT, replace(settings, fit_free_round=False), workers=1).result.extra
     assert [g["guess"] for g in off["guesses"]] == ["static"] and off["fit_free_round"] is None
 
 
@@ -227,13 +230,13 @@ def test_two_solves_from_one_start_confirm_once():
     run = {"record": {"objective_mps": 3.0, "feasible": True, "violation": 0.0}, "method_objective_mps": 3.0,
            "polished": True, "independent": True}
     same = [run | {"origin": "cmaes-1"}, run | {"origin": "cmaes-1"}]
-    assert ref_module._confirmations(same, 1e-3) == 1
-    assert ref_module._confirmations(same + [run | {"origin": "static"}], 1e-3) == 2
-    assert ref_module._confirmations(same + [run | {"origin": "hop", "independent": False}], 1e-3) == 1
+    assert multistart._confirmations(same, 1e-3) == 1
+    assert multistart._confirmations(same + [run | {"origin": "static"}], 1e-3) == 2
+    assert multistart._confirmations(same + [run | {"origin": "hop", "independent": False}], 1e-3) == 1
 
 
 def test_the_initial_guesses_are_independent_starts(arm28, engine28):
-    guesses = ref_module.initial_guesses(arm28, ReferenceSettings(), engine28)
+    guesses = multistart.initial_guesses(arm28, ReferenceSettings(), engine28)
     assert [g.name.split(" (x")[0] for g in guesses] == ["static", "cmaes-0", "cmaes-1", "random-1", "random-2"]
     assert all(g.independent for g in guesses) and [g.cmaes_seed for g in guesses[1:3]] == [0, 1]
 
@@ -243,7 +246,7 @@ def test_a_hop_perturbs_the_knots_and_stays_feasible(arm28, engine28):
     sp = SplineParameterization(arm28)
     static = sp.static_params()
     delta = np.random.default_rng(0).uniform(0.0, 0.1, sp.n_params)  # co-contraction: the elbow stays off its stop
-    hop = ref_module._perturbed("hop", sp, engine28, delta, static, independent=False)
+    hop = multistart._perturbed("hop", sp, engine28, delta, static, independent=False)
     assert engine28.simulate(hop.excitations[None]).metrics.feasible[0]
     assert np.abs(hop.params - static).max() > 1e-4 and hop.name.startswith("hop (x") and not hop.independent
     np.testing.assert_array_equal(hop.excitations, sp.excitations(hop.params)[0])
@@ -252,9 +255,9 @@ def test_a_hop_perturbs_the_knots_and_stays_feasible(arm28, engine28):
 def test_a_stalled_replay_stops_the_solve_early():
     """With a 5-iteration stall window the same solve stops sooner, at a replay no better than the full one's."""
     task = SHORT.compile()
-    guess = ref_module.initial_guesses(task, replace(FAST, spline=True, n_guesses=1), RolloutEngine(task))[0]
-    full = ref_module.solve_guess(task, replace(FAST, spline=True), guess, nthread=1)
-    short_window = ref_module.solve_guess(task, replace(FAST, spline=True, stall_iterations=5, stall_tol=1e-2),
+    guess = multistart.initial_guesses(task, replace(FAST, spline=True, n_guesses=1), RolloutEngine(task))[0]
+    full = multistart.solve_guess(task, replace(FAST, spline=True), guess, nthread=1)
+    short_window = multistart.solve_guess(task, replace(FAST, spline=True, stall_iterations=5, stall_tol=1e-2),
                                           guess, nthread=1)
     assert short_window["stalled"] and short_window["iterations"] < full["iterations"]
     assert short_window["record"]["feasible"]
@@ -266,8 +269,8 @@ def test_a_solve_never_ends_below_its_feasible_start(short):
     off their bounds), the solve returns its start, not a worse iterate."""
     _, spline, _ = short
     task = SHORT.compile()
-    run = ref_module.solve_guess(task, replace(FAST, spline=True, max_iter=1),
-                                 ref_module.Guess("reference (b)", params=spline.params), nthread=1)
+    run = multistart.solve_guess(task, replace(FAST, spline=True, max_iter=1),
+                                 multistart.Guess("reference (b)", params=spline.params), nthread=1)
     assert run["guess_feasible"] and run["guess_mps"] == spline.result.objective_mps
     assert run["record"]["feasible"] and run["record"]["objective_mps"] >= spline.result.objective_mps
     assert run["best_iteration"] == 0 or run["record"]["objective_mps"] > spline.result.objective_mps
@@ -279,7 +282,7 @@ def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch
     def fail(*args, **kwargs):
         raise AssertionError("recomputed a cached reference")
 
-    monkeypatch.setattr(ref_module, "compute_reference", fail)
+    monkeypatch.setattr(multistart, "compute_reference", fail)
     for ref, settings in ((spline, replace(FAST, spline=True)), (free, FAST)):
         again = reference(SHORT, settings, cache)
         assert again.from_cache and again.path == ref.path
@@ -303,7 +306,7 @@ def test_cache_key_follows_task_and_settings():
 def test_cache_key_follows_the_compiled_model(monkeypatch):
     """The same task dict over a changed model generator is another reference."""
     key = cache_key(SHORT, FAST)
-    monkeypatch.setattr(ref_module, "model_digest", lambda model: "a changed model")
+    monkeypatch.setattr(reference_cache, "model_digest", lambda model: "a changed model")
     assert cache_key(SHORT, FAST) != key
 
 
@@ -336,7 +339,7 @@ def test_a_damaged_cache_entry_is_recomputed_once_and_replaced(short, tmp_path, 
         # The solve itself is tested above; this checks the cache around it.
         return replace(spline, path=None, from_cache=False)
 
-    monkeypatch.setattr(ref_module, "compute_reference", compute)
+    monkeypatch.setattr(multistart, "compute_reference", compute)
     excitations = (spline.path / "excitations.npy").read_bytes()
     mismatch = "excitations.npy does not match its digest (changed or truncated)"
     damages = [(mismatch, lambda: (entry / "excitations.npy").write_bytes(b"")),
@@ -568,15 +571,15 @@ def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
     without success (here: cut at 5 iterations) goes on from its point, multipliers and barrier."""
     task = SHORT.compile()
     settings = replace(FAST, spline=True, n_guesses=1)
-    guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
-    run = ref_module.solve_guess(task, settings, guess, nthread=1)
+    guess = multistart.initial_guesses(task, settings, RolloutEngine(task))[0]
+    run = multistart.solve_guess(task, settings, guess, nthread=1)
     assert run["polished"] and run["screen_iterations"] == min(settings.screen_iterations, run["iterations"])
     assert run["stalled"] or run["success"] or run["iterations"] == settings.max_iter
 
     sp = SplineParameterization(task)
     held = MultipleShooting(task, 4, sp, hold_steps=10, nthread=1)
     exact = MultipleShooting(task, 4, sp, nthread=1)
-    S = ref_module._node_states(held, sp.excitations(sp.static_params())[0])
+    S = multistart._node_states(held, sp.excitations(sp.static_params())[0])
     z = held.pack(S, None, sp.static_params() + 0.05)
     approximate, every_step = held.jacobian(z), exact.jacobian(z)
     assert not np.array_equal(approximate, every_step)
@@ -585,7 +588,7 @@ def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
     exact.close()
 
     calls = []
-    real = ref_module.solve_ipopt
+    real = multistart.solve_ipopt
 
     def cut_first(problem, z0, lb, ub, cl, cu, options, multipliers=None):
         calls.append((z0.copy(), dict(options), multipliers))
@@ -595,8 +598,8 @@ def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
         return result
 
     results = []
-    monkeypatch.setattr(ref_module, "solve_ipopt", cut_first)
-    cut = ref_module.solve_guess(task, settings, guess, nthread=1)
+    monkeypatch.setattr(multistart, "solve_ipopt", cut_first)
+    cut = multistart.solve_guess(task, settings, guess, nthread=1)
     assert results[0].status_name == "Maximum_Iterations_Exceeded"
     assert len(calls) >= 2 and calls[1][1]["max_iter"] == settings.max_iter - 5
     # The continuation starts where the cut solve ended, from its multipliers.
@@ -612,11 +615,11 @@ def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
     from that point to a feasible replay."""
     task = SHORT.compile()
     settings = replace(FAST, spline=True, n_guesses=1, screen_iterations=10)
-    guess = ref_module.initial_guesses(task, settings, RolloutEngine(task))[0]
-    screened = ref_module.screen_guess(task, settings, guess, nthread=1)
+    guess = multistart.initial_guesses(task, settings, RolloutEngine(task))[0]
+    screened = multistart.screen_guess(task, settings, guess, nthread=1)
     assert screened["screen_iterations"] == 10 and not screened["snapshot"]["stalled"]
     assert screened["ipopt"].status_name == "User_Requested_Stop"
-    run = ref_module.polish_guess(task, settings, screened, nthread=1)
+    run = multistart.polish_guess(task, settings, screened, nthread=1)
     assert run["iterations"] > 10 and run["record"]["feasible"]
 
 
@@ -679,7 +682,7 @@ def test_full_arm28_references(spline, tmp_path_factory):
 
 
 def test_machine_speed_times_a_derivative_and_a_rollout():
-    from optim.reference import machine_speed
+    from optim.reference.bench import machine_speed
 
     speed = machine_speed(SHORT.compile(), calls=20, rollouts=2)
     assert set(speed) == {"transition_derivative_us", "toss_rollout_ms"}
@@ -688,7 +691,7 @@ def test_machine_speed_times_a_derivative_and_a_rollout():
 
 @pytest.mark.slow
 def test_bench_reference_reports_both_times():
-    from optim.reference import bench_reference
+    from optim.reference.bench import bench_reference
 
     out = bench_reference("arm28", ReferenceSettings(n_guesses=2))
     for key in ("spline_b", "free_a"):
@@ -703,7 +706,7 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
     """Written with its config, a reference replays through ``predkin evaluate`` to its objective
     (to the CSV's 10 significant digits for (a), whose excitations come from trajectory.csv)."""
     from agents.evaluate import evaluate
-    from optim.reference import write_reference_run
+    from optim.reference.cache import write_reference_run
 
     for ref in short[1:]:
         folder = tmp_path / ref.path.name
@@ -717,7 +720,7 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
 def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
     """Arm26 rests with its elbow at 0, the hyperextension limit: while the activations build up the
     arm cannot leave it by the margin whatever the controls, so for START_WINDOW_S the bound applies."""
-    from optim.reference import START_WINDOW_S
+    from optim.reference.nlp import START_WINDOW_S
 
     for model, relaxed in (("arm26", True), ("arm28", False)):
         task = TossTask(model=model, muscle="rigid", duration=0.2).compile()

@@ -15,7 +15,7 @@ import agents.cli as cli
 import optim.sweep as sweep_module
 from envs.mjcf import LOAD_KINDS, HandLoad
 from envs.records import run_status
-from optim.reference import ReferenceSettings
+from optim.reference.settings import ReferenceSettings
 from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, SweepSettings, conditions, judge,
                          parse_gravities, parse_loads, sweep)
 
