@@ -26,7 +26,7 @@ from optim.reference import cache as reference_cache
 from optim.reference import multistart
 from optim.reference.cache import cache_key, load_reference
 from optim.reference.multistart import reference
-from optim.reference.nlp import MultipleShooting
+from optim.reference.nlp import MultipleShooting, Replay
 from optim.reference.settings import ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, SCREEN_RANK_VIOLATION, ReferenceSettings
 from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
@@ -185,10 +185,9 @@ def test_the_best_screened_guesses_are_polished_until_one_is_confirmed():
     assert 2 <= n <= 4 and [g["polished"] for g in order] == [True] * n + [False] * (4 - n)
     assert extra["confirmed"] or n == 4
     if n < 4:  # the last one polished confirmed the best
-        assert multistart._confirmations([{"record": {"objective_mps": g["objective_mps"], "feasible": g["feasible"]},
-                                           "method_objective_mps": g["method_objective_mps"], "polished": True,
-                                           "independent": True, "origin": g["origin"]} for g in order[: n - 1]],
-                                         settings.confirm_tol) < 2
+        earlier = [_solve(g["objective_mps"], g["origin"], feasible=g["feasible"], method_mps=g["method_objective_mps"])
+                   for g in order[: n - 1]]
+        assert multistart._confirmations(earlier, settings.confirm_tol) < 2
     for g in guesses:
         assert g["screen_iterations"] <= g["iterations"] and g["screen_mps"] is not None
         if not g["polished"]:
@@ -226,13 +225,20 @@ def test_an_unconfirmed_spline_reference_also_starts_from_the_fits_of_a_free_one
     assert [g["guess"] for g in off["guesses"]] == ["static"] and off["fit_free_round"] is None
 
 
+def _solve(objective_mps, origin, independent=True, feasible=True, method_mps=None):
+    """A polished solve's record with only what the confirmations read: its start and its replay."""
+    replay = Replay(None, None, None, None, objective_mps if method_mps is None else method_mps,
+                    {"objective_mps": objective_mps, "feasible": feasible, "violation": 0.0}, 0)
+    screen = multistart.ScreenRecord(origin, independent, origin, None, False, objective_mps, 0.0, 0, objective_mps,
+                                     0, 0.0)
+    return multistart.Solve(screen, None, 0, False, objective_mps, 0.0, replay)
+
+
 def test_two_solves_from_one_start_confirm_once():
-    run = {"record": {"objective_mps": 3.0, "feasible": True, "violation": 0.0}, "method_objective_mps": 3.0,
-           "polished": True, "independent": True}
-    same = [run | {"origin": "cmaes-1"}, run | {"origin": "cmaes-1"}]
+    same = [_solve(3.0, "cmaes-1"), _solve(3.0, "cmaes-1")]
     assert multistart._confirmations(same, 1e-3) == 1
-    assert multistart._confirmations(same + [run | {"origin": "static"}], 1e-3) == 2
-    assert multistart._confirmations(same + [run | {"origin": "hop", "independent": False}], 1e-3) == 1
+    assert multistart._confirmations(same + [_solve(3.0, "static")], 1e-3) == 2
+    assert multistart._confirmations(same + [_solve(3.0, "hop", independent=False)], 1e-3) == 1
 
 
 def test_the_initial_guesses_are_independent_starts(arm28, engine28):
@@ -259,9 +265,9 @@ def test_a_stalled_replay_stops_the_solve_early():
     full = multistart.solve_guess(task, replace(FAST, spline=True), guess, nthread=1)
     short_window = multistart.solve_guess(task, replace(FAST, spline=True, stall_iterations=5, stall_tol=1e-2),
                                           guess, nthread=1)
-    assert short_window["stalled"] and short_window["iterations"] < full["iterations"]
-    assert short_window["record"]["feasible"]
-    assert short_window["record"]["objective_mps"] <= full["record"]["objective_mps"] * (1 + 1e-2)
+    assert short_window.stalled and short_window.ipopt.n_iter < full.ipopt.n_iter
+    assert short_window.chosen.record["feasible"]
+    assert short_window.chosen.record["objective_mps"] <= full.chosen.record["objective_mps"] * (1 + 1e-2)
 
 
 def test_a_solve_never_ends_below_its_feasible_start(short):
@@ -271,9 +277,10 @@ def test_a_solve_never_ends_below_its_feasible_start(short):
     task = SHORT.compile()
     run = multistart.solve_guess(task, replace(FAST, spline=True, max_iter=1),
                                  multistart.Guess("reference (b)", params=spline.params), nthread=1)
-    assert run["guess_feasible"] and run["guess_mps"] == spline.result.objective_mps
-    assert run["record"]["feasible"] and run["record"]["objective_mps"] >= spline.result.objective_mps
-    assert run["best_iteration"] == 0 or run["record"]["objective_mps"] > spline.result.objective_mps
+    assert run.screen.guess_feasible and run.screen.guess_mps == spline.result.objective_mps
+    record = run.chosen.record
+    assert record["feasible"] and record["objective_mps"] >= spline.result.objective_mps
+    assert run.chosen.iteration == 0 or record["objective_mps"] > spline.result.objective_mps
 
 
 def test_cache_returns_the_same_reference_without_recomputing(short, monkeypatch):
@@ -573,8 +580,8 @@ def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
     settings = replace(FAST, spline=True, n_guesses=1)
     guess = multistart.initial_guesses(task, settings, RolloutEngine(task))[0]
     run = multistart.solve_guess(task, settings, guess, nthread=1)
-    assert run["polished"] and run["screen_iterations"] == min(settings.screen_iterations, run["iterations"])
-    assert run["stalled"] or run["success"] or run["iterations"] == settings.max_iter
+    assert run.polished and run.screen.iterations == min(settings.screen_iterations, run.ipopt.n_iter)
+    assert run.stalled or run.ipopt.success or run.ipopt.n_iter == settings.max_iter
 
     sp = SplineParameterization(task)
     held = MultipleShooting(task, 4, sp, hold_steps=10, nthread=1)
@@ -607,7 +614,7 @@ def test_a_solve_cut_by_ipopt_goes_on_from_its_point(monkeypatch):
     assert calls[1][2] is results[0] and calls[1][1]["warm_start_init_point"] == "yes"
     assert calls[1][1]["mu_init"] == results[0].mu > 0  # where the barrier parameter had got to
     assert calls[0][2] is None and "warm_start_init_point" not in calls[0][1]
-    assert cut["screen_iterations"] == 5 < cut["iterations"] and cut["record"]["feasible"]
+    assert cut.screen.iterations == 5 < cut.ipopt.n_iter and cut.chosen.record["feasible"]
 
 
 def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
@@ -617,10 +624,10 @@ def test_a_screen_cut_at_its_limit_is_polished_on_from_there():
     settings = replace(FAST, spline=True, n_guesses=1, screen_iterations=10)
     guess = multistart.initial_guesses(task, settings, RolloutEngine(task))[0]
     screened = multistart.screen_guess(task, settings, guess, nthread=1)
-    assert screened["screen_iterations"] == 10 and not screened["snapshot"]["stalled"]
-    assert screened["ipopt"].status_name == "User_Requested_Stop"
+    assert screened.record.iterations == 10 and not screened.snapshot["stalled"]
+    assert screened.ipopt.status_name == "User_Requested_Stop"
     run = multistart.polish_guess(task, settings, screened, nthread=1)
-    assert run["iterations"] > 10 and run["record"]["feasible"]
+    assert run.ipopt.n_iter > 10 and run.chosen.record["feasible"]
 
 
 # ---- the compliant muscle (the default) -----------------------------------------------------

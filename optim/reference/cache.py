@@ -47,8 +47,8 @@ class Reference:
     """The compiled task the rollouts were simulated on."""
     path: Path | None = None
     from_cache: bool = False
-    runs: list[dict] | None = None
-    """The solves of a freshly computed reference, excitations included (None from the cache)."""
+    runs: list | None = None
+    """The solves of a freshly computed reference (``optim.reference.multistart.Solve``); None from the cache."""
 
     @property
     def params(self) -> np.ndarray | None:

@@ -17,6 +17,7 @@ all of them and whether the best was confirmed.
 """
 from __future__ import annotations
 
+import importlib
 import multiprocessing
 import os
 import time
@@ -24,17 +25,18 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask, TossTask
-from optim.ipopt import solve_ipopt
+from optim.ipopt import IpoptResult, solve_ipopt
 from optim.population import CMAES, CMAESOptions, run_population
 from optim.problem import ProblemOptions, ShootingProblem
 from optim.record import RunResult
 from optim.reference.cache import DEFAULT_CACHE, Reference, cache_key, load_reference, store_reference
-from optim.reference.nlp import MultipleShooting, replay_rank, replay_summary
+from optim.reference.nlp import MultipleShooting, Replay, replay_summary
 from optim.reference.settings import (ITERATE_TOL, SCREEN_RANK_VIOLATION, VERSION, ReferenceSettings,
                                       checked_settings)
 from optim.segments import check_count
@@ -129,7 +131,98 @@ def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
     return problem.seg.steps_run + problem.n_replays * task.n_controls * task.n_substeps
 
 
-def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
+@dataclass(frozen=True)
+class ScreenRecord:
+    """A guess and its screen, as the record of its solve keeps them."""
+
+    guess: str
+    """The guess's name (a CMA-ES guess: its search's)."""
+    independent: bool
+    """False for a hop: it can refine its origin's optimum but not confirm it."""
+    origin: str
+    """The independent start it descends from (its own name for an independent guess)."""
+    guess_mps: float | None
+    """The guess's own toss, replayed open loop: its objective (m/s) and whether it is feasible."""
+    guess_feasible: bool
+    objective_mps: float
+    """The multiple-shooting objective (m/s) and violation where the screen stopped."""
+    violation: float
+    iterations: int
+    rank_mps: float
+    """What orders the guesses for polishing: the larger of the screen's objective (if its violation
+    is within SCREEN_RANK_VIOLATION) and the guess's own (if feasible); -inf if neither counts."""
+    search_rollouts: int
+    """The CMA-ES search that made the guess (:func:`cmaes_guess`), its rollouts and wall time; 0 for the others."""
+    search_wall_s: float
+
+
+@dataclass
+class Screen:
+    """A screened guess (:func:`screen_guess`): its record and what its polish goes on from."""
+
+    record: ScreenRecord
+    start: Replay
+    """The guess itself replayed open loop (iteration 0), one of the polish's candidates."""
+    ipopt: IpoptResult
+    """The screen's IPOPT result: the point, multipliers and barrier parameter the polish continues from."""
+    snapshot: dict
+    """:meth:`MultipleShooting.snapshot` at the screen's end."""
+    steps: int
+    """Physics steps simulated, the CMA-ES search's included."""
+
+
+@dataclass
+class Solve:
+    """The record of one guess's solve, polished or only screened; result.json lists its :meth:`summary`."""
+
+    screen: ScreenRecord
+    ipopt: IpoptResult
+    """IPOPT's numbers of the whole solve (of the screen alone if it was not polished)."""
+    steps: int
+    """Physics steps simulated, the CMA-ES search's included."""
+    stalled: bool
+    """Whether the polish ended by the stall rule (:meth:`MultipleShooting.on_iterate`)."""
+    final_iterate_mps: float
+    """The last iterate's multiple-shooting objective (m/s) and violation (the screen's if not polished)."""
+    final_iterate_violation: float
+    chosen: Replay | None = None
+    """The polish's best candidate by :meth:`Replay.rank` (the guess, the best replayed iterate, the
+    last iterate); None: not polished."""
+    params: np.ndarray | None = None
+    """The chosen knots of a spline reference (b)."""
+    max_defect: float | None = None
+    """The chosen candidate's largest scaled defect."""
+
+    @property
+    def polished(self) -> bool:
+        return self.chosen is not None
+
+    def rank(self) -> tuple[bool, float]:
+        """:meth:`Replay.rank` of the chosen candidate; an unpolished solve ranks last."""
+        return (False, -np.inf) if self.chosen is None else self.chosen.rank()
+
+    def summary(self) -> dict:
+        """This solve's entry in result.json's ``guesses``."""
+        screen, chosen = self.screen, self.chosen
+        record = None if chosen is None else chosen.record
+        return {"guess": screen.guess, "independent": screen.independent, "origin": screen.origin,
+                "guess_mps": screen.guess_mps, "guess_feasible": screen.guess_feasible,
+                "search_rollouts": screen.search_rollouts, "screen_mps": screen.objective_mps,
+                "screen_violation": screen.violation, "screen_iterations": screen.iterations,
+                "polished": self.polished,
+                "method_objective_mps": None if chosen is None else chosen.method_objective_mps,
+                "iterations": self.ipopt.n_iter, "ipopt_status_name": self.ipopt.status_name,
+                "wall_s": self.ipopt.wall_s + screen.search_wall_s, "search_wall_s": screen.search_wall_s,
+                "max_defect": self.max_defect, "best_iteration": None if chosen is None else chosen.iteration,
+                "stalled": self.stalled, "final_iterate_mps": self.final_iterate_mps,
+                "final_iterate_violation": self.final_iterate_violation,
+                "objective_mps": None if record is None else record["objective_mps"],
+                "violation": None if record is None else record["violation"],
+                "feasible": record is not None and bool(record["feasible"]),
+                "screen_rank": float(screen.rank_mps) if np.isfinite(screen.rank_mps) else None}
+
+
+def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> Screen:
     """The first ``screen_iterations`` of a solve from ``guess`` (fewer if IPOPT or the stall rule ends it
     sooner). Its multiple-shooting objective there ranks the
     guesses (:func:`compute_reference`, ``SCREEN_RANK_VIOLATION``); :func:`polish_guess` goes on from
@@ -152,7 +245,7 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
         z0 = np.clip(problem.pack(S, excitations, params), lb, ub)
         # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
         # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
-        initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale) | {"iteration": 0}
+        initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale, 0)
         problem.screen_limit = settings.screen_iterations
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
         screen_mps, screen_violation = -result.objective / problem.objective_scale, problem.violation(result.x)
@@ -160,25 +253,25 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
         steps = _steps(problem, task)
     finally:
         problem.close()
-    start = initial["record"]
+    start = initial.record
     known = [screen_mps if screen_violation <= SCREEN_RANK_VIOLATION else -np.inf,
              start["objective_mps"] if start["feasible"] and start["objective_mps"] is not None else -np.inf]
-    return {"guess": guess.name, "independent": independent, "origin": origin, "initial": initial,
-            "ipopt": result, "snapshot": snapshot, "search": search, "steps": steps + search["search_rollouts"]
-            * task.n_controls * task.n_substeps, "guess_mps": start["objective_mps"], "guess_feasible": start["feasible"],
-            "screen_mps": screen_mps, "screen_violation": screen_violation, "screen_iterations": result.n_iter,
-            "screen_rank": max(known)}
+    record = ScreenRecord(guess.name, independent, origin, start["objective_mps"], start["feasible"], screen_mps,
+                          screen_violation, result.n_iter, max(known), **search)
+    return Screen(record, initial, result, snapshot,
+                  steps + search["search_rollouts"] * task.n_controls * task.n_substeps)
 
 
-def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict, nthread: int | None = None) -> dict:
+def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: Screen,
+                 nthread: int | None = None) -> Solve:
     """The rest of a solve screened by :func:`screen_guess`: on from its point, warm-started, until its
     replays stall, IPOPT's own tests pass or ``max_iter``; after a failure of IPOPT's (a restoration
-    that failed, a search direction too small) it goes on again from there. Returns the excitations
-    of the best candidate (the guess, the best replayed iterate, the last iterate) and the numbers."""
+    that failed, a search direction too small) it goes on again from there. Its record holds the best
+    candidate (the guess, the best replayed iterate, the last iterate) and the numbers."""
     problem = _shooting_problem(task, settings, nthread)
-    result = screened["ipopt"]
+    result = screened.ipopt
     try:
-        problem.restore(screened["snapshot"])
+        problem.restore(screened.snapshot)
         lb, ub, cl, cu = problem.bounds()
         while not (problem.stalled or result.success or result.n_iter >= settings.max_iter):
             problem.iteration_offset = result.n_iter
@@ -192,58 +285,58 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: dict
                 break
         final_violation = problem.violation(result.x)
         final_mps = -result.objective / problem.objective_scale
-        initial = screened["initial"]
-        candidates = [initial] if problem.best is None else [initial, problem.best]
+        candidates = [screened.start] if problem.best is None else [screened.start, problem.best]
         if final_violation <= ITERATE_TOL:
-            candidates.append(problem.replay(result.x, final_mps) | {"iteration": result.n_iter})
-        chosen = max(candidates, key=replay_rank)  # judged by their replays, like the guesses
-        max_defect = float(np.max(np.abs(problem.constraints(chosen["z"])[: problem.n_def])))
-        steps = screened["steps"] + _steps(problem, task)
+            candidates.append(problem.replay(result.x, final_mps, result.n_iter))
+        chosen = max(candidates, key=Replay.rank)  # judged by their replays, like the guesses
+        max_defect = float(np.max(np.abs(problem.constraints(chosen.z)[: problem.n_def])))
+        steps = screened.steps + _steps(problem, task)
     finally:
         problem.close()
-    unclipped, C = chosen["unclipped"], chosen["C"]
-    return _run_fields(screened, result) | {
-        "polished": True, "excitations": chosen["excitations"], "params": None if problem.spline is None else C,
-        "method_objective_mps": chosen["method_objective_mps"], "best_iteration": chosen["iteration"],
-        "stalled": problem.stalled,
-        "final_iterate_mps": final_mps, "final_iterate_violation": final_violation, "record": chosen["record"],
-        "max_defect": max_defect, "unclipped_range": [float(unclipped.min()), float(unclipped.max())],
-        "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0))), "steps": steps,
-    }
+    return Solve(screened.record, result, steps, problem.stalled, final_mps, final_violation, chosen,
+                 None if problem.spline is None else chosen.controls, max_defect)
 
 
-def _run_fields(screened: dict, result) -> dict:
-    """The fields every run record has: the guess and its screen, and the IPOPT numbers of ``result``
-    (the screen's own, or the polish that went on from it), CMA-ES search included."""
-    keys = ("guess", "independent", "origin", "guess_mps", "guess_feasible", "screen_mps", "screen_violation",
-            "screen_iterations", "screen_rank")
-    search = screened["search"]
-    return {k: screened[k] for k in keys} | {
-        "iterations": result.n_iter, "ipopt_status": result.status, "ipopt_status_name": result.status_name,
-        "success": result.success, "wall_s": result.wall_s + search["search_wall_s"], "ipopt_wall_s": result.wall_s,
-        **search, "calls": result.calls,
-    }
-
-
-def unpolished(screened: dict) -> dict:
+def unpolished(screened: Screen) -> Solve:
     """The record of a screened guess that was not polished: its screen's numbers, no trajectory."""
-    return _run_fields(screened, screened["ipopt"]) | {
-        "polished": False, "excitations": None, "params": None, "method_objective_mps": None, "best_iteration": None,
-        "stalled": False, "final_iterate_mps": screened["screen_mps"],
-        "final_iterate_violation": screened["screen_violation"], "record": None, "max_defect": None,
-        "steps": screened["steps"],
-    }
+    record = screened.record
+    return Solve(record, screened.ipopt, screened.steps, False, record.objective_mps, record.violation)
 
 
-def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> dict:
+def solve_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> Solve:
     """One whole multiple-shooting solve from ``guess``: its screen, then its polish."""
     return polish_guess(task, settings, screen_guess(task, settings, guess, nthread), nthread)
 
 
-def _worker(stage, task_dict: dict, settings: ReferenceSettings, item) -> dict:
+def _worker(stage, task_dict: dict, settings: ReferenceSettings, item):
     """Process-pool entry: ``stage`` (:func:`screen_guess`, :func:`polish_guess` or :func:`solve_guess`)
     on one core, the task rebuilt from its dict."""
     return stage(TossTask.from_dict(task_dict).compile(), settings, item, nthread=1)
+
+
+Stages = Callable[[Callable, list], list]
+"""``run(stage, items)``: :func:`screen_guess`, :func:`polish_guess` or :func:`solve_guess` of every item, in order."""
+
+
+def _stages(stack: ExitStack, task: TossTask, compiled: CompiledTask, settings: ReferenceSettings,
+            workers: int) -> Stages:
+    """The stages run in this process (one worker) or on a pool of ``workers`` processes that ``stack`` closes."""
+    if workers == 1:
+        def run(stage, items: list) -> list:
+            return [stage(compiled, settings, item) for item in items]
+        return run
+    # fork: the children build their own MuJoCo objects and never touch the parent's idle
+    # thread pools; spawn would re-run an unguarded calling script in every child.
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    if settings.cmaes_guesses or settings.extra_guesses:
+        importlib.import_module("cma")  # its imports take 1.3 s: once here, not in every forked worker
+    pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=context))
+
+    def run(stage, items: list) -> list:
+        n = len(items)
+        return list(pool.map(_worker, [stage] * n, [task.to_dict()] * n, [settings] * n, items))
+    return run
 
 
 def _spread(objectives: list[float | None]) -> dict:
@@ -287,72 +380,89 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
         guesses.append(Guess("best spline reference (b)", warm.excitations))
     workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
     with ExitStack() as stack:
-        if workers == 1:
-            def run(stage, items: list) -> list[dict]:
-                return [stage(compiled, settings, item) for item in items]
-        else:
-            # fork: the children build their own MuJoCo objects and never touch the parent's idle
-            # thread pools; spawn would re-run an unguarded calling script in every child.
-            methods = multiprocessing.get_all_start_methods()
-            context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            if settings.cmaes_guesses or settings.extra_guesses:
-                import cma  # noqa: F401  (its imports take 1.3 s: once here, not in every forked worker)
-            pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=context))
-
-            def run(stage, items: list) -> list[dict]:
-                n = len(items)
-                return list(pool.map(_worker, [stage] * n, [task.to_dict()] * n, [settings] * n, items))
-        # Screen every guess, polish the best, more of them while the best is unconfirmed.
-        screens = run(screen_guess, guesses)
-        order = sorted(range(len(screens)), key=lambda i: screens[i]["screen_rank"], reverse=True)
-        n_polish = min(settings.polish_guesses, len(screens))
-        polished = dict(zip(order[:n_polish], run(polish_guess, [screens[i] for i in order[:n_polish]])))
-        pending = order[n_polish:]
-        while _confirmations(list(polished.values()), settings.confirm_tol) < 2 and pending:
-            batch, pending = pending[:workers], pending[workers:]
-            polished.update(zip(batch, run(polish_guess, [screens[i] for i in batch])))
-        runs = [polished[i] if i in polished else unpolished(screens[i]) for i in range(len(screens))]
-        seed, limit = settings.seed + min(settings.cmaes_guesses, settings.n_guesses - 1), len(guesses) + settings.extra_guesses
-        hop_rng, spline, hops = np.random.default_rng([settings.seed, 1]), SplineParameterization(compiled, settings.n_knots), 0
-        engine = stack.enter_context(RolloutEngine(compiled))
-        while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
-            batch, best = [], _best(runs)
-            for _ in range(min(workers, limit - len(runs))):
-                if settings.spline and (len(runs) + len(batch) - len(guesses)) % 2 == 0 and replay_rank(best)[0]:
-                    hops += 1
-                    delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
-                    batch.append(_perturbed(f"hop-{hops} of {best['origin']}", spline, engine, delta,
-                                            best["params"], independent=False, origin=best["origin"]))
-                else:
-                    batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
-                    seed += 1
-            runs += run(solve_guess, batch)
+        run = _stages(stack, task, compiled, settings, workers)
+        runs = _screen_and_polish(run, guesses, settings, workers)
+        runs = _confirming_rounds(run, runs, len(guesses), compiled, settings, workers)
         n_rounds = len(runs) - len(guesses)
         fit_free = None
         if settings.spline and settings.fit_free_round and _confirmations(runs, settings.confirm_tol) < 2:
-            free_start = time.perf_counter()
-            warm_name = "best spline solve (b)"
-            free = compute_reference(task, replace(settings, spline=False, warm_from_spline=False), workers,
-                                     compiled=compiled, start_from=Guess(warm_name, _best(runs)["excitations"]))
-            top = free.result.objective_mps
-            near = sorted((r for r in free.runs
-                           if replay_rank(r)[0] and r["record"]["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
-                          key=replay_rank, reverse=True)[:FIT_FREE_STARTS]
-            # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
-            fits = [Guess(f"spline fit of (a) from {r['guess']}", r["excitations"],
-                          independent=r["independent"] and r["origin"] != warm_name, origin=r["origin"]) for r in near]
-            fit_runs = run(solve_guess, fits)
-            runs += fit_runs
-            fit_free = {"free_objective_mps": top, "free_wall_s": time.perf_counter() - free_start,
-                        "fits": [{"from": r["guess"], "free_mps": r["record"]["objective_mps"],
-                                  "objective_mps": fit["record"]["objective_mps"], "feasible": replay_rank(fit)[0],
-                                  "independent": fit["independent"]} for r, fit in zip(near, fit_runs)]}
+            fits, fit_free = _fit_free_round(run, runs, task, compiled, settings, workers)
+            runs += fits
     wall = time.perf_counter() - start
+    return _reference(compiled, settings, runs, wall, workers, n_rounds, fit_free, warm)
 
+
+def _screen_and_polish(run: Stages, guesses: list[Guess], settings: ReferenceSettings, workers: int) -> list[Solve]:
+    """Screen every guess, polish the best ``polish_guesses`` by their screens, then a batch of one
+    per worker at a time while the best is unconfirmed; the solves in the order of the guesses."""
+    screens = run(screen_guess, guesses)
+    order = sorted(range(len(screens)), key=lambda i: screens[i].record.rank_mps, reverse=True)
+    n_polish = min(settings.polish_guesses, len(screens))
+    polished = dict(zip(order[:n_polish], run(polish_guess, [screens[i] for i in order[:n_polish]])))
+    pending = order[n_polish:]
+    while _confirmations(list(polished.values()), settings.confirm_tol) < 2 and pending:
+        batch, pending = pending[:workers], pending[workers:]
+        polished.update(zip(batch, run(polish_guess, [screens[i] for i in batch])))
+    return [polished[i] if i in polished else unpolished(screens[i]) for i in range(len(screens))]
+
+
+def _confirming_rounds(run: Stages, runs: list[Solve], n_guesses: int, compiled: CompiledTask,
+                       settings: ReferenceSettings, workers: int) -> list[Solve]:
+    """``runs`` and the solves of further guesses, a round of one per worker at a time, until the
+    best is confirmed or ``extra_guesses`` are spent: new CMA-ES seeds, for (b) alternating with hops
+    from the best solve."""
+    seed = settings.seed + min(settings.cmaes_guesses, settings.n_guesses - 1)
+    limit = n_guesses + settings.extra_guesses
+    hop_rng, hops = np.random.default_rng([settings.seed, 1]), 0
+    spline = SplineParameterization(compiled, settings.n_knots)
+    with RolloutEngine(compiled) as engine:
+        while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
+            batch, best = [], _best(runs)
+            for _ in range(min(workers, limit - len(runs))):
+                if settings.spline and (len(runs) + len(batch) - n_guesses) % 2 == 0 and best.rank()[0]:
+                    hops += 1
+                    delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
+                    origin = best.screen.origin
+                    batch.append(_perturbed(f"hop-{hops} of {origin}", spline, engine, delta, best.params,
+                                            independent=False, origin=origin))
+                else:
+                    batch.append(Guess(f"cmaes-{seed}", cmaes_seed=seed))
+                    seed += 1
+            runs = runs + run(solve_guess, batch)
+    return runs
+
+
+def _fit_free_round(run: Stages, runs: list[Solve], task: TossTask, compiled: CompiledTask,
+                    settings: ReferenceSettings, workers: int) -> tuple[list[Solve], dict]:
+    """(b)'s last round: the free reference (a) solved from (b)'s best, then solves from the spline fits
+    of that (a)'s best solves; their solves and result.json's ``fit_free_round``."""
+    free_start = time.perf_counter()
+    warm_name = "best spline solve (b)"
+    free = compute_reference(task, replace(settings, spline=False, warm_from_spline=False), workers,
+                             compiled=compiled, start_from=Guess(warm_name, _best(runs).chosen.excitations))
+    top = free.result.objective_mps
+    near = sorted((r for r in free.runs
+                   if r.rank()[0] and r.chosen.record["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
+                  key=Solve.rank, reverse=True)[:FIT_FREE_STARTS]
+    # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
+    fits = [Guess(f"spline fit of (a) from {r.screen.guess}", r.chosen.excitations,
+                  independent=r.screen.independent and r.screen.origin != warm_name, origin=r.screen.origin)
+            for r in near]
+    fit_runs = run(solve_guess, fits)
+    return fit_runs, {"free_objective_mps": top, "free_wall_s": time.perf_counter() - free_start,
+                      "fits": [{"from": r.screen.guess, "free_mps": r.chosen.record["objective_mps"],
+                                "objective_mps": fit.chosen.record["objective_mps"], "feasible": fit.rank()[0],
+                                "independent": fit.screen.independent} for r, fit in zip(near, fit_runs)]}
+
+
+def _reference(compiled: CompiledTask, settings: ReferenceSettings, runs: list[Solve], wall: float, workers: int,
+               n_rounds: int, fit_free: dict | None, warm: Reference | None) -> Reference:
+    """The best solve's replay and its record: result.json's method-specific numbers (``extra``)."""
     best = _best(runs)
+    chosen = best.chosen
     confirmations = _confirmations(runs, settings.confirm_tol)
     with RolloutEngine(compiled) as engine:
-        rollouts = engine.simulate(best["excitations"][None])
+        rollouts = engine.simulate(chosen.excitations[None])
     steps_per_rollout = compiled.n_controls * compiled.n_substeps
     extra = {
         "reference": "b: spline knots" if settings.spline else "a: free excitations",
@@ -361,51 +471,45 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                          + ("every step" if settings.path_sharpness is None
                             else f"smooth max and min (rho {settings.path_sharpness:g})"),
         "settings": asdict(settings), "version": VERSION,
-        "cost": -best["method_objective_mps"],
-        "iterations": best["iterations"], "ipopt_status": best["ipopt_status"],
-        "ipopt_status_name": best["ipopt_status_name"], "best_guess": best["guess"],
-        "best_iteration": best["best_iteration"], "stalled": best["stalled"],
-        "replay": replay_summary(best["method_objective_mps"], rollouts.metrics.record(0)),
-        "max_defect": best["max_defect"],
-        "spread": _spread([r["record"]["objective_mps"] if replay_rank(r)[0] else None for r in runs]),
-        "screen_spread": _spread([r["screen_mps"] if r["screen_violation"] <= SCREEN_RANK_VIOLATION else None
+        "cost": -chosen.method_objective_mps,
+        "iterations": best.ipopt.n_iter, "ipopt_status": best.ipopt.status,
+        "ipopt_status_name": best.ipopt.status_name, "best_guess": best.screen.guess,
+        "best_iteration": chosen.iteration, "stalled": best.stalled,
+        "replay": replay_summary(chosen.method_objective_mps, rollouts.metrics.record(0)),
+        "max_defect": best.max_defect,
+        "spread": _spread([r.chosen.record["objective_mps"] if r.rank()[0] else None for r in runs]),
+        "screen_spread": _spread([r.screen.objective_mps if r.screen.violation <= SCREEN_RANK_VIOLATION else None
                                   for r in runs]),
-        "polished": sum(r["polished"] for r in runs),
+        "polished": sum(r.polished for r in runs),
         "confirmations": confirmations, "confirmed": confirmations >= 2, "extra_guesses_run": n_rounds,
         "fit_free_round": fit_free,
-        "guesses": [{k: r[k] for k in ("guess", "independent", "origin", "guess_mps", "guess_feasible", "search_rollouts",
-                                       "screen_mps", "screen_violation", "screen_iterations", "polished",
-                                       "method_objective_mps", "iterations", "ipopt_status_name", "wall_s",
-                                       "search_wall_s", "max_defect", "best_iteration", "stalled",
-                                       "final_iterate_mps", "final_iterate_violation")}
-                    | {key: None if r["record"] is None else r["record"][key] for key in ("objective_mps", "violation")}
-                    | {"feasible": r["record"] is not None and bool(r["record"]["feasible"]),
-                       "screen_rank": float(r["screen_rank"]) if np.isfinite(r["screen_rank"]) else None} for r in runs],
-        "workers": workers, "peak_control": float(np.max(best["excitations"])),
+        "guesses": [r.summary() for r in runs],
+        "workers": workers, "peak_control": float(np.max(chosen.excitations)),
     }
     if settings.spline:
-        lo, hi = best["unclipped_range"]
+        unclipped = chosen.unclipped
+        lo, hi = float(unclipped.min()), float(unclipped.max())
         extra["spline_clip"] = {"unclipped_min": lo, "unclipped_max": hi, "active": bool(lo < 0.0 or hi > 1.0),
-                                "clipped_fraction": best["clipped_fraction"]}
+                                "clipped_fraction": float(np.mean((unclipped < 0.0) | (unclipped > 1.0)))}
     if warm is not None:
         extra["warm_start"] = {"objective_mps": warm.result.objective_mps, "path": str(warm.path) if warm.path else None,
                                "wall_s": warm.result.wall_s, "from_cache": warm.from_cache}
     result = RunResult.from_rollout(
         "multiple-shooting/" + ("spline" if settings.spline else "free"), compiled, rollouts,
-        seed=settings.seed, n_rollouts=int(round(sum(r["steps"] for r in runs) / steps_per_rollout)),
-        wall_s=wall, status=best["ipopt_status_name"],
-        params=None if best["params"] is None else best["params"].tolist(), extra=extra)
-    return Reference(result, rollouts, best["excitations"], compiled, runs=runs)
+        seed=settings.seed, n_rollouts=int(round(sum(r.steps for r in runs) / steps_per_rollout)),
+        wall_s=wall, status=best.ipopt.status_name,
+        params=None if best.params is None else best.params.tolist(), extra=extra)
+    return Reference(result, rollouts, chosen.excitations, compiled, runs=runs)
 
 
-def _best(runs: list[dict]) -> dict:
-    return max((r for r in runs if r["polished"]), key=replay_rank)
+def _best(runs: list[Solve]) -> Solve:
+    return max((r for r in runs if r.polished), key=Solve.rank)
 
 
-def _confirmations(runs: list[dict], tol: float) -> int:
+def _confirmations(runs: list[Solve], tol: float) -> int:
     """How many independent starts (guesses, not hops; distinct origins) have a solve that reached the
     best feasible replay, to ``tol`` relative: two mean that the best is not one start's accident."""
-    ok = [(r["record"]["objective_mps"], r["independent"], r["origin"]) for r in runs if replay_rank(r)[0]]
+    ok = [(r.chosen.record["objective_mps"], r.screen.independent, r.screen.origin) for r in runs if r.rank()[0]]
     if not ok:
         return 0
     best = max(v for v, _, _ in ok)

@@ -77,13 +77,30 @@ def replay_summary(method_mps: float, record: dict) -> dict:
             "within_tolerance": error <= REPLAY_TOL, "tolerance": REPLAY_TOL, "feasible": record["feasible"]}
 
 
-def replay_rank(run: dict) -> tuple[bool, float]:
-    """Feasible replays that reproduce their method's objective first, then the replayed objective."""
-    rec = run["record"]
-    if rec is None:  # screened, not polished
-        return False, -np.inf
-    ok = rec["feasible"] and replay_summary(run["method_objective_mps"], rec)["relative_error"] <= REPLAY_TOL
-    return ok, -np.inf if rec["objective_mps"] is None else rec["objective_mps"]
+@dataclass
+class Replay:
+    """An iterate's excitations simulated open loop by the engine (:meth:`MultipleShooting.replay`)."""
+
+    z: np.ndarray
+    """The iterate (scaled)."""
+    controls: np.ndarray
+    """Its controls: the excitations U (n_controls, n_muscles) or the spline's knots K."""
+    excitations: np.ndarray
+    """(n_controls, n_muscles) as the engine played them."""
+    unclipped: np.ndarray
+    """The same before the clip to [0, 1]."""
+    method_objective_mps: float
+    """The NLP's own objective at the iterate (m/s)."""
+    record: dict
+    """The replay's metrics (``Metrics.record``: objective_mps, violation, feasible, ...)."""
+    iteration: int
+    """The iterate's IPOPT iteration (0: the guess itself)."""
+
+    def rank(self) -> tuple[bool, float]:
+        """Feasible replays that reproduce their method's objective first, then the replayed objective."""
+        error = replay_summary(self.method_objective_mps, self.record)["relative_error"]
+        ok = self.record["feasible"] and error <= REPLAY_TOL
+        return ok, -np.inf if self.record["objective_mps"] is None else self.record["objective_mps"]
 
 
 @dataclass(frozen=True)
@@ -180,7 +197,7 @@ class MultipleShooting:
         self._build_structure()
         self._cl, self._cu = self.bounds()[2:]
         self.stall_iterations, self.stall_tol = int(stall_iterations), float(stall_tol)
-        self.best: dict | None = None
+        self.best: Replay | None = None
         """The accepted iterate whose open-loop replay is the best feasible one (see :meth:`on_iterate`)."""
         self.history: list[tuple[float, float]] = []
         """(iterate objective, best replayed objective so far) per accepted iterate, m/s."""
@@ -360,12 +377,13 @@ class MultipleShooting:
         played = np.clip(unclipped, 0.0, 1.0) if self.spline is None else self.spline.excitations(C)[0]
         return played, unclipped
 
-    def replay(self, z: np.ndarray, method_mps: float) -> dict:
-        """z's excitations simulated open loop by the engine, beside the method's objective ``method_mps``."""
+    def replay(self, z: np.ndarray, method_mps: float, iteration: int) -> Replay:
+        """z's excitations simulated open loop by the engine, beside the method's objective ``method_mps``
+        at IPOPT's ``iteration``."""
         played, unclipped = self.excitations(z)
         self.n_replays += 1
-        return {"z": z.copy(), "C": self.unpack(z)[1], "excitations": played, "unclipped": unclipped,
-                "method_objective_mps": method_mps, "record": self.engine.simulate(played[None]).metrics.record(0)}
+        return Replay(z.copy(), self.unpack(z)[1], played, unclipped, method_mps,
+                      self.engine.simulate(played[None]).metrics.record(0), iteration)
 
     def on_iterate(self, iteration: int, z: np.ndarray) -> bool:
         """Replay every accepted iterate within ITERATE_TOL whose objective beats the best replay so far
@@ -378,13 +396,13 @@ class MultipleShooting:
         final to 1e-4 by iteration 200 to 330 of 500)."""
         iteration += self.iteration_offset
         method, violation = -self.objective(z) / self.objective_scale, self.violation(z)
-        best = -np.inf if self.best is None else self.best["record"]["objective_mps"]
+        best = -np.inf if self.best is None else self.best.record["objective_mps"]
         # An iterate no better than the best replay would need a replay above its own objective to beat it.
         if violation <= ITERATE_TOL and method > best:
-            run = self.replay(z, method)
-            if replay_rank(run)[0] and run["record"]["objective_mps"] > best:
-                self.best = run | {"iteration": iteration}
-                best = run["record"]["objective_mps"]
+            run = self.replay(z, method, iteration)
+            if run.rank()[0] and run.record["objective_mps"] > best:
+                self.best = run
+                best = run.record["objective_mps"]
         self.history.append((method, best))
         if self.best is not None and len(self.history) > self.stall_iterations:
             window = np.array(self.history[-self.stall_iterations - 1:])
