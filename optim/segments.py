@@ -7,7 +7,8 @@ default) over each into the Jacobians of its end state and inner angles. The mus
 excitation columns are closed form (:func:`muscle_step_derivatives`: an excitation moves only its
 own activation within a step, and an activation depends on no other state), which leaves MuJoCo
 the joint rows; those change smoothly with the state, so they may be differenced every ``hold``-th
-physics step and interpolated in between. :class:`Endpoint` is the objective point at T.
+physics step and interpolated in between (why and how accurate: docs/decisions.md#transition-derivatives).
+:class:`Endpoint` is the objective point at T.
 
 The multiple-shooting references (``optim.reference``) and the shooting methods' transition
 derivatives (``optim.derivatives.TransitionDerivatives``) both stand on this module.
@@ -26,8 +27,7 @@ from envs.rollout import state_slices
 from envs.task import CompiledTask
 
 TRANSITION_EPS = {"forward": 1e-7, "central": 1e-6}
-"""Steps of the transition differences; measured against central differences of the segment map
-(50-ms toss): forward 1e-6: 2e-5 relative, 1e-7: 2e-6, 1e-8: 5e-7 (rounding takes over); central 1e-6: 3e-9."""
+"""Steps of MuJoCo's forward and central transition differences (docs/decisions.md#transition-derivatives)."""
 
 
 def check_count(name: str, value) -> None:
@@ -37,7 +37,8 @@ def check_count(name: str, value) -> None:
 
 
 def without_sensors(model: mujoco.MjModel) -> mujoco.MjModel:
-    """A copy of ``model`` that skips MuJoCo's sensors (9% of an Arm28 step), for dynamics that never read them."""
+    """A copy of ``model`` that skips MuJoCo's sensors, for dynamics that never read them
+    (docs/decisions.md#transition-derivatives)."""
     copied = copy.deepcopy(model)
     copied.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
     return copied
@@ -133,12 +134,10 @@ class Segments:
         ``mjd_transitionFD`` (forward, or central if ``centered``) takes A_t at every ``hold``-th
         physics step and at the last, and A_t is linear in t in between (``hold`` = 1: every step);
         at every step in a segment that reaches a joint stop (MuJoCo's limit constraint stiffens A_t
-        abruptly there: Arm28's elbow, d qvel / d qpos from 1 to 340). Where
-        :attr:`closed_form_muscles`, only the joint rows of A_t are differenced: the activation
-        rows are closed form at every step (:func:`muscle_step_derivatives`),
-        which matters because they jump with the excitations while the joint rows change smoothly
-        with the state (Arm28, 40-ms segments, hold 5: the segment Jacobians within 9e-4 of every
-        step's, relative; holding all of A_t constant over the 5 steps instead: 6e-2).
+        abruptly there). Where :attr:`closed_form_muscles`, only the joint rows of A_t are
+        differenced: the activation rows, which jump with the excitations while the joint rows change
+        smoothly with the state, are closed form at every step (:func:`muscle_step_derivatives`;
+        accuracy and cost: docs/decisions.md#transition-derivatives).
         """
         check_count("hold", hold)
         hold = int(hold)

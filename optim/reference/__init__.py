@@ -18,7 +18,8 @@ The layers, after OpenSim Moco's problem / solver settings / strategy / result:
 - :mod:`optim.reference.bench`: the benchmark.
 """
 from optim.reference.bench import bench_reference, machine_speed
-from optim.reference.cache import Reference, cache_key, load_reference, model_digest, reference_doubt, write_reference_run
+from optim.reference.cache import (Reference, cache_key, load_reference, model_digest, reference_doubt,
+                                   write_reference_run)
 from optim.reference.multistart import (FIT_FREE_STARTS, FIT_FREE_TOL, Guess, compute_reference, initial_guesses,
                                         polish_guess, reference, screen_guess, solve_guess)
 from optim.reference.nlp import START_WINDOW_S, MultipleShooting, ShootingScales, angle_bounds, replay_summary

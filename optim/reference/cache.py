@@ -1,11 +1,13 @@
 """Cached toss references: the :class:`Reference` record and its cache entries.
 
-Cache: ``runs/reference/<model>-<free|spline>-<hash>/`` (hash of the task dict, the compiled
-model, the start state, the settings and :data:`VERSION`) holds ``result.json``, ``excitations.npy``, the trajectory files
-and ``digests.json`` (the SHA-256 of each of them); :func:`reference` returns it without recomputing. An entry
-whose files do not match their digests, or whose replay no longer gives its objective, is recomputed and
-replaced (one line on stderr says so); an entry appears and is replaced by one rename, so a reader never
-sees half of one, and of concurrent writers the last complete write wins.
+An entry ``<cache>/<model>-<free|spline>-<hash>/`` (:func:`cache_key`: hash of the task dict, the
+compiled model, the start state, the settings and ``VERSION``) holds ``result.json``,
+``excitations.npy``, the trajectory files and ``digests.json`` (the SHA-256 of each of them). An
+entry whose files do not match their digests, or whose replay no longer gives its objective, is not
+returned (:func:`load_reference`; one line on stderr says so); an entry appears and is replaced by
+one rename (:func:`store_reference`), so a reader never sees half of one, and of concurrent writers
+the last complete write wins. ``optim.reference.multistart.reference`` looks entries up and stores
+them.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from optim.record import RunResult, replays_to, write_config, write_run
 from optim.reference.settings import VERSION, ReferenceSettings
 
 DEFAULT_CACHE = Path("runs") / "reference"
+"""Where ``reference`` keeps its entries unless told otherwise."""
 BEATEN_TOL = 1e-3
 """Relative margin by which a feasible toss of the same spline space must beat reference (b) to
 show that the reference solve missed its optimum (below it: solver tolerances)."""

@@ -1,19 +1,21 @@
-"""The multi-start strategy of a toss reference: guesses, screens, polishes, confirmations.
-
+"""The multi-start strategy of a toss reference (:func:`compute_reference`) and the cached
+reference (:func:`reference`).
 
 Several initial guesses (``n_guesses``): the static excitations, the best tosses of short CMA-ES
 searches over the knots (``cmaes_guesses``) and random spline perturbations of the static knots,
 shrunk until the arm stays within its ranges; for (a) also the best (b). Every guess is screened
 (:func:`screen_guess`: its first ``screen_iterations``) and the best ``polish_guesses`` by their
-screens are polished (:func:`polish_guess`: on from there); more are polished while the best is unconfirmed. Every accepted iterate with a small violation
-is replayed open loop (one rollout); a polish ends when neither that best replay nor the iterates'
-objective has moved for ``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The
-best replayed feasible solve is kept; until a second solve confirms it (``confirm_tol``), rounds of
-further guesses run (at most ``extra_guesses``, each screened and polished): new CMA-ES seeds, for (b) alternating with hops
-from the best solve; a (b) still unconfirmed then solves (a) from its best and starts once more
-from the spline fits of that (a)'s best solves (``fit_free_round``). A confirmation counts starts,
-not solves: two solves whose guesses share an origin count once. result.json records the spread of
-all of them and whether the best was confirmed.
+screens are polished (:func:`polish_guess`: on from there); more are polished while the best is
+unconfirmed. Every accepted iterate with a small violation is replayed open loop (one rollout); a
+polish ends when neither that best replay nor the iterates' objective has moved for
+``stall_iterations`` (or at ``max_iter``, or by IPOPT's own tests). The best replayed feasible
+solve is kept; until a second solve confirms it (``confirm_tol``), rounds of further guesses run
+(at most ``extra_guesses``, each screened and polished): new CMA-ES seeds, for (b) alternating with
+hops from the best solve; a (b) still unconfirmed then solves (a) from its best and starts once
+more from the spline fits of that (a)'s best solves (``fit_free_round``). A confirmation counts
+starts, not solves: two solves whose guesses share an origin count once. result.json records the
+spread of all of them and whether the best was confirmed. Why each constant has its value:
+docs/decisions.md (the toss references).
 """
 from __future__ import annotations
 
@@ -49,8 +51,7 @@ WARM_START = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "wa
               "warm_start_slack_bound_push": 1e-9, "warm_start_slack_bound_frac": 1e-9,
               "warm_start_mult_bound_push": 1e-9}
 """IPOPT options of a solve continued from an earlier one's point, multipliers and barrier parameter
-(``mu_init``: restarted at its initial 1e-3 instead, Arm28 (a) polishes took twice the iterations or
-failed to find a feasible iterate in 257). Evidence: ``docs/decisions.md``, reference constants."""
+(docs/decisions.md#polishes)."""
 
 
 @dataclass
@@ -69,11 +70,8 @@ class Guess:
 
 
 def initial_guesses(task: CompiledTask, settings: ReferenceSettings, engine: RolloutEngine) -> list[Guess]:
-    """Static excitations, CMA-ES searches, then random spline perturbations kept within the
-    joint ranges (amplitude 0.3 shrinks to 0.009 on Arm28: near-static starts). The searches start
-    elsewhere: Arm28 (b) (block 4), both seeds end within 0.01% of the static guess's 7.406 m/s;
-    Arm26 (a) (block 1), of eleven guesses only CMA-ES seed 5 and the warm start from (b) left the
-    1.07 m/s optimum (5.10 m/s)."""
+    """Static excitations, CMA-ES searches (run by the solving worker), then random spline
+    perturbations kept within the joint ranges (docs/decisions.md#guesses)."""
     spline = SplineParameterization(task, settings.n_knots)
     static = spline.static_params()
     guesses = [Guess("static", spline.excitations(static)[0], static)]
@@ -99,7 +97,8 @@ def _perturbed(name: str, spline: SplineParameterization, engine: RolloutEngine,
 
 def cmaes_guess(task: CompiledTask, settings: ReferenceSettings, seed: int, nthread: int | None = None) -> tuple[Guess, dict]:
     """The best toss of a ``cmaes_rollouts`` CMA-ES search over the spline knots (the shooting
-    methods' own, ``optim.population``): the best feasible one, else the search's final mean."""
+    methods' own, ``optim.population``): the best feasible one, else the search's final mean; and
+    the search's ``search_rollouts`` and ``search_wall_s`` (the :class:`ScreenRecord` fields)."""
     problem = ShootingProblem(task, ProblemOptions(n_knots=settings.n_knots), RolloutEngine(task, nthread=nthread))
     try:
         optimizer = CMAES(problem.spline.static_params(), problem.lb, problem.ub, seed, CMAESOptions())
@@ -128,6 +127,7 @@ def _shooting_problem(task: CompiledTask, settings: ReferenceSettings, nthread: 
 
 
 def _steps(problem: MultipleShooting, task: CompiledTask) -> int:
+    """Physics steps ``problem`` has simulated, its whole-toss replays included."""
     return problem.seg.steps_run + problem.n_replays * task.n_controls * task.n_substeps
 
 
@@ -224,10 +224,9 @@ class Solve:
 
 def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, nthread: int | None = None) -> Screen:
     """The first ``screen_iterations`` of a solve from ``guess`` (fewer if IPOPT or the stall rule ends it
-    sooner). Its multiple-shooting objective there ranks the
-    guesses (:func:`compute_reference`, ``SCREEN_RANK_VIOLATION``); :func:`polish_guess` goes on from
-    its point, multipliers and curvature. (The open-loop replay of such a point says
-    little: Arm28 (b), static guess, 7.404 m/s at a violation of 1.4e-5 replayed to 5.41.)"""
+    sooner). Its multiple-shooting objective there, not its replay, ranks the guesses
+    (``SCREEN_RANK_VIOLATION``; docs/decisions.md#screens); :func:`polish_guess` goes on from its
+    point, multipliers and curvature."""
     search = {"search_rollouts": 0, "search_wall_s": 0.0}
     independent, origin = guess.independent, guess.origin or guess.name
     if guess.cmaes_seed is not None:
@@ -243,8 +242,7 @@ def screen_guess(task: CompiledTask, settings: ReferenceSettings, guess: Guess, 
         S = _node_states(problem, excitations)
         problem.n_replays += 1
         z0 = np.clip(problem.pack(S, excitations, params), lb, ub)
-        # The guess itself is a candidate: a solve may wander off a good start (on Arm26 (a) the
-        # solve from the 3.13-m/s spline optimum ended at 0.64 m/s after 500 iterations).
+        # The guess itself is a candidate: a solve may wander off a good start (docs/decisions.md#guesses).
         initial = problem.replay(z0, -problem.objective(z0) / problem.objective_scale, 0)
         problem.screen_limit = settings.screen_iterations
         result = solve_ipopt(problem, z0, lb, ub, cl, cu, settings.ipopt_options())
@@ -276,7 +274,7 @@ def polish_guess(task: CompiledTask, settings: ReferenceSettings, screened: Scre
         while not (problem.stalled or result.success or result.n_iter >= settings.max_iter):
             problem.iteration_offset = result.n_iter
             options = settings.ipopt_options() | WARM_START | {"max_iter": settings.max_iter - result.n_iter}
-            if np.isfinite(result.mu):  # where the barrier had got to (Arm28 (a): from 1e-3 to 3e-5)
+            if np.isfinite(result.mu):  # where the barrier had got to (docs/decisions.md#polishes)
                 options["mu_init"] = result.mu
             more = solve_ipopt(problem, result.x, lb, ub, cl, cu, options, multipliers=result)
             result = replace(more, n_iter=result.n_iter + more.n_iter, wall_s=result.wall_s + more.wall_s,
@@ -340,6 +338,7 @@ def _stages(stack: ExitStack, task: TossTask, compiled: CompiledTask, settings: 
 
 
 def _spread(objectives: list[float | None]) -> dict:
+    """result.json's spread of ``objectives`` (m/s; None: not counted as feasible)."""
     values = np.array([np.nan if v is None else v for v in objectives], float)
     ok = values[np.isfinite(values)]
     if not ok.size:
@@ -354,8 +353,9 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                       start_from: Guess | None = None) -> Reference:
     """Screen every guess, polish the best, keep the best feasible replay (no caching of this result).
 
-    ``workers``: parallel solves (one core each; default min(cores, guesses)); results do not depend
-    on it. ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
+    ``workers``: parallel solves (one core each; default min(cores, guesses)); a batch of polishes
+    or a round of further guesses takes one per worker, so how many solves run can depend on it.
+    ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
     ``compiled``: the caller's compilation of ``task``, if it has one. ``start_from``: one more
     guess (the best (b) solve, when (b)'s ``fit_free_round`` solves (a) from it).
     """
@@ -389,7 +389,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
             fits, fit_free = _fit_free_round(run, runs, task, compiled, settings, workers)
             runs += fits
     wall = time.perf_counter() - start
-    return _reference(compiled, settings, runs, wall, workers, n_rounds, fit_free, warm)
+    return _best_reference(compiled, settings, runs, wall, workers, n_rounds, fit_free, warm)
 
 
 def _screen_and_polish(run: Stages, guesses: list[Guess], settings: ReferenceSettings, workers: int) -> list[Solve]:
@@ -455,8 +455,8 @@ def _fit_free_round(run: Stages, runs: list[Solve], task: TossTask, compiled: Co
                                 "independent": fit.screen.independent} for r, fit in zip(near, fit_runs)]}
 
 
-def _reference(compiled: CompiledTask, settings: ReferenceSettings, runs: list[Solve], wall: float, workers: int,
-               n_rounds: int, fit_free: dict | None, warm: Reference | None) -> Reference:
+def _best_reference(compiled: CompiledTask, settings: ReferenceSettings, runs: list[Solve], wall: float,
+                    workers: int, n_rounds: int, fit_free: dict | None, warm: Reference | None) -> Reference:
     """The best solve's replay and its record: result.json's method-specific numbers (``extra``)."""
     best = _best(runs)
     chosen = best.chosen

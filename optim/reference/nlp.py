@@ -1,10 +1,9 @@
-"""The multiple-shooting NLP of a toss reference, with cyipopt's callback names.
+"""The multiple-shooting NLP of a toss reference (:class:`MultipleShooting`, cyipopt's callback names).
 
-Multiple shooting. Nodes s_k = (qpos, qvel, act) at t_k = k L dt_c, k = 0 .. N (N = n_controls / L,
-s_0 the task's static start, fixed; L = ``block``, 4 by default: 40-ms shots, each of them the
-simulator's own steps, so the 10-ms excitations and the 10-ms activation time constant are
-resolved whatever L is); controls U (n_controls x n_muscles). Segment k is L control intervals
-of MuJoCo steps (10 per interval: the engine's dynamics exactly):
+Nodes s_k = (qpos, qvel, act) at t_k = k L dt_c, k = 0 .. N (N = n_controls / L, s_0 the task's
+static start, fixed; L = ``block``); controls U (n_controls x n_muscles). Segment k is L control
+intervals of the simulator's own steps (``optim.segments.Segments``), so the 10-ms excitations and
+the 10-ms activation time constant are resolved whatever L is:
 
     (F_k(s_k, U_k) - s_{k+1}) / state_scale = 0      defects
     KSmax_k(q) <= hi - margin, KSmin_k(q) >= lo + margin   the physics steps inside segment k
@@ -18,13 +17,13 @@ KSmax and KSmin are Kreisselmeier-Steinhauser smooth bounds of each coordinate o
 inner steps, conservative by construction (``MultipleShooting._path``): every step stays in range
 with two rows per coordinate and segment instead of one per step (in the first ``START_WINDOW_S``,
 and with ``path_sharpness=None`` everywhere, every step is its own row).
+
 Spline (b): the free knots K (within the spline's bounds) replace U as variables and
 U = clip(W K + W_0 a_0, 0, 1) feeds every segment, exactly as in the shooting methods: MuJoCo
 clamps the excitations to their range and its transition derivatives are zero there, which is
-the derivative of the clip (result.json records how much of the spline is clipped). Constraining
-0 <= W K + W_0 a_0 <= 1 instead (1 600 linear rows on 32 knots) made the KKT systems degenerate:
-MUMPS kept enlarging its workspace and one guess ran for over 20 minutes. Every segment shares K,
-so the per-segment curvature updates below all refine the 32-dimensional curvature in K.
+the derivative of the clip (result.json records how much of the spline is clipped; why not linear
+rows: docs/decisions.md#transcription). Every segment shares K, so the per-segment curvature
+updates below all refine the curvature in K.
 
 Robust tasks (``model_error > 0``, ``envs.task``): the NLP holds one chain of N segments per
 variant of the model-error set, every chain driven by the same controls from the same start, each
@@ -32,12 +31,13 @@ with its own defects, path rows and hand row; the objective is the epigraph of t
 maximise t subject to v^k(s^k_N) >= t for every chain k. The Hessian stays block diagonal (one
 block per segment of every chain) and the replays are the engine's worst case.
 
-is block diagonal: one (nx + L n_muscles)^2 block per segment plus the (nq + nv)^2 endpoint block
-(differences of ``mj_forward``). ``hessian='block-bfgs'`` (default) keeps one damped-BFGS
-matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T lambda_k (partitioned
-quasi-Newton); ``'finite-difference'`` takes every block by second differences of the segment
-map (one batched rollout call of N (1 + n + n (n + 1) / 2), n = nx + L n_muscles: ~10 times the
-cost of an iteration); ``'limited-memory'`` is IPOPT's L-BFGS.
+Derivatives: the segment Jacobians are ``Segments.linearize``'s. The Lagrangian is a sum of
+per-segment terms, so its Hessian is block diagonal: one (nx + L n_muscles)^2 block per segment
+plus the (nq + nv)^2 endpoint block (differences of ``mj_forward``). ``hessian='block-bfgs'``
+(default) keeps one damped-BFGS matrix per segment, updated from y_k = (J_k(z) - J_k(z_prev))^T
+lambda_k (partitioned quasi-Newton); ``'finite-difference'`` takes every block by second
+differences of the segment map (one batched rollout call of N (1 + n + n (n + 1) / 2) segments,
+n = nx + L n_muscles); ``'limited-memory'`` is IPOPT's L-BFGS.
 """
 from __future__ import annotations
 
@@ -253,7 +253,7 @@ class MultipleShooting:
         q_lo, q_hi = angle_bounds(t, mg)
         # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
         # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
-        # (800 on Arm28) that pull the solution (docs/decisions.md, reference constants).
+        # that pull the solution (docs/decisions.md#transcription).
         x_lo = np.concatenate([q_lo, np.full(seg.nv + seg.na, -np.inf)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv + seg.na, np.inf)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds
@@ -313,9 +313,8 @@ class MultipleShooting:
 
         KS(v) = max v + log(sum exp(rho (v - max v))) / rho lies between max v and max v + log(n_sub) / rho,
         so its bound keeps every step within range (conservative by at most 3.7e-4 rad at rho = 1e4,
-        40-ms segments). It replaces 39 rows per coordinate and segment by two: with one row per step,
-        the barrier terms of thousands of inactive rows pulled the solution off the optimum (Arm28 (b)
-        7.372 against 7.407 m/s) and the KKT systems were larger (see ``PATH_SHARPNESS``).
+        40-ms segments), with two rows per coordinate and segment instead of 39 (why:
+        docs/decisions.md#transcription).
         """
         lead = q.shape[:-2]
         flat = q.reshape(*lead, -1)
@@ -387,13 +386,10 @@ class MultipleShooting:
 
     def on_iterate(self, iteration: int, z: np.ndarray) -> bool:
         """Replay every accepted iterate within ITERATE_TOL whose objective beats the best replay so far
-        (one rollout) and keep the best feasible replay that agrees with its iterate; stop when that best and the iterates' own objective have
-        both stayed within ``stall_tol`` (relative) of it for ``stall_iterations`` (or at
-        :attr:`screen_limit`). IPOPT's own tests seldom
-        pass here: on the kinks of the clip and of the activation clamp the iterates chatter
-        (defects 1e-14, then 1e-4) and the dual infeasibility stalls near 1e-2, for hundreds of
-        iterations that no longer change the trajectory (measured on Arm28, block 1: the best replay was
-        final to 1e-4 by iteration 200 to 330 of 500)."""
+        (one rollout) and keep the best feasible replay that agrees with its iterate (:attr:`best`);
+        False (stop) once that best and the iterates' own objective have both stayed within
+        ``stall_tol`` (relative) of it for ``stall_iterations``, or at :attr:`screen_limit`. IPOPT's
+        own tests seldom pass on these kinked problems (docs/decisions.md#polishes)."""
         iteration += self.iteration_offset
         method, violation = -self.objective(z) / self.objective_scale, self.violation(z)
         best = -np.inf if self.best is None else self.best.record["objective_mps"]

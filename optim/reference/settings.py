@@ -16,21 +16,19 @@ ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""
 HOLD_STEPS = 5
 """Physics steps per transition derivative of the joint rows (``Segments.linearize``: linear in
-time in between, the muscles' rows closed form at every step). Evidence: ``docs/decisions.md``, reference constants."""
+time in between, the muscles' rows closed form at every step; docs/decisions.md#transition-derivatives)."""
 SCREEN_RANK_VIOLATION = 0.1
-"""A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m):
-a screen cut at ``screen_iterations`` is still infeasible (Arm28 (b), iteration 100: 2e-3 to 3e-2).
-Evidence: ``docs/decisions.md``, reference constants."""
-START_WINDOW_S = 0.05
-"""A coordinate that starts on its bound keeps the bound itself, not bound + margin, this long."""
+"""A screen's objective ranks its guess if its violation is at most this (scaled defects, rad, m);
+a screen is cut before it is feasible (docs/decisions.md#screens)."""
 PATH_SHARPNESS = 1e4
 """rho (per rad or m) of the smooth max and min that bound the angles over a segment's inner steps
-(``MultipleShooting._path``); None: one constraint row per step. Evidence: ``docs/decisions.md``, reference constants."""
+(``MultipleShooting._path``; docs/decisions.md#transcription)."""
 REPLAY_TOL = 0.01
 """The replayed objective must be within this relative error of the method's own."""
 
 
 def check_sharpness(value) -> None:
+    """ValueError unless ``value`` is None or a positive finite number (a path sharpness)."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                               or not (np.isfinite(value) and value > 0)):
         raise ValueError(f"path_sharpness must be None or a positive number, got {value!r}")
@@ -45,35 +43,33 @@ class ReferenceSettings:
     n_knots: int = 5
     block: int = 4
     """Control intervals per shooting segment (nodes every ``block`` x 10 ms; the excitations still
-    change every 10 ms and the joint ranges hold at every physics step). Which optimum a solve
-    finds depends on it. Fewer nodes cost the same transition derivatives (one call per physics step)
-    and a smaller KKT system. Evidence: ``docs/decisions.md``, reference constants."""
+    change every 10 ms and the joint ranges hold at every physics step). Which optimum a solve finds
+    depends on it (docs/decisions.md#transcription)."""
     path_sharpness: float | None = PATH_SHARPNESS
     """Joint ranges inside a segment: smooth max and min per coordinate (rho, per rad), or None: a row
-    per physics step (see ``PATH_SHARPNESS``). Either way every step stays within range."""
+    per physics step. Either way every step stays within range."""
     hessian: str = "block-bfgs"
+    """One of ``HESSIANS`` (the NLP's blocks: ``optim.reference.nlp``)."""
     hold_steps: int = HOLD_STEPS
     """Physics steps per transition derivative of the joint rows (``HOLD_STEPS``; 1: every step)."""
     differences: str = "forward"
-    """Transition derivatives: ``forward`` (half the cost of ``central``; measured on Arm28 (b), block 1, from
-    the static guess and four random ones, step 1e-6, 500 iterations without the stall stop: forward
-    4 of 5 at 7.350-7.354 m/s, central 2 of 5, the others at 7.244)."""
+    """MuJoCo's transition differences, ``forward`` or ``central`` (docs/decisions.md#transition-derivatives)."""
     stall_iterations: int = 20
     stall_tol: float = 1e-4
-    """A solve stops when its best replay and its iterates stayed this close this long (``on_iterate``). Evidence: ``docs/decisions.md``, reference constants."""
+    """A polish stops when its best replay and its iterates stayed this close (relative) for
+    ``stall_iterations`` (``MultipleShooting.on_iterate``; docs/decisions.md#polishes)."""
     n_guesses: int = 5
     cmaes_guesses: int = 2
     """Of the guesses after the static one, this many start from a short CMA-ES search over the
     spline knots (seeds ``seed``, ``seed + 1``, ...), the rest are random perturbations."""
     cmaes_rollouts: int = 300
-    """Rollouts of each CMA-ES search. A short search starts IPOPT from a rougher toss, which is as
-    good a start, and more diverse. Evidence: ``docs/decisions.md``, reference constants."""
+    """Rollouts of each CMA-ES search: a short search starts IPOPT from a rougher, more diverse toss
+    (docs/decisions.md#guesses)."""
     screen_iterations: int = 70
-    """A screen (:func:`screen_guess`) stops here; a polish goes on from there. Evidence: ``docs/decisions.md``, reference constants."""
+    """IPOPT iterations of a screen (``screen_guess``); its objective ranks the guesses (docs/decisions.md#screens)."""
     polish_guesses: int = 2
-    """Of the screened guesses (:func:`screen_guess`), this many, the best by their screen, are solved on
-    (:func:`polish_guess`); then one more per worker at a time while the best is
-    unconfirmed. Two can confirm each other."""
+    """Of the screened guesses, this many, the best by their screen, are solved on (``polish_guess``);
+    then one more per worker at a time while the best is unconfirmed. Two can confirm each other."""
     extra_guesses: int = 5
     """At most this many more guesses (see ``hop_amplitude``), a round of one per worker at a time,
     while the best replay is unconfirmed: no second independent guess (a hop is not one) within
@@ -81,19 +77,16 @@ class ReferenceSettings:
     confirm_tol: float = 1e-3
     hop_amplitude: float = 0.1
     """(b): confirming rounds alternate a hop from the best solve (its knots + U(-a, a), shrunk by
-    halves until the toss is feasible) with a new CMA-ES seed: the hop tells a solve stopped short
-    from a local optimum (Arm26, block 1: four hops from a 2.258 m/s best gave 2.255 to 2.279), the seed
-    looks for other optima. (a) takes seeds only: the free optimum sits on a knife edge, and on
-    Arm28 hops of its excitations started infeasible and ended at 5.1 and 7.3 m/s after 500 iterations."""
+    halves until the toss is feasible), which tells a solve stopped short from a local optimum, with
+    a new CMA-ES seed, which looks for other optima; (a) takes seeds only (docs/decisions.md#confirmations)."""
     fit_free_round: bool = True
     """(b): if still unconfirmed after its rounds, one more round: the spline fits of the best solves of
     a free reference (a) solved from this (b)'s best and its own guesses (it costs that (a);
-    ``FIT_FREE_*``). A fit is as independent as its (a) solve's start. Evidence: ``docs/decisions.md``, reference constants."""
+    ``FIT_FREE_*``). A fit is as independent as its (a) solve's start (docs/decisions.md#confirmations)."""
     seed: int = 0
     guess_amplitude: float = 0.3
-    """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range. Starts
-    that leave the ranges do not converge: Arm28 (b), five unshrunk a = 0.3 starts (violations 0.09 to
-    0.3 rad), none reached a feasible iterate (four hit 500 iterations, one failed restoration)."""
+    """Random guesses: static knots + U(-a, a), shrunk by halves until the arm stays in range
+    (docs/decisions.md#guesses)."""
     warm_from_spline: bool = True
     """(a): the best (b) is one more guess, so that (a) >= (b)."""
     warm_guesses: int | None = None
@@ -138,25 +131,10 @@ class ReferenceSettings:
         return replace(self, spline=True, n_guesses=self.warm_guesses or self.n_guesses, warm_guesses=None)
 
     def ipopt_options(self) -> dict:
-        """IPOPT options; measured on Arm28 from the static guess (2-s toss, one run each, block 1, central
-        transition differences):
-
-        - monotone barrier (the adaptive rule wandered, mu fell to 1e-11 with tiny steps);
-        - mu_init: (b) 1e-5: 7.183 m/s in 264 iterations (1e-3: 7.176 in 371; 1e-4 stopped at a
-          barrier plateau); (a) 1e-3: 8.109 m/s (1e-5: stuck at 6.04); again with block 4 and forward
-          differences ((b) static guess, a row per inner step): 1e-5: 7.372, 1e-4: 7.074,
-          1e-3: 7.233; with the smooth path bounds 1e-6 and 1e-7 found no feasible iterate in 500;
-        - mu stays at mu_init: the solves stall before the barrier problem is solved to
-          ``barrier_tol_factor`` (10) x mu. barrier_tol_factor 1e3 lets mu fall: Arm28 (b) 7.419 m/s
-          in 107 s against 7.406 in 79 s, but (a) then left the 8.10 optimum (best 8.080, 1 of 11
-          guesses, 437 s), so it stays at IPOPT's default;
-        - tight defects (the unstable arm amplifies them in the replay);
-        - 'acceptable' once the objective has stalled (relative 1e-6) for 10 iterations with the
-          defects below 1e-8 and the complementarity below 1e-4: the dual infeasibility stalls
-          near 1e-3 to 1e-1 (difference noise times the large multipliers of the unstable
-          dynamics; the kinks of the clipped spline and of the activation clamp), which keeps
-          the barrier parameter near 1e-5 to 3e-5 and IPOPT's own test from passing.
-        """
+        """IPOPT's options of a solve from a guess (docs/decisions.md#ipopt-options): IPOPT's monotone
+        barrier from ``mu_init``, tight defects (the unstable arm amplifies them in the replay), and
+        'acceptable' once the objective has stalled (relative 1e-6) for 10 iterations with the defects
+        below 1e-8 and the complementarity below 1e-4, whatever the dual infeasibility."""
         mu_init = self.mu_init if self.mu_init is not None else (1e-5 if self.spline else 1e-3)
         options = {"tol": self.tol, "max_iter": int(self.max_iter), "mu_init": mu_init,
                    "constr_viol_tol": 1e-8, "acceptable_constr_viol_tol": 1e-8, "acceptable_tol": 1e10,
@@ -167,6 +145,8 @@ class ReferenceSettings:
 
 
 def checked_settings(task, settings) -> ReferenceSettings:
+    """``settings`` (None: the defaults), validated; ValueError unless ``task`` is a TossTask and
+    ``settings`` a ReferenceSettings."""
     if not isinstance(task, TossTask):
         raise ValueError(f"task must be an envs.task.TossTask, got {type(task).__name__}")
     settings = ReferenceSettings() if settings is None else settings
