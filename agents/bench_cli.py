@@ -57,12 +57,10 @@ def _spline_reference(args, model: str) -> float:
     if args.reference is not None:
         return args.reference
     from envs.task import TossTask
-    from envs.records import user_cache
     from optim.reference.multistart import reference
     from optim.reference.settings import ReferenceSettings
 
-    return reference(TossTask(model=model), ReferenceSettings(spline=True),
-                     user_cache("reference")).result.objective_mps
+    return reference(TossTask(model=model), ReferenceSettings(spline=True)).result.objective_mps  # the user cache
 
 
 def run(args) -> int:
