@@ -29,13 +29,14 @@ penalty on the task's own min-over-time violation (``--constraints minmax``): 50
 5000 x: 2.93 (seed 0). pycma's AL on the task's min-over-time rows kept its multipliers too small
 (the stop-leaning tosses were ~0.09 rad infeasible at 7.2 m/s while the best feasible stayed 3.7).
 
-PSO: the global-best swarm with Clerc's constriction coefficients (inertia 0.7298, c1 = c2 =
-1.49618), velocities clamped to ``max_velocity`` of the box width, positions clipped into the box
-(the velocity component that hit a wall zeroed). Constraints by Deb's feasibility rules (no
-weight to tune): feasible beats infeasible; two feasible compare by v; two infeasible by V. A
-short vectorised implementation rather than pyswarms: pyswarms owns its loop (no ask/tell, so no
-per-generation checkpoint) and draws from numpy's global RNG; here the swarm carries its own
-``numpy.random.Generator``, which pickles with it.
+PSO: MATLAB ``particleswarm``'s algorithm, the report's PSO (:class:`PSO` lists the points of
+correspondence): adaptive random neighbourhoods, adaptive inertia, the stall counter. Constraints
+by Deb's feasibility rules (no weight to tune): feasible beats infeasible; two feasible compare by
+v; two infeasible by V. A short vectorised implementation rather than a library's: pyswarms and
+pymoo's PSO are other algorithms (global-best or ring topologies; pymoo's adapts its weights by
+Zhan et al.'s evolutionary states), and pyswarms owns its loop (no ask/tell, so no
+per-generation checkpoint); here the swarm carries its own ``numpy.random.Generator``, which
+pickles with it.
 """
 from __future__ import annotations
 
@@ -66,6 +67,13 @@ def violation_measure(problem: ShootingProblem, evaluation: Evaluation) -> np.nd
         return violation
     n = problem.task.n_controls
     return np.hstack([violation[:, :1], violation[:, 1:].reshape(len(rows), -1, n).mean(axis=2)])
+
+
+def penalty_fitness(problem: ShootingProblem, evaluation: Evaluation, weight: float) -> np.ndarray:
+    """Fitness to minimise, (B,): ``-v + weight * V`` (V: :func:`violation_measure` summed; a
+    diverged rollout's v is ``-FAILED_FITNESS``)."""
+    v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
+    return -v + weight * violation_measure(problem, evaluation).sum(axis=1)
 
 
 def _minimum_rows(problem: ShootingProblem, evaluation: Evaluation) -> np.ndarray:
@@ -130,18 +138,29 @@ class _Lookup:
         return self.values[key_of(np.asarray(x, float))][1]
 
 
-class CMAES:
-    """pycma's CMAEvolutionStrategy with the fitness of the module docstring."""
+RUN_UNTIL_BUDGET = {"maxiter": np.inf, "tolstagnation": np.inf}
+"""pycma termination settings of the single-run ``cmaes``: the budget ends it, not stagnation."""
 
-    def __init__(self, x0, lb, ub, seed: int, options: CMAESOptions):
+
+class CMAES:
+    """pycma's CMAEvolutionStrategy with the fitness of the module docstring.
+
+    ``termination``: pycma options that end the run (default: only the budget does);
+    ``sigma0``, ``popsize``: this run's, if not the options'; ``base``: further pycma options
+    (a restart's, ``optim.restarts``)."""
+
+    def __init__(self, x0, lb, ub, seed: int, options: CMAESOptions, termination: dict = RUN_UNTIL_BUDGET,
+                 sigma0: float | None = None, popsize: int | None = None, base: dict | None = None):
         import cma
 
         self.options = options
-        opts = {"bounds": [list(lb), list(ub)], "seed": seed + 1,  # pycma takes seed 0 as 'time'
-                "verbose": -9, "verb_log": 0, "maxiter": np.inf, "tolstagnation": np.inf}
-        if options.popsize is not None:
-            opts["popsize"] = int(options.popsize)
-        self.es = cma.CMAEvolutionStrategy(np.asarray(x0, float), options.sigma0, opts)
+        opts = {**(base or {}), "bounds": [list(lb), list(ub)], "seed": seed + 1,  # pycma takes seed 0 as 'time'
+                "verbose": -9, "verb_log": 0, **termination}
+        popsize = options.popsize if popsize is None else popsize
+        if popsize is not None:
+            opts["popsize"] = int(popsize)
+        self.es = cma.CMAEvolutionStrategy(np.asarray(x0, float), options.sigma0 if sigma0 is None else sigma0,
+                                           opts)
         self.popsize = self.es.popsize
         self._lookup = _Lookup()
         self.al = None
@@ -154,11 +173,11 @@ class CMAES:
         return np.array(self.es.ask())
 
     def tell(self, X: np.ndarray, evaluation: Evaluation, problem: ShootingProblem):
-        v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
-        measure = violation_measure(problem, evaluation)
         if self.al is None:
-            fitness = -v + self.options.penalty_weight * measure.sum(axis=1)
+            fitness = penalty_fitness(problem, evaluation, self.options.penalty_weight)
         else:
+            v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
+            measure = violation_measure(problem, evaluation)
             low = _minimum_rows(problem, evaluation)
             g = np.where(low >= 0, -low, self.options.al_violation_scale * measure)
             g[evaluation.failed] = self.options.al_violation_scale  # as if violated by 1 rad
@@ -180,29 +199,35 @@ class CMAES:
         """pycma's favourite: the distribution mean."""
         return np.asarray(self.es.result.xfavorite, float)
 
+    def summary(self) -> dict:
+        return {}
+
 
 # -- PSO --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class PSOOptions:
-    """Global-best particle swarm over the knots."""
+    """MATLAB ``particleswarm``'s particle swarm over the knots (its option names in brackets)."""
 
     popsize: int = 20
-    """Particles (the report: 20 and 95)."""
-    inertia: float = 0.7298
-    """Velocity weight w (Clerc's constriction factor)."""
-    cognitive: float = 1.49618
-    """Pull c1 towards each particle's best."""
-    social: float = 1.49618
-    """Pull c2 towards the swarm's best."""
-    max_velocity: float = 0.2
-    """Velocity clamp, as a fraction of the box width per generation."""
-    init_spread: float = 0.3
-    """Initial particles uniform within +-init_spread (knot units) of the start point, clipped into
-    the box; the first particle is the start point itself."""
+    """Particles [SwarmSize] (the report: 20 and 95; MATLAB's default min(100, 10 n))."""
+    min_neighbors_fraction: float = 0.25
+    """Smallest neighbourhood as a fraction of the swarm [MinNeighborsFraction]."""
+    inertia_range: tuple[float, float] = (0.1, 1.1)
+    """Bounds of the adaptive inertia W [InertiaRange]."""
+    self_adjustment: float = 1.49
+    """Pull y1 towards each particle's best [SelfAdjustmentWeight]."""
+    social_adjustment: float = 1.49
+    """Pull y2 towards the best of its neighbourhood [SocialAdjustmentWeight]."""
 
     def __post_init__(self):
-        require_integer("popsize", self.popsize, 2)
-        require_positive(self, "inertia", "cognitive", "social", "max_velocity", "init_spread")
+        require_integer("popsize", self.popsize, 3)
+        require_positive(self, "self_adjustment", "social_adjustment")
+        if not 0 < self.min_neighbors_fraction <= 1:
+            raise ValueError(f"min_neighbors_fraction must be in (0, 1], got {self.min_neighbors_fraction}")
+        inertia = tuple(np.asarray(self.inertia_range, float).ravel())
+        if len(inertia) != 2 or not (np.all(np.isfinite(inertia)) and 0 < inertia[0] <= inertia[1]):
+            raise ValueError(f"inertia_range must be two numbers 0 < low <= high, got {self.inertia_range!r}")
+        object.__setattr__(self, "inertia_range", inertia)  # a JSON list (config.json, --set) as a tuple
 
 
 def deb_better(v_a, V_a, v_b, V_b) -> np.ndarray:
@@ -211,42 +236,90 @@ def deb_better(v_a, V_a, v_b, V_b) -> np.ndarray:
 
 
 class PSO:
-    """A vectorised global-best swarm with its own seeded generator."""
+    """MATLAB's ``particleswarm`` (Global Optimization Toolbox, "Particle Swarm Optimization
+    Algorithm"), step for step, vectorised over the swarm, with its own seeded generator:
+
+    - start: particle 0 at the start point (MATLAB's InitialSwarmMatrix), the others uniform in
+      the box; velocities uniform in [-r, r], r = ub - lb; neighbourhood size N = minN =
+      max(2, floor(popsize * min_neighbors_fraction)); inertia W = max(inertia_range); stall
+      counter c = 0;
+    - each iteration, per particle i: a random subset S of N other particles (at most all
+      others); g the best personal-best position in S; v = W v + y1 u1 (p - x) + y2 u2 (g - x)
+      with u1, u2 uniform vectors; x = x + v; a component outside the box is set onto its bound
+      and its velocity zeroed (it pointed outward); then p = x where x is better;
+    - after the iteration: if the swarm's best improved, c = max(0, c - 1), N = minN, W = 2 W if
+      c < 2, W = W / 2 if c > 5, W clipped into inertia_range; else c = c + 1,
+      N = min(N + minN, popsize).
+
+    Two departures, both because the toss is constrained and budgeted: "better" is Deb's
+    feasibility order (MATLAB's particleswarm takes bounds only), and the rollout budget ends the
+    run instead of MATLAB's stall and iteration limits.
+    """
 
     def __init__(self, x0, lb, ub, seed: int, options: PSOOptions):
         self.options = options
         self.popsize = int(options.popsize)
         self.lb, self.ub = np.asarray(lb, float), np.asarray(ub, float)
         self.rng = np.random.default_rng(seed)
+        span = self.ub - self.lb
         n = self.lb.size
-        spread = options.init_spread
-        self.x = np.clip(np.asarray(x0, float) + self.rng.uniform(-spread, spread, (self.popsize, n)), self.lb, self.ub)
+        self.x = self.lb + self.rng.random((self.popsize, n)) * span
         self.x[0] = x0
-        self.vmax = options.max_velocity * (self.ub - self.lb)
-        self.v = self.rng.uniform(-1, 1, (self.popsize, n)) * self.vmax * 0.1
+        self.v = self.rng.uniform(-1, 1, (self.popsize, n)) * span
         self.pbest_x = self.x.copy()
         self.pbest_v = np.full(self.popsize, -np.inf)
         self.pbest_V = np.full(self.popsize, np.inf)
+        self.min_neighbors = max(2, int(np.floor(self.popsize * options.min_neighbors_fraction)))
+        self.neighbors = self.min_neighbors
+        self.inertia = max(options.inertia_range)
+        self.stall = 0
         self.generation = 0
 
     def ask(self) -> np.ndarray:
         return self.x.copy()
 
     def tell(self, X: np.ndarray, evaluation: Evaluation, problem: ShootingProblem):
-        o = self.options
         v = np.where(evaluation.failed, -FAILED_FITNESS, np.nan_to_num(evaluation.objective))
         V = np.where(evaluation.failed, np.inf, violation_measure(problem, evaluation).sum(axis=1))
+        previous = self._best()
+        before = (self.pbest_v[previous], self.pbest_V[previous])
         better = deb_better(v, V, self.pbest_v, self.pbest_V)
         self.pbest_x[better], self.pbest_v[better], self.pbest_V[better] = X[better], v[better], V[better]
-        best = self._best()
-        r1, r2 = self.rng.random((2, *self.x.shape))
-        self.v = (o.inertia * self.v + o.cognitive * r1 * (self.pbest_x - self.x)
-                  + o.social * r2 * (self.pbest_x[best] - self.x))
-        self.v = np.clip(self.v, -self.vmax, self.vmax)
+        if self.generation > 0:  # the initial swarm sets the bests; adaptation starts with the iterations
+            best = self._best()
+            self._adapt(bool(deb_better(self.pbest_v[best], self.pbest_V[best], *before)))
+        self._move()
+        self.generation += 1
+
+    def _adapt(self, improved: bool):
+        low, high = self.options.inertia_range
+        if improved:
+            self.stall = max(0, self.stall - 1)
+            self.neighbors = self.min_neighbors
+            if self.stall < 2:
+                self.inertia *= 2
+            elif self.stall > 5:
+                self.inertia /= 2
+            self.inertia = float(np.clip(self.inertia, low, high))
+        else:
+            self.stall += 1
+            self.neighbors = min(self.neighbors + self.min_neighbors, self.popsize)
+
+    def _move(self):
+        o, size = self.options, self.popsize
+        # N others per particle, without repeats: rank random keys with the particle's own last
+        others = np.argsort(self.rng.random((size, size)) + 2.0 * np.eye(size), axis=1)[:, :min(self.neighbors,
+                                                                                              size - 1)]
+        order = np.lexsort((-self.pbest_v, self.pbest_V))  # Deb's order: by V, then by v
+        rank = np.empty(size, int)
+        rank[order] = np.arange(size)
+        leader = others[np.arange(size), rank[others].argmin(axis=1)]
+        u1, u2 = self.rng.random((2, *self.x.shape))
+        self.v = (self.inertia * self.v + o.self_adjustment * u1 * (self.pbest_x - self.x)
+                  + o.social_adjustment * u2 * (self.pbest_x[leader] - self.x))
         moved = self.x + self.v
         self.x = np.clip(moved, self.lb, self.ub)
-        self.v[moved != self.x] = 0.0  # absorbed by the wall
-        self.generation += 1
+        self.v[moved != self.x] = 0.0  # set onto the bound with an outward velocity
 
     def _best(self) -> int:
         return int(np.lexsort((-self.pbest_v, self.pbest_V))[0])  # Deb's order: by V, then by v
@@ -257,6 +330,9 @@ class PSO:
     def final_point(self) -> np.ndarray:
         """The swarm's best particle memory."""
         return self.pbest_x[self._best()].copy()
+
+    def summary(self) -> dict:
+        return {"inertia": self.inertia, "neighbors": self.neighbors, "stall_counter": self.stall}
 
 
 # -- the shared loop ----------------------------------------------------------------------------------
