@@ -12,16 +12,20 @@ from __future__ import annotations
 import os
 from typing import Callable
 
+from optim.methods import METHODS, POLISH_FRACTION, POPULATION_METHODS
+
 GOALS = {"ipopt": 0.02, "cmaes": 0.02, "pso-95": 0.05}
 """Allowed shortfall from the spline-constrained reference, per method label."""
 GOAL_WALL_S = 60.0
 DEFAULT_METHODS = ("ipopt", "slsqp", "trust-constr", "cmaes", "cmaes+ipopt", "pso-20", "pso-95")
-POLISH_FRACTION = 1 / 3
-"""Share of the budget a '+ipopt' label keeps for the IPOPT polish."""
 
 
 def _parse_label(label: str, max_rollouts: int) -> tuple[str, dict]:
-    """'pso-95' -> ('pso', {'popsize': 95}); 'cmaes+ipopt' -> ('cmaes', {'polish_rollouts': ...})."""
+    """A method as it is ('cmaes+ipopt' too); 'pso-95' -> ('pso', {'popsize': 95});
+    '<label>+ipopt' -> its method with a third of the budget for an IPOPT polish
+    ({'polish_rollouts': ...}, ``optim.methods.POLISH_FRACTION``)."""
+    if label in METHODS:
+        return label, {}
     base, plus, polish = label.partition("+")
     method, _, size = base.partition("-") if base.startswith("pso") else (base, "", "")
     options = {"popsize": int(size)} if size else {}
@@ -35,7 +39,7 @@ def _parse_label(label: str, max_rollouts: int) -> tuple[str, dict]:
 def bench_shooting(methods=DEFAULT_METHODS, max_rollouts: int = 3000, seeds=(0,), reference_mps: float | None = None,
                    out=None, options: dict | None = None, log: Callable[[str], None] | None = None) -> dict:
     """Run each method label on the default Arm28 toss: a method of ``predkin optimize``,
-    ``pso-N`` for N particles, ``<method>+ipopt`` for a polish with a third of the budget.
+    ``pso-N`` for N particles, ``<label>+ipopt`` for a polish with a third of the budget.
 
     ``options``: extra run_method options for every method; ``out``: keep each run's folder there;
     ``log`` hears one line per finished run.
@@ -47,7 +51,7 @@ def bench_shooting(methods=DEFAULT_METHODS, max_rollouts: int = 3000, seeds=(0,)
     runs = []
     for label in methods:
         method, label_options = _parse_label(label, max_rollouts)
-        stochastic = method in ("cmaes", "pso")
+        stochastic = method in POPULATION_METHODS
         for seed in (seeds if stochastic else seeds[:1]):
             run_options = {"max_rollouts": max_rollouts, **label_options, **(options or {})}
             if stochastic:

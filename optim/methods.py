@@ -12,7 +12,8 @@ metrics), or, if none was feasible, the best of any kind; the solver's own final
 
 Run folder (``optim.result``): config.json (before the run), status.json (running, interrupted or
 complete; ``envs.records``), result.json, history.csv, convergence.png, the best trajectory and
-its plots; CMA-ES and PSO also checkpoint.pkl (every generation, for a resume); IPOPT also
+its plots; the population methods (:data:`POPULATION_METHODS`) also checkpoint.pkl (every
+generation, for a resume); IPOPT also
 ipopt_calls.csv and ipopt_calls.png (Figure 8). A folder holding another run is refused unless
 ``overwrite``; a resume continues only a checkpoint written under the folder's own config.json
 (both carry the config's digest).
@@ -26,9 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-METHODS = ("ipopt", "slsqp", "trust-constr", "cmaes", "pso")
-POPULATION_METHODS = ("cmaes", "pso")
+METHODS = ("ipopt", "slsqp", "trust-constr", "cmaes", "cmaes-ipop", "cmaes-bipop", "cmaes+ipopt", "pso", "ngopt")
+POPULATION_METHODS = ("cmaes", "cmaes-ipop", "cmaes-bipop", "cmaes+ipopt", "pso", "ngopt")
+"""The methods that run through ``optim.population.run_population`` (checkpoint every generation)."""
 CHECKPOINT = "checkpoint.pkl"
+POLISH_FRACTION = 1 / 3
+"""Share of ``max_rollouts`` that ``cmaes+ipopt`` keeps for IPOPT unless ``polish_rollouts`` is
+set (docs/decisions.md, "CMA-ES then IPOPT")."""
 
 
 @dataclass(frozen=True)
@@ -36,7 +41,7 @@ class RunOptions:
     """Options every method takes."""
 
     seed: int = 0
-    """Seed of the stochastic methods (CMA-ES, PSO); the gradient methods are deterministic."""
+    """Seed of the population methods; the gradient methods are deterministic."""
     max_rollouts: int = 3000
     """Budget of rollouts (each 2 s toss, finite-difference points included)."""
     max_wall_s: float | None = None
@@ -46,8 +51,9 @@ class RunOptions:
     progress: bool = False
     """Show a tqdm progress bar (the CLI turns it on)."""
     polish_rollouts: int = 0
-    """CMA-ES and PSO only: rollouts of ``max_rollouts`` kept for an IPOPT polish of the best
-    feasible point found (the run is then labelled e.g. 'cmaes+ipopt'); 0: no polish."""
+    """Population methods only: rollouts of ``max_rollouts`` kept for an IPOPT polish of the best
+    feasible point found (the run is then labelled e.g. 'pso-20+ipopt'); 0: no polish;
+    ``cmaes+ipopt``: :data:`POLISH_FRACTION` of the budget unless set."""
 
     def __post_init__(self):
         from optim.problem import require_integer  # lazily: the parser is built without the engine
@@ -65,9 +71,15 @@ class RunOptions:
 def _method_options_class(method: str):
     from optim.gradient import IpoptOptions, SLSQPOptions, TrustConstrOptions
     from optim.population import CMAESOptions, PSOOptions
+    from optim.restarts import RestartCMAESOptions
 
     classes = {"ipopt": IpoptOptions, "slsqp": SLSQPOptions, "trust-constr": TrustConstrOptions,
-               "cmaes": CMAESOptions, "pso": PSOOptions}
+               "cmaes": CMAESOptions, "cmaes-ipop": RestartCMAESOptions, "cmaes-bipop": RestartCMAESOptions,
+               "cmaes+ipopt": CMAESOptions, "pso": PSOOptions}
+    if method == "ngopt":  # lazily: nevergrad is imported only for its method
+        from optim.portfolio import NevergradOptions
+
+        return NevergradOptions
     if method not in classes:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
     return classes[method]
@@ -86,8 +98,10 @@ SLSQP and trust-constr made progress on a 0.5-s toss with h = 1e-4 (0.40 and 0.1
 rollouts) but not with 1e-6 (7e-6 and 0.08 m/s); IPOPT did better with 1e-6 (see optim.problem)."""
 
 
-def split_options(method: str, options: dict | None):
-    """(RunOptions, ProblemOptions, method options) from one flat dict; an unknown key raises."""
+def split_options(method: str, options: dict | None, robust: bool = False):
+    """(RunOptions, ProblemOptions, method options) from one flat dict; an unknown key raises.
+    ``robust``: the task has a model-error set (``cmaes+ipopt`` then takes forward differences,
+    as the transition derivatives take one model)."""
     from optim.problem import ProblemOptions
 
     method_class = _method_options_class(method)
@@ -101,8 +115,13 @@ def split_options(method: str, options: dict | None):
     options.setdefault("constraints", DEFAULT_CONSTRAINTS[method])
     if method in DEFAULT_STEPS:
         options.setdefault("step", DEFAULT_STEPS[method])
+    if method == "cmaes+ipopt":
+        options.setdefault("difference", "forward" if robust else "transition")
+        options.setdefault("polish_rollouts", int(options.get("max_rollouts", RunOptions.max_rollouts) * POLISH_FRACTION))
+        if not options["polish_rollouts"]:
+            raise ValueError("cmaes+ipopt needs polish_rollouts >= 1 (its IPOPT phase); for CMA-ES alone use cmaes")
     if options.get("polish_rollouts") and method not in POPULATION_METHODS:
-        raise ValueError(f"polish_rollouts is for cmaes and pso, not {method}")
+        raise ValueError(f"polish_rollouts is for the population methods {POPULATION_METHODS}, not {method}")
     return tuple(cls(**{k: v for k, v in options.items() if k in group}) for cls, group in zip(groups, names))
 
 
@@ -139,9 +158,10 @@ def run_method(method: str, task, options: dict | None = None, out: str | Path |
     from optim.result import run_config, write_run
 
     compiled = task if isinstance(task, CompiledTask) else task.compile()
-    run_options, problem_options, method_options = split_options(method, options)
+    run_options, problem_options, method_options = split_options(method, options, robust=len(compiled.variants) > 1)
     if resume and method not in POPULATION_METHODS:
-        raise ValueError(f"--resume: only cmaes and pso checkpoint; {method} reruns from the start")
+        raise ValueError(f"--resume: only the population methods {POPULATION_METHODS} checkpoint; "
+                         f"{method} reruns from the start")
     if resume and out is None:
         raise ValueError("resume needs the run folder")
     out = None if out is None else (Path(out) if resume else check_output_folder(out))
@@ -179,7 +199,7 @@ def _solve(method, compiled, problem, x0, run_options: RunOptions, problem_optio
 
     start = time.perf_counter()
     label = f"pso-{method_options.popsize}" if method == "pso" else method
-    if method in POPULATION_METHODS:
+    if method in POPULATION_METHODS:  # with polish_rollouts (always for cmaes+ipopt), then IPOPT
         status, extra, final, wall = _run_population(method, problem, x0, run_options, method_options, out, state,
                                                      digest)
         if run_options.polish_rollouts and problem.best_feasible is not None:
@@ -190,7 +210,7 @@ def _solve(method, compiled, problem, x0, run_options: RunOptions, problem_optio
                                                   replace(run_options, max_wall_s=remaining), IpoptOptions())
             extra["polish"].update(polish)
             wall += time.perf_counter() - start
-            label += "+ipopt"
+            label += "" if label.endswith("+ipopt") else "+ipopt"
     else:
         status, extra, final = _run_gradient(method, problem, x0, run_options, method_options)
         wall = time.perf_counter() - start
@@ -236,23 +256,44 @@ def _resume_state(out: Path, digest: str) -> dict | None:
     return state
 
 
+def _population_optimizer(method, problem, x0, seed: int, method_options, budget: int):
+    """The ask/tell optimizer of a population method (``optim.population``)."""
+    from optim.population import CMAES, PSO
+
+    if method in ("cmaes", "cmaes+ipopt"):
+        return CMAES(x0, problem.lb, problem.ub, seed, method_options)
+    if method in ("cmaes-ipop", "cmaes-bipop"):
+        from optim.restarts import RestartCMAES
+
+        return RestartCMAES(x0, problem.lb, problem.ub, seed, method_options, regime=method.partition("-")[2])
+    if method == "pso":
+        return PSO(x0, problem.lb, problem.ub, seed, method_options)
+    from optim.portfolio import NevergradOptimizer
+
+    # nevergrad picks its algorithm by the budget in parameter vectors, each a rollout per model
+    return NevergradOptimizer(x0, problem.lb, problem.ub, seed, method_options, budget // len(problem.variants))
+
+
 def _run_population(method, problem, x0, run_options: RunOptions, method_options, out: Path | None,
                     state: dict | None, digest: str | None):
-    from optim.population import CMAES, PSO, run_population
+    from optim.population import run_population
 
     checkpoint = None if out is None else out / CHECKPOINT
-    cls = CMAES if method == "cmaes" else PSO
-    optimizer = None if state is not None else cls(x0, problem.lb, problem.ub, run_options.seed, method_options)
     budget = run_options.max_rollouts - run_options.polish_rollouts
+    optimizer = (None if state is not None
+                 else _population_optimizer(method, problem, x0, run_options.seed, method_options, budget))
     run = run_population(optimizer, problem, budget, max_wall_s=run_options.max_wall_s,
                          checkpoint=checkpoint, resume=state, progress=run_options.progress, config_digest=digest)
     optimizer = run.extra.pop("optimizer")
     final = optimizer.final_point()
-    return run.status, {"generations": run.generations, "popsize": optimizer.popsize}, final, run.wall_s
+    extra = {"generations": run.generations, "popsize": optimizer.popsize, **optimizer.summary()}
+    return run.status, extra, final, run.wall_s
 
 
 def resume_method(out: str | Path, progress: bool = False):
-    """Continue the CMA-ES or PSO run in ``out`` (its config.json and checkpoint.pkl)."""
+    """Continue the population method's run in ``out`` (its config.json and checkpoint.pkl); a
+    run with an IPOPT phase (``cmaes+ipopt``, ``polish_rollouts``) killed in that phase reruns the
+    phase from its start, which IPOPT cannot checkpoint (the same rollouts: IPOPT is deterministic)."""
     from envs.records import read_json
     from envs.task import TossTask
 

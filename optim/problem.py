@@ -230,10 +230,13 @@ class ShootingProblem:
 
     def state_dict(self, cache_entries: int | None = None) -> dict:
         """Everything that determines later results (for checkpoints): counters, best, history and the
-        cache (only its ``cache_entries`` most recent entries, if given)."""
+        cache (only its ``cache_entries`` most recent entries and the best points' entries, if given)."""
         cache = self._cache
         if cache_entries is not None:
-            cache = OrderedDict(list(cache.items())[len(cache) - min(cache_entries, len(cache)):])
+            # the best points too: an IPOPT phase after a resume starts from one, as a cache hit
+            keep = set(list(cache)[len(cache) - min(cache_entries, len(cache)):])
+            keep.update(key_of(best[1]) for best in (self.best_feasible, self.best_any) if best is not None)
+            cache = OrderedDict((k, entry) for k, entry in cache.items() if k in keep)
         return {"cache": cache, "ids": self._ids, "calls": self.calls, "call_log": self.call_log,
                 "n_rollouts": self.n_rollouts, "n_engine_calls": self.n_engine_calls,
                 "n_cache_hits": self.n_cache_hits, "best_feasible": self.best_feasible,

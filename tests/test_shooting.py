@@ -283,7 +283,7 @@ def test_polish_labels_the_run_and_keeps_the_budget(short_task):
     assert result.method == "cmaes+ipopt" and result.feasible
     assert result.objective_mps >= result.extra["polish"]["from_mps"]
     assert result.n_rollouts <= 200 + 2 * 32 + 1
-    with pytest.raises(ValueError, match="polish_rollouts is for cmaes and pso"):
+    with pytest.raises(ValueError, match="polish_rollouts is for the population methods"):
         run_method("ipopt", short_task, {"polish_rollouts": 10})
 
 
@@ -327,6 +327,8 @@ def test_fd_study_and_bench_smoke(tmp_path):
     for name in ("fd_study.csv", "fd_summary.json", "fig10_sweep.png", "fig11_zoom.png", "fd_error.png"):
         assert (tmp_path / name).exists()
     assert _parse_label("pso-95", 3000) == ("pso", {"popsize": 95})
-    assert _parse_label("cmaes+ipopt", 3000) == ("cmaes", {"polish_rollouts": 1000})
+    assert _parse_label("cmaes+ipopt", 3000) == ("cmaes+ipopt", {})  # a method of its own
+    assert _parse_label("pso-20+ipopt", 3000) == ("pso", {"popsize": 20, "polish_rollouts": 1000})
+    assert _parse_label("cmaes-bipop", 3000) == ("cmaes-bipop", {})
     bench = bench_shooting(("pso-4",), max_rollouts=8, reference_mps=5.0)
     assert bench["runs"][0]["method"] == "pso-4" and bench["runs"][0]["n_rollouts"] == 8
