@@ -3,7 +3,8 @@
 Methods (``--methods``, default all): the multiple-shooting references (b) ``reference-spline``
 (the 32-knot spline space; the fractions in the table are of (b)) and (a) ``reference-free``
 (excitations free every 10 ms, also started from (b)), the shooting methods ``ipopt``, ``slsqp``, ``cmaes``,
-``pso-20`` and ``pso-95`` (``optim.methods.run_method``, cold from the static-pose knots)
+``cmaes-ipop``, ``cmaes-bipop``, ``cmaes+ipopt``, ``pso-20``, ``pso-95`` and ``ngopt``
+(``optim.methods.run_method``, cold from the static-pose knots)
 and the learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin
 train`` folder given by ``--ppo`` / ``--sac``). Every result is replayed through the same engine
 and judged by the same task metrics. On the command line the task is robust by default
@@ -12,7 +13,7 @@ learned controllers included, is judged by its worst case over the model-error s
 table's tosses hold in OpenSim too; ``--model-error 0`` judges them on the nominal model alone.
 
 Budgets (:data:`BUDGETS`): ``--quick`` (about half an hour on 2 cores, with OpenSim replays) and the full one; the
-stochastic methods (CMA-ES, PSO, PPO, SAC) run ``--seeds`` seeds, the deterministic ones once.
+stochastic methods (:data:`STOCHASTIC`) run ``--seeds`` seeds, the deterministic ones once.
 The references come from the cache (``--cache``, default ``envs.records.user_cache('reference')``) and are computed
 there if missing; a cached reference's ``wall_s`` is the time it took when it was computed.
 
@@ -23,7 +24,7 @@ the budgets, the machine), ``convergence.png`` (best feasible objective against 
 method on one axis; learned controllers against training episodes), ``joints.png`` (joint
 angles and hand velocity of each method's best run), ``excitations.png`` and ``toss.gif``
 (each method's best toss beside reference (b), rendered offscreen; ``--no-render`` skips it).
-``--resume`` keeps the finished runs in ``DIR`` and continues the others (CMA-ES and PSO from
+``--resume`` keeps the finished runs in ``DIR`` and continues the others (the population methods from
 their last generation, training from its last checkpoint).
 """
 from __future__ import annotations
@@ -44,10 +45,10 @@ from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, user_cache
 
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
-SHOOTING = ("ipopt", "slsqp", "cmaes", "pso-20", "pso-95")
+SHOOTING = ("ipopt", "slsqp", "cmaes", "cmaes-ipop", "cmaes-bipop", "cmaes+ipopt", "pso-20", "pso-95", "ngopt")
 LEARNED = ("ppo", "sac")
 METHODS = REFERENCES + SHOOTING + LEARNED
-STOCHASTIC = ("cmaes", "pso-20", "pso-95", "ppo", "sac")
+STOCHASTIC = ("cmaes", "cmaes-ipop", "cmaes-bipop", "cmaes+ipopt", "pso-20", "pso-95", "ngopt", "ppo", "sac")
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path,
                  overwrite: bool = False) -> MethodRun:
     from optim.methods import CHECKPOINT, run_method
 
-    name, _, popsize = method.partition("-")
+    name, _, popsize = method.partition("-") if method.startswith("pso-") else (method, "", "")
     options = {"seed": seed, "max_rollouts": budget.max_rollouts, "progress": True}
     if popsize:
         options["popsize"] = int(popsize)

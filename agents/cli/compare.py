@@ -2,14 +2,14 @@
 
 Methods (--methods, default all): the multiple-shooting references (b) reference-spline (the
 32-knot spline space; the table's fractions are of (b)) and (a) reference-free (excitations free
-every 10 ms), the shooting methods ipopt, slsqp, cmaes, pso-20 and pso-95 (cold from the
-static-pose knots) and the learned controllers ppo and sac (trained, or a finished predkin train
+every 10 ms), the shooting methods ipopt, slsqp, cmaes, cmaes-ipop, cmaes-bipop, cmaes+ipopt,
+pso-20, pso-95 and ngopt (cold from the static-pose knots) and the learned controllers ppo and sac (trained, or a finished predkin train
 folder given by --ppo / --sac). Every result is replayed through the same engine and judged by
 the same task metrics, by default on the model-error set (--model-error), so that the table's
 tosses hold in OpenSim too; --model-error 0 judges them on the nominal model alone.
 
 Budgets: --quick (about half an hour on 2 cores, with OpenSim replays) and the full one; the
-stochastic methods (CMA-ES, PSO, PPO, SAC) run every seed of --seeds, the deterministic ones
+stochastic methods (the population methods, PPO, SAC) run every seed of --seeds, the deterministic ones
 once. The references come from the reference cache (--cache) and are computed there if missing.
 
 --out gets one run folder per method and seed (<method>/seed<k>/), table.md and table.csv,

@@ -5,8 +5,8 @@ result.json with params or an excitation CSV/.sto (fitted to the spline by least
 reported point is the best feasible toss any rollout of the run found.
 
 The run folder holds config.json, status.json, result.json, history.csv, convergence.png, the
-best trajectory and its plots; CMA-ES and PSO also checkpoint.pkl (every generation, for
---resume); IPOPT also ipopt_calls.csv and ipopt_calls.png (the report's Figure 8). --resume
+best trajectory and its plots; the population methods (CMA-ES with or without restarts,
+cmaes+ipopt, PSO, NGOpt) also checkpoint.pkl (every generation, for --resume); IPOPT also ipopt_calls.csv and ipopt_calls.png (the report's Figure 8). --resume
 continues only a checkpoint written under the folder's own config.json.
 """
 from __future__ import annotations
@@ -21,16 +21,17 @@ def register(subparsers) -> None:
     from optim.methods import METHODS
 
     p = subparsers.add_parser("optimize",
-                              help="shooting optimization of the toss (IPOPT, SLSQP, trust-constr, CMA-ES, PSO)",
+                              help="shooting optimization of the toss (IPOPT, SLSQP, trust-constr, CMA-ES, PSO, NGOpt)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", choices=METHODS, help="optimizer (required unless --resume)")
     add_task_arguments(p)
     p.add_argument("--knots", type=int, default=None,
                    help="spline knots per muscle (default 5; arm26 in the report: 3)")
-    p.add_argument("--seed", type=int, default=None, help="seed of CMA-ES and PSO (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the population methods (default 0)")
     p.add_argument("--max-rollouts", type=int, default=None, help="rollout budget (default 3000)")
     p.add_argument("--popsize", type=int, default=None,
-                   help="CMA-ES population (default 4 + 3 ln n) or PSO particles (default 20)")
+                   help="CMA-ES (first run's) population or NGOpt's batch (default 4 + 3 ln n), or PSO particles "
+                        "(default 20)")
     p.add_argument("--constraints", choices=("minmax", "sampled", "smooth"), default=None,
                    help="constraint form: the worst violation, every sampled row, or a smooth bound "
                         "(default sampled)")
@@ -40,7 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any other option of the method, e.g. --set penalty_weight=500 (repeatable)")
     p.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue the CMA-ES/PSO run in DIR from its checkpoint")
+                   help="continue the population method's run in DIR from its checkpoint")
     add_progress_argument(p)
     add_out_argument(p, None, "runs/optimize/<method>; none with --resume")
     p.set_defaults(func=run)
