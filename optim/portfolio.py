@@ -31,7 +31,9 @@ class NevergradOptions:
     popsize: int | None = None
     """Candidates per generation (nevergrad's ``num_workers``); None: CMA-ES's 4 + 3 ln(n) (14)."""
     sigma0: float = 0.05
-    """Mutation scale of the parametrization in knot units (the project's CMA-ES sigma0)."""
+    """Mutation scale of the parametrization in knot units (the project's CMA-ES sigma0); NGOpt's
+    CMA on the bounded array samples narrower: std 0.011 per knot in its first generation at 0.05
+    (docs/decisions.md)."""
     penalty_weight: float = 1000.0
     """Fitness units (m/s) per rad of time-averaged violation, as CMA-ES's penalty."""
 
