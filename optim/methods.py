@@ -256,7 +256,7 @@ def _resume_state(out: Path, digest: str) -> dict | None:
     return state
 
 
-def _population_optimizer(method, problem, x0, seed: int, method_options, budget: int):
+def population_optimizer(method, problem, x0, seed: int, method_options, budget: int):
     """The ask/tell optimizer of a population method (``optim.population``)."""
     from optim.population import CMAES, PSO
 
@@ -281,7 +281,7 @@ def _run_population(method, problem, x0, run_options: RunOptions, method_options
     checkpoint = None if out is None else out / CHECKPOINT
     budget = run_options.max_rollouts - run_options.polish_rollouts
     optimizer = (None if state is not None
-                 else _population_optimizer(method, problem, x0, run_options.seed, method_options, budget))
+                 else population_optimizer(method, problem, x0, run_options.seed, method_options, budget))
     run = run_population(optimizer, problem, budget, max_wall_s=run_options.max_wall_s,
                          checkpoint=checkpoint, resume=state, progress=run_options.progress, config_digest=digest)
     optimizer = run.extra.pop("optimizer")

@@ -130,7 +130,7 @@ def test_ngopt_budget_counts_every_model_of_the_model_error_set(tmp_path, monkey
 
 @pytest.mark.parametrize("method", ["cmaes-bipop", "ngopt"])
 def test_new_population_methods_resume_as_uninterrupted(method, short_task, tmp_path, monkeypatch):
-    from optim.methods import _population_optimizer
+    from optim.methods import population_optimizer
     from optim.population import read_checkpoint, run_population
     from optim.restarts import RestartCMAESOptions
     from optim.portfolio import NevergradOptions
@@ -140,7 +140,7 @@ def test_new_population_methods_resume_as_uninterrupted(method, short_task, tmp_
 
     def fresh():
         p = ShootingProblem(short_task)
-        return p, _population_optimizer(method, p, p.spline.static_params(), 5, options, 72)
+        return p, population_optimizer(method, p, p.spline.static_params(), 5, options, 72)
 
     def outcome(p):
         best = [None if b is None else (b[0], b[1].tolist()) for b in (p.best_feasible, p.best_any)]
