@@ -44,6 +44,7 @@ import numpy as np
 
 from agents.anytime import TARGETS, write_anytime
 from agents.policies import missing_rl_packages, require_rl
+from agents.shipped import TRAINED, shipped_policy
 from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, user_cache
@@ -165,6 +166,13 @@ def load_run(method: str, folder: Path, reused: bool = False, task=None) -> Meth
                      folder, reused)
 
 
+def trained_task(folder: Path) -> "TossTask":
+    """The task a finished train run folder's best snapshot was trained on."""
+    from envs.task import TossTask
+
+    return TossTask.from_dict(json.loads((Path(folder) / "best_model.json").read_text())["task"])
+
+
 def _check_learned_run(method: str, folder: Path, model: str) -> Path:
     folder = Path(folder)
     meta = folder / "model.json"
@@ -189,7 +197,11 @@ class CompareOptions:
     """Seeds of every stochastic method (None: the budget's, 0 .. its count - 1)."""
     methods: tuple = METHODS
     learned_runs: dict = field(default_factory=dict)
-    """method -> finished ``predkin train`` folder to evaluate instead of training."""
+    """method -> finished ``predkin train`` folder to evaluate instead of training. On the quick
+    budget a learned method not given here takes its shipped policy (:mod:`agents.shipped`) when one
+    ships for the model and was trained on this task, unless ``retrain``."""
+    retrain: bool = False
+    """Train the learned methods at the quick budget instead of evaluating the shipped policies."""
     cache: str | None = field(default_factory=lambda: str(user_cache("reference")))
     resume: bool = False
     overwrite: bool = False
@@ -233,6 +245,11 @@ class CompareOptions:
             if method not in LEARNED:
                 raise ValueError(f"learned_runs: {method!r} is not one of {', '.join(LEARNED)}")
             self.learned_runs[method] = _check_learned_run(method, folder, self.model)
+        if self.quick and not self.retrain:
+            for method in (m for m in learned if m not in self.learned_runs):
+                folder = shipped_policy(method, self.model)
+                if folder is not None and trained_task(folder) == self.task:
+                    self.learned_runs[method] = _check_learned_run(method, folder, self.model)
 
     @property
     def budget(self) -> Budget:
@@ -445,7 +462,9 @@ def learned_budgets(options: CompareOptions) -> list[str]:
             parts.append(f"{method} {options.budget.timesteps[method]:,} decision steps")
         else:
             steps = json.loads((Path(folder) / "model.json").read_text()).get("num_timesteps")
-            parts.append(f"{method} from {folder} ({steps:,} decision steps)" if steps else f"{method} from {folder}")
+            source = (f"the shipped agents/trained/{Path(folder).name}"
+                      if Path(folder).resolve().parent == TRAINED.resolve() else str(folder))
+            parts.append(f"{method} from {source} ({steps:,} decision steps)" if steps else f"{method} from {source}")
     return parts
 
 

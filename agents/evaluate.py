@@ -12,7 +12,8 @@ solution are measured by the same engine as every optimizer. With ``--episodes``
 holds the worst episode (they differ only if the controller is not deterministic under its seed).
 
 Kinds: ``sb3``, a ``predkin train`` run folder (its ``best_model``, else ``model``) or an SB3
-snapshot ``<stem>.zip`` beside ``<stem>.json`` and ``<stem>.vecnormalize.pkl``. Another module adds a
+snapshot ``<stem>.zip`` beside ``<stem>.json`` and ``<stem>.vecnormalize.pkl``; a shipped policy's
+name (``ppo-arm28``, :mod:`agents.shipped`) stands for its folder. Another module adds a
 kind with :func:`register_loader` and is listed in :data:`LOADER_MODULES` so the command imports it.
 """
 from __future__ import annotations
@@ -210,9 +211,8 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
         raise ValueError(f"unknown simulator {simulator!r}; choose one of {SIMULATORS}")
     if simulator == "opensim" and episodes != 1:
         raise ValueError("--simulator opensim replays one episode; drop --episodes")
-    if not Path(path).exists():
-        raise FileNotFoundError(f"controller {path} does not exist")
-    out = check_output_folder(default_out(Path(path), simulator) if out is None else out)
+    path = controller_path(path)
+    out = check_output_folder(default_out(path, simulator) if out is None else out)
     source = Path(path).resolve()
     if source == out.resolve() or out.resolve() in source.parents:
         raise ValueError(f"--out {out} holds the controller {path} itself; choose a folder outside it")
@@ -229,8 +229,27 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
     return evaluation.result
 
 
+def controller_path(path: str | Path) -> Path:
+    """``path`` itself if it exists, else the folder of the shipped policy it names (``ppo-arm28``);
+    neither raises FileNotFoundError naming the shipped policies."""
+    from agents import shipped
+
+    if Path(path).exists():
+        return Path(path)
+    if str(path) in shipped.available():
+        return shipped.resolve(str(path))
+    raise FileNotFoundError(f"controller {path} does not exist (nor is it a shipped policy: "
+                            f"{', '.join(shipped.available()) or 'none ship'})")
+
+
 def default_out(path: Path, simulator: str = "mujoco") -> Path:
+    """Where an evaluation of the controller at ``path`` goes by default: beside or inside it, or
+    ``runs/<name>_evaluate`` for a shipped policy (whose package folder stays as shipped)."""
+    from agents.shipped import TRAINED
+
     name = "evaluate" if simulator == "mujoco" else f"evaluate_{simulator}"
+    if Path(path).resolve().parent == TRAINED.resolve():
+        return Path("runs") / f"{Path(path).name}_{name}"
     return path / name if path.is_dir() else path.parent / f"{path.stem}_{name}"
 
 

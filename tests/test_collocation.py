@@ -13,7 +13,7 @@ from optim.hs051 import REPORT_ITERATIONS, SOLUTION, solve_hs051
 from optim.pendulum import (AnalyticTorque, MujocoTorque, ReportPendulum, pendulum_problem,
                             solve_pendulum, solve_report)
 
-from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
+from helpers import dense_jacobian, sparse_to_dense  # tests/helpers.py
 
 # Analytic and MuJoCo-numeric solve the same NLP; they differ by MuJoCo's I = 1 + 1e-9 and
 # finite-difference rounding, seen at ~1e-8.

@@ -31,7 +31,7 @@ from optim.reference.settings import ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, SC
 from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
-from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
+from helpers import dense_jacobian, sparse_to_dense  # tests/helpers.py
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)

@@ -5,33 +5,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from agents import evaluate as ev
 from agents.train import TrainOptions, load_config, read_curve, train
 from envs.wrappers import HoldAction
 from envs.records import run_status
+from helpers import SMALL_CONFIGS, TRAIN_ENV, small_run, write_config  # tests/helpers.py
 
-ENV = "Arm28Toss-v0"
-SMALL = {
-    "ppo": {"n_envs": 2, "eval_freq": 512, "checkpoint_freq": 512, "n_steps": 128, "batch_size": 64, "n_epochs": 2,
-            "gamma": 1.0, "env_kwargs": {"dense_reward": True}, "policy_kwargs": {"net_arch": [32, 32]}},
-    "sac": {"n_envs": 1, "eval_freq": 500, "checkpoint_freq": 500, "learning_starts": 200, "batch_size": 64,
-            "buffer_size": 5000, "gamma": 1.0, "policy_kwargs": {"net_arch": [32, 32]}},
-}
-
-
-def write_config(path, section: dict, env_id: str = ENV):
-    path.write_text(yaml.safe_dump({env_id: section}))
-    return str(path)
-
-
-def small_run(tmp_path, algo: str, timesteps: int, **options):
-    config = write_config(tmp_path / f"{algo}.yaml", SMALL[algo])
-    out = tmp_path / algo
-    result = train(TrainOptions(algo=algo, timesteps=timesteps, seed=1, out=str(out), config=config,
-                                progress_bar=False, **options))
-    return out, result
+ENV = TRAIN_ENV
+SMALL = SMALL_CONFIGS
 
 
 @pytest.fixture(scope="module", params=["ppo", "sac"])

@@ -3,8 +3,9 @@
 Methods (--methods, default all): the multiple-shooting references (b) reference-spline (the
 32-knot spline space; the table's fractions are of (b)) and (a) reference-free (excitations free
 every 10 ms), the shooting methods ipopt, slsqp, cmaes, cmaes-ipop, cmaes-bipop, cmaes+ipopt,
-pso-20, pso-95 and ngopt (cold from the static-pose knots) and the learned controllers ppo and sac (trained, or a finished predkin train
-folder given by --ppo / --sac). Every result is replayed through the same engine and judged by
+pso-20, pso-95 and ngopt (cold from the static-pose knots) and the learned controllers ppo and
+sac (trained at the budget, or a finished predkin train folder given by --ppo / --sac; --quick
+evaluates the policies that ship in agents/trained/ unless --retrain). Every result is replayed through the same engine and judged by
 the same task metrics, by default on the model-error set (--model-error), so that the table's
 tosses hold in OpenSim too; --model-error 0 judges them on the nominal model alone.
 
@@ -41,6 +42,9 @@ def register(subparsers) -> None:
                            "all but the learned ones)")
     p.add_argument("--ppo", default=None, help="a finished 'predkin train --algo ppo' folder to evaluate, not train")
     p.add_argument("--sac", default=None, help="a finished 'predkin train --algo sac' folder to evaluate, not train")
+    p.add_argument("--retrain", action="store_true",
+                   help="with --quick: train ppo and sac at the quick budget instead of evaluating the shipped "
+                        "policies (agents/trained/)")
     p.add_argument("--model-error", type=float, default=PREDICTION_MODEL_ERROR, metavar="E",
                    help="judge every method on the model-error set (nominal, OpenSim's abrupt activation switch, "
                         "every muscle weaker and stronger by the fraction E), worst case (default "
@@ -97,7 +101,7 @@ def run(args) -> int:
     learned = {m: getattr(args, m) for m in compare.LEARNED if getattr(args, m) is not None}
     options = compare.CompareOptions(
         out=args.out, model=args.model, quick=args.quick, seeds=seed_list(args.seeds), methods=methods,
-        task=TossTask(model=args.model, model_error=args.model_error), learned_runs=learned,
+        task=TossTask(model=args.model, model_error=args.model_error), learned_runs=learned, retrain=args.retrain,
         cache=args.cache or str(user_cache("reference")), resume=args.resume, overwrite=args.overwrite,
         render=not args.no_render, opensim=not args.no_opensim and _opensim_installed(),
         log=lambda line: print(f"[compare] {line}", flush=True))

@@ -2,16 +2,17 @@
 
   predkin evaluate runs/ppo --episodes 3 --out runs/ppo/evaluate
   predkin evaluate runs/cmaes --simulator opensim       # OpenSim as a second judge
+  predkin evaluate ppo-arm28                            # the PPO policy that ships with predkin
 
 A controller is anything that yields 10-ms excitation series for a task: a run folder, a
-result.json, an SB3 model or an excitation CSV/.sto. Its excitations are replayed through the
+result.json, an SB3 model, an excitation CSV/.sto, or the name of a shipped policy (ppo-arm28,
+sac-arm28: agents/trained/). Its excitations are replayed through the
 rollout engine, so every controller is measured by the same engine as every optimizer. With
 --episodes > 1 the record holds the worst episode.
 """
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -20,7 +21,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("evaluate",
                               help="roll a controller out through the engine; result record, trajectory, plots",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("controller", metavar="RUN_OR_MODEL", help="run folder or controller file")
+    p.add_argument("controller", metavar="RUN_OR_MODEL", help="run folder, controller file or shipped policy name")
     p.add_argument("--episodes", type=int, default=1, help="deterministic episodes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluation (default 0)")
     p.add_argument("--kind", default=None, help=f"controller kind (default: detected; known: {', '.join(LOADERS)})")
@@ -38,11 +39,11 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from agents.evaluate import default_out, evaluate
+    from agents.evaluate import controller_path, default_out, evaluate
 
     result = evaluate(args.controller, episodes=args.episodes, seed=args.seed, out=args.out, kind=args.kind,
                       simulator=args.simulator, overwrite=args.overwrite, model_error=args.model_error)
-    out = args.out or default_out(Path(args.controller), args.simulator)
+    out = args.out or default_out(controller_path(args.controller), args.simulator)
     violated = [k for k, v in result.constraints.items() if v is not None and v < 0]
     print(f"{result.method} ({result.extra['kind']}) on {result.model}: {result.objective_mps} m/s at T, "
           f"feasible {result.feasible}" + (f" (violated: {', '.join(violated)})" if violated else ""))

@@ -1,0 +1,47 @@
+"""Helpers shared by the test modules (a helper module, not a test file): dense derivative
+references for the derivative checks, and small training runs for the learned controllers."""
+import numpy as np
+
+TRAIN_ENV = "Arm28Toss-v0"
+SMALL_CONFIGS = {
+    "ppo": {"n_envs": 2, "eval_freq": 512, "checkpoint_freq": 512, "n_steps": 128, "batch_size": 64, "n_epochs": 2,
+            "gamma": 1.0, "env_kwargs": {"dense_reward": True}, "policy_kwargs": {"net_arch": [32, 32]}},
+    "sac": {"n_envs": 1, "eval_freq": 500, "checkpoint_freq": 500, "learning_starts": 200, "batch_size": 64,
+            "buffer_size": 5000, "gamma": 1.0, "policy_kwargs": {"net_arch": [32, 32]}},
+}
+
+
+def dense_jacobian(fun, z, step=1e-6):
+    """Central differences, column by column."""
+    columns = []
+    for j in range(z.size):
+        e = np.zeros_like(z)
+        e[j] = step
+        columns.append((np.asarray(fun(z + e)) - np.asarray(fun(z - e))) / (2 * step))
+    return np.stack(columns, axis=-1)
+
+
+def sparse_to_dense(structure, values, shape):
+    """The dense matrix of (rows, cols) ``structure`` and ``values``, repeated entries summed."""
+    dense = np.zeros(shape)
+    np.add.at(dense, structure, values)
+    return dense
+
+
+def write_config(path, section: dict, env_id: str = TRAIN_ENV):
+    """A one-section training config file (``predkin train --config``) -> its path as a string."""
+    import yaml
+
+    path.write_text(yaml.safe_dump({env_id: section}))
+    return str(path)
+
+
+def small_run(tmp_path, algo: str, timesteps: int, **options):
+    """A seconds-long ``predkin train`` run of ``algo`` in ``tmp_path/algo`` -> (folder, RunResult)."""
+    from agents.train import TrainOptions, train
+
+    config = write_config(tmp_path / f"{algo}.yaml", SMALL_CONFIGS[algo])
+    out = tmp_path / algo
+    result = train(TrainOptions(algo=algo, timesteps=timesteps, seed=1, out=str(out), config=config,
+                                progress_bar=False, **options))
+    return out, result
