@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.policies import (ALGOS, algorithm_class, check_algo, make_env, make_eval_env, read_snapshot_meta,
+from agents.policies import (algorithm_class, check_algo, make_env, make_eval_env, read_snapshot_meta,
                              require_rl, run_policy, save_snapshot)
 from envs.plotting import pyplot, save_figure
 from envs.wrappers import ACTION_CENTRES
@@ -287,11 +287,17 @@ class TrainingMonitor:
     """Counts training episodes; every ``eval_freq`` steps evaluates deterministically, logs the task
     metrics to TensorBoard and the learning curve and keeps the best snapshot; every
     ``checkpoint_freq`` steps writes a checkpoint for ``--resume``. SB3 drives it through
-    :func:`sb3_callback`, whose ``cb`` gives the model, step count, training env and logger."""
+    :func:`sb3_callback`, whose ``cb`` gives the model, step count, training env and logger.
 
-    def __init__(self, out: Path, config: RLConfig, meta: dict, eval_env, curve: list[dict], best: dict | None,
-                 episodes: int, wall_before: float, progress_bar: bool):
-        self.out, self.config, self.meta, self.eval_env = out, config, meta, eval_env
+    An evaluation's episodes are judged as the result record judges the run: their excitations
+    replayed through ``engine`` (a RolloutEngine of the training task), the worst episode counting;
+    on a model-error set that is each episode's worst case over the set, where the episode itself
+    ran on one model of it. Every evaluation reseeds its env with the run's seed, so that it runs the
+    episodes that :func:`agents.evaluate.evaluate_controller` replays for the record."""
+
+    def __init__(self, out: Path, config: RLConfig, meta: dict, eval_env, engine, curve: list[dict],
+                 best: dict | None, episodes: int, wall_before: float, progress_bar: bool):
+        self.out, self.config, self.meta, self.eval_env, self.engine = out, config, meta, eval_env, engine
         self.curve, self.best = curve, best
         self.episodes, self.wall_before = episodes, wall_before
         self.progress_bar, self.pbar = progress_bar, None
@@ -344,8 +350,10 @@ class TrainingMonitor:
         from stable_baselines3.common.vec_env import sync_envs_normalization
 
         sync_envs_normalization(cb.training_env, self.eval_env)
-        _, infos = run_policy(cb.model, self.eval_env, self.config.n_eval_episodes)
-        info = min(infos, key=rank)  # the worst episode counts
+        self.eval_env.seed(self.meta["seed"])  # the episodes (and models drawn) that the final record replays
+        series, _ = run_policy(cb.model, self.eval_env, self.config.n_eval_episodes)
+        metrics = self.engine.simulate(series).metrics
+        info = min((metrics.record(i) for i in range(len(series))), key=rank)  # the worst episode counts
         steps = int(cb.num_timesteps)
         row = {"timesteps": steps, "control_steps": steps * self.config.action_repeat, "episodes": self.episodes,
                "wall_s": round(self.wall_s(), 3), "objective_mps": info["objective_mps"],
@@ -478,6 +486,7 @@ def _learn(options: TrainOptions, cls, config, out: Path, checkpoint, meta: dict
     from stable_baselines3.common.vec_env import VecNormalize
 
     from agents.evaluate import evaluate_controller, load_controller
+    from envs.rollout import RolloutEngine
     from optim.result import write_run
 
     venv = make_vec_env(options.env, config, config.n_envs)
@@ -505,13 +514,16 @@ def _learn(options: TrainOptions, cls, config, out: Path, checkpoint, meta: dict
         curve, best, episodes, wall_before = [], None, 0, 0.0
 
     # Learn.
-    monitor = TrainingMonitor(out, config, meta, eval_env, curve, best, episodes, wall_before, options.progress_bar)
+    engine = RolloutEngine(eval_env.venv.envs[0].unwrapped.task)
+    monitor = TrainingMonitor(out, config, meta, eval_env, engine, curve, best, episodes, wall_before,
+                              options.progress_bar)
     callback = sb3_callback(monitor)
     try:
         model.learn(max(total - model.num_timesteps, 0), callback=callback, reset_num_timesteps=not options.resume,
                     tb_log_name="run")
     finally:
         venv.close()
+        engine.close()
     steps_per_s = monitor.steps_per_s(callback)  # wall clock, evaluations included
     save_snapshot(model, out / "model", monitor.progress(callback))
 

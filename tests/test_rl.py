@@ -249,3 +249,6 @@ def test_training_on_the_model_error_set_is_judged_by_its_worst_case(tmp_path):
     assert meta["env_kwargs"]["model_error"] == 0.02 and meta["task"]["model_error"] == 0.02
     assert set(result.variants) == {"nominal", "abrupt_switch", "weaker", "stronger"}
     assert result.objective_mps == min(v["objective_mps"] for v in result.variants.values())
+    # Training ranked its snapshots by the same worst case: the best one's evaluation is the record's.
+    evaluation = json.loads((out / "best_model.json").read_text())["evaluation"]
+    assert evaluation["objective_mps"] == result.objective_mps and evaluation["feasible"] == result.feasible
