@@ -231,27 +231,20 @@ def running(out, digest: str):
     finish_run(out, digest)
 
 
-def record_run(out, config: dict, produce: Callable[[], dict], overwrite: bool = False) -> dict:
-    """Open ``out`` for the run of ``config`` (:func:`start_run`), write the record ``produce()``
-    returns as its result.json and mark the run complete (or interrupted by what ``produce``
-    raised) -> the record."""
-    digest = start_run(out, config, overwrite)
-    with running(out, digest):
-        record = produce()
-        write_json(Path(out) / RESULT, record)
-    return record
-
-
 @contextmanager
-def study_folder(out, command: str, options: dict, overwrite: bool = False):
-    """``out`` as the run folder of the study ``command`` with ``options``: refused when it holds
-    another study unless ``overwrite``; emptied first, so that no file of an earlier study stays
-    beside the new ones; ``running`` until the block ends, then ``complete`` or ``interrupted``.
-    Yields the folder."""
-    config = {"command": command, "options": options, "machine": machine_info()}
+def run_folder(out, config: dict, overwrite: bool = False):
+    """``out`` opened for the run of ``config`` (:func:`start_run`: refused when it holds another
+    run unless ``overwrite``) for the block to write its outputs in; ``complete`` when the block
+    ends, ``interrupted`` by what it raised. Yields the folder."""
     digest = start_run(out, config, overwrite)
     with running(out, digest):
         yield Path(out)
+
+
+def study_folder(out, command: str, options: dict, overwrite: bool = False):
+    """``out`` as the run folder (:func:`run_folder`) of the study ``command`` with ``options``,
+    emptied first, so that no file of an earlier study stays beside the new ones."""
+    return run_folder(out, {"command": command, "options": options, "machine": machine_info()}, overwrite)
 
 
 def require_complete(folder) -> None:

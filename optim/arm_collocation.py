@@ -141,10 +141,12 @@ def collocation_config(task: CompiledTask, nodes: int = DEFAULT_NODES, scheme: s
 
 
 def collocate_toss(task: CompiledTask, out, nodes: int = DEFAULT_NODES, scheme: str = "trapezoid",
-                   max_iter: int = MAX_ITER, progress: Callable[[int], None] | None = None) -> dict:
+                   max_iter: int = MAX_ITER, progress: Callable[[int], None] | None = None) -> RunResult:
     """Solve, replay and write a run folder in ``out`` (``optim.result.write_run``: the replay's
     record, trajectory and plots, plus ``collocation_vs_replay.png``, and config.json:
-    :func:`collocation_config`); returns the record with the collocation's own numbers in ``extra``.
+    :func:`collocation_config`) -> the record, the collocation's own numbers in ``extra``, and
+    there ``success``: IPOPT ended at a point that meets its own constraints (the limited-memory
+    solve can end there with a failed step computation), whatever the replay gives.
     ``progress``: :func:`solve_toss`'s."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -158,26 +160,13 @@ def collocate_toss(task: CompiledTask, out, nodes: int = DEFAULT_NODES, scheme: 
              "ipopt_status": trajectory.status, "ipopt_status_name": trajectory.status_name,
              "replay": replay_summary(own, rollouts.metrics.record(0))
              | {"max_angle_drift_rad": _angle_drift(task, trajectory, rollouts)},
-             "peak_control": float(np.max(trajectory.controls)), "cost": trajectory.objective}
+             "peak_control": float(np.max(trajectory.controls)), "cost": trajectory.objective,
+             "success": trajectory.max_violation <= FEASIBLE_VIOLATION}
     result = RunResult.from_rollout(f"collocation/{scheme}", task, rollouts, seed=None, n_rollouts=1,
                                     wall_s=trajectory.wall_s, status=trajectory.status_name, extra=extra)
     write_run(out, result, task, rollouts)
     _plot_against_replay(out / "collocation_vs_replay.png", task, trajectory, rollouts)
-    return result.to_dict()
-
-
-def collocation_record(record: dict) -> dict:
-    """result.json of a :func:`collocate_toss` run: its record with the collocation's own numbers on
-    top (objective, cost, peak control, IPOPT's iterations and status) and ``success``: IPOPT
-    ended at a point that meets its own constraints (the limited-memory solve can end there with a
-    failed step computation), whatever the replay gives."""
-    extra = record["extra"]
-    return {**record, "objective": extra["objective_collocation_mps"], "cost": extra["cost"],
-            "peak_control": extra["peak_control"], "iterations": extra["iterations"],
-            "ipopt_status": extra["ipopt_status"], "ipopt_status_name": extra["ipopt_status_name"],
-            "success": extra["max_violation"] <= FEASIBLE_VIOLATION,
-            "plots": ["collocation_vs_replay.png", "trajectory_joints.png", "trajectory_excitations.png",
-                      "trajectory_lengths.png"]}
+    return result
 
 
 def _collocated_angles(task: CompiledTask, trajectory: Trajectory) -> np.ndarray:

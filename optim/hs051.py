@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs.ipopt import IpoptResult, solve_ipopt
+from optim.result import RunResult
 
 START = np.array([2.5, 0.5, 2.0, -1.0, 0.5])
 SOLUTION = np.ones(5)
@@ -50,10 +51,11 @@ def solve_hs051(options: dict | None = None) -> IpoptResult:
                        CONSTRAINT_VALUES, merged)
 
 
-def hs051_record(result: IpoptResult) -> dict:
-    """The result.json record of a solve of :func:`solve_hs051`."""
-    return {
-        "method": "ipopt", "model": "hs051", "objective": result.objective, "cost": result.objective,
-        "x": result.x.tolist(), "iterations": result.n_iter, "ipopt_status": result.status,
-        "ipopt_status_name": result.status_name, "wall_s": result.wall_s, "success": bool(result.success),
-    }
+def hs051_result(result: IpoptResult) -> RunResult:
+    """The run record of a solve of :func:`solve_hs051` (``RunResult.of_problem``)."""
+    violation = float(np.max(np.abs(result.constraints - CONSTRAINT_VALUES)))
+    extra = {"objective": result.objective, "cost": result.objective, "x": result.x.tolist(),
+             "iterations": result.n_iter, "ipopt_status": result.status, "ipopt_status_name": result.status_name,
+             "success": bool(result.success)}
+    return RunResult.of_problem("ipopt", "hs051", violation, bool(result.success), result.wall_s, result.status_name,
+                                extra)

@@ -32,6 +32,7 @@ from envs.pendulum_model import pendulum_model
 from optim.collocation import (CENTRAL_STEP, Collocation, OptimalControlProblem, PointFunction,
                                Trajectory, check_grid, coo_sum_index)
 from envs.ipopt import solve_ipopt
+from optim.result import RunResult, write_run
 
 SCHEMES = ("report", "trapezoid", "hermite-simpson")
 DERIVATIVES = ("analytic", "numeric")
@@ -338,35 +339,38 @@ def bench_pendulum(repeats: int = 3, nodes: int = 100) -> dict:
 
 
 # ---- the report's run ----------------------------------------------------------------------------
-def trajectory_record(model: str, run: Trajectory) -> dict:
-    """The result.json fields of one solved :class:`optim.collocation.Trajectory`."""
-    return {
-        "method": run.method, "model": model, "objective": run.ipopt_objective, "cost": run.objective,
-        "peak_control": float(np.max(np.abs(run.controls))), "iterations": run.n_iter,
-        "ipopt_status": run.status, "ipopt_status_name": run.status_name, "wall_s": run.wall_s,
-        "success": bool(run.success), "max_violation": run.max_violation,
-    }
+def trajectory_numbers(run: Trajectory) -> dict:
+    """What one solved :class:`optim.collocation.Trajectory` reports beside its method and wall time."""
+    return {"objective": run.ipopt_objective, "cost": run.objective,
+            "peak_control": float(np.max(np.abs(run.controls))), "iterations": run.n_iter,
+            "ipopt_status": run.status, "ipopt_status_name": run.status_name, "success": bool(run.success),
+            "max_violation": run.max_violation}
 
 
 def pendulum_runs(out, duration: float = 1.0, nodes: int = 100, scheme: str = "report",
-                  derivatives: tuple[str, ...] = DERIVATIVES) -> tuple[list[Trajectory], dict]:
-    """The swing-up solved once per derivative mode, plotted into ``out/pendulum.png`` -> (the
-    solves, the result.json record: the first solve's numbers; with two modes also every solve
-    under ``runs``, their agreement, and success only if both succeeded)."""
+                  derivatives: tuple[str, ...] = DERIVATIVES) -> tuple[list[Trajectory], RunResult]:
+    """The swing-up solved once per derivative mode, plotted into ``out/pendulum.png`` and recorded
+    in ``out/result.json`` (``optim.result.write_run``) -> (the solves, the record: the first
+    solve's method, wall time, status and numbers, ``RunResult.of_problem``; with two modes also
+    every solve under ``extra['runs']``, their ``agreement``, and success and feasibility only if
+    both succeeded)."""
     from pathlib import Path
 
     runs = [solve_pendulum(duration, nodes, scheme, mode) for mode in derivatives]
     plot_pendulum(runs, Path(out) / "pendulum.png", f"pendulum to 180 deg in {duration:g} s ({scheme}, N = {nodes})")
-    record = trajectory_record("pendulum", runs[0])
-    record.update(duration=duration, nodes=nodes, scheme=scheme, plots=["pendulum.png"])
+    first = runs[0]
+    extra = {**trajectory_numbers(first), "duration": duration, "nodes": nodes, "scheme": scheme}
     if len(runs) > 1:
-        record["runs"] = [trajectory_record("pendulum", run) for run in runs]
-        record["success"] = all(run.success for run in runs)
-        record["agreement"] = {
+        extra["runs"] = [{"method": run.method, "wall_s": run.wall_s, **trajectory_numbers(run)} for run in runs]
+        extra["success"] = all(run.success for run in runs)
+        extra["agreement"] = {
             "max_angle_difference_rad": float(np.max(np.abs(runs[0].states[:, 0] - runs[1].states[:, 0]))),
             "max_torque_difference_Nm": float(np.max(np.abs(runs[0].controls[:, 0] - runs[1].controls[:, 0]))),
         }
-    return runs, record
+    result = RunResult.of_problem(first.method, "pendulum", first.max_violation, extra["success"], first.wall_s,
+                                  first.status_name, extra)
+    write_run(out, result)
+    return runs, result
 
 
 def plot_pendulum(runs: list[Trajectory], path, title: str) -> None:

@@ -1,9 +1,11 @@
-"""The one result record of every method (optimizers, collocation, learned controllers) and its run folder.
+"""The one result record of every single-method run (simulation, optimizers, references,
+collocation, learned controllers, the report's pendulum and HS051) and its run folder.
 
 A run folder ``runs/<name>/`` holds ``config.json`` (written before the run), ``status.json``
-(``envs.records``: running, interrupted or complete), ``result.json`` (:class:`RunResult`), ``history.csv`` (rollouts against the best feasible objective so far), the
+(``envs.records``: running, interrupted or complete), ``result.json`` (:class:`RunResult`, written
+by :func:`write_run`), ``history.csv`` (rollouts against the best feasible objective so far), the
 best trajectory (``envs.trajectory``: CSV, .mot, .sto) and PNG plots: convergence, joint angles,
-excitations and activations, muscle lengths.
+excitations and activations, muscle lengths. Studies of several runs write ``summary.json`` instead.
 """
 from __future__ import annotations
 
@@ -42,6 +44,16 @@ class RunResult:
     variants: dict | None = None
     """A robust task's metrics on each model of its model-error set (name -> objective_mps,
     violation, feasible); the record's own metrics are their worst case. None: one model."""
+
+    @classmethod
+    def of_problem(cls, method: str, model: str, violation: float, feasible: bool, wall_s: float, status: str,
+                   extra: dict) -> "RunResult":
+        """The record of a solve that is not an arm toss (:func:`problem_config`'s: the report's
+        pendulum, HS051): no toss metrics (objective_mps None, constraints empty, no rollouts);
+        ``violation`` and ``feasible`` are its own NLP's (largest constraint violation, IPOPT's
+        success), its numbers in ``extra``."""
+        return cls(method=method, model=model, seed=None, objective_mps=None, constraints={}, violation=violation,
+                   feasible=feasible, n_rollouts=0, wall_s=wall_s, status=status, extra=extra)
 
     @classmethod
     def from_rollout(cls, method: str, task: CompiledTask, rollouts: Rollouts, i: int = 0, **fields) -> "RunResult":
@@ -134,9 +146,11 @@ def write_config(out_dir, method: str, task: CompiledTask, options: dict) -> Pat
     return write_json(Path(out_dir) / "config.json", {**config, "digest": config_digest(config)})
 
 
-def write_run(out_dir, result: RunResult, task: CompiledTask, best: Rollouts | None, history=None,
-              best_index: int = 0) -> dict[str, Path]:
-    """Write ``result.json``, ``history.csv``, the best trajectory and the plots into ``out_dir``."""
+def write_run(out_dir, result: RunResult, task: CompiledTask | None = None, best: Rollouts | None = None,
+              history=None, best_index: int = 0) -> dict[str, Path]:
+    """Write ``result.json`` (the one writer of every single-method run's record), ``history.csv``
+    (if ``history`` has rows), the trajectory of ``best``'s rollout ``best_index`` on ``task`` and
+    the plots into ``out_dir`` -> the written paths by kind."""
     from envs.trajectory import write_trajectory
 
     out = Path(out_dir)

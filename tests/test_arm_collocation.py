@@ -17,6 +17,8 @@ from envs.task import TossTask
 from optim.arm_collocation import MujocoDynamics, interval_excitations, replay, solve_toss
 from optim.collocation import Trajectory
 
+from run_records import read_run_result  # tests/run_records.py
+
 SHORT = TossTask(duration=0.2)
 
 
@@ -100,16 +102,17 @@ def test_command_writes_the_collocation_and_its_replay(tmp_path, capsys):
     assert code == 0
     printed = capsys.readouterr()
     assert "by its own defects" in printed.out and "replayed open loop" in printed.out
-    record = json.loads((out / "result.json").read_text())
-    extra = record["extra"]
+    result = read_run_result(out)
+    extra = result.extra
     shown = [int(k) for k in re.findall(r"collocation of arm28: .*?\| (\d+)/3000", printed.err)]
     assert shown and 0 < max(shown) <= extra["iterations"] and shown == sorted(shown)  # a bar that advances
-    assert record["method"] == "collocation/trapezoid" and extra["nodes"] == 21 and record["success"]
-    assert record["objective"] == extra["objective_collocation_mps"] == extra["replay"]["objective_method_mps"]
-    assert record["objective_mps"] == extra["replay"]["objective_replayed_mps"]
-    assert extra["replay"]["relative_error"] == pytest.approx(
-        abs(record["objective_mps"] - record["objective"]) / record["objective"])
-    for name in record["plots"]:
+    assert result.method == "collocation/trapezoid" and extra["nodes"] == 21 and extra["success"]
+    own = extra["objective_collocation_mps"]
+    assert own == extra["replay"]["objective_method_mps"]
+    assert result.objective_mps == extra["replay"]["objective_replayed_mps"]
+    assert extra["replay"]["relative_error"] == pytest.approx(abs(result.objective_mps - own) / own)
+    for name in ("collocation_vs_replay.png", "trajectory_joints.png", "trajectory_excitations.png",
+                 "trajectory_lengths.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert (out / "trajectory.csv").exists()
     status, config = run_status(out), json.loads((out / "config.json").read_text())

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from agents.cli import build_parser, main, resolve_aliases
+from run_records import read_run_result  # tests/run_records.py
 
 
 def test_simulate_writes_every_output(tmp_path):
@@ -16,9 +17,10 @@ def test_simulate_writes_every_output(tmp_path):
                  "trajectory_states.sto", "trajectory_joints.png", "trajectory_excitations.png",
                  "trajectory_lengths.png"):
         assert (out / name).stat().st_size > 0, name
-    result = json.loads((out / "result.json").read_text())
-    assert result["model"] == "arm28" and result["n_rollouts"] == 1
-    assert set(result["constraints"]) >= {"hand_anterior", "elbow_hyperextension"}
+    result = read_run_result(out)
+    assert result.method == "simulate" and result.model == "arm28" and result.n_rollouts == 1
+    assert set(result.constraints) >= {"hand_anterior", "elbow_hyperextension"}
+    assert result.extra == {"excitations": "constant 0.2", "failure": None} and result.status == "simulated"
     mot = (out / "trajectory.mot").read_text().splitlines()
     assert "inDegrees=yes" in mot and mot[mot.index("endheader") + 1].split("\t") == [
         "time", "r_shoulder_elev", "r_elbow_flex"]

@@ -2,8 +2,6 @@
 transcription, derivative checks, the command, and the Moco comparison."""
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -14,6 +12,7 @@ from optim.pendulum import (AnalyticTorque, MujocoTorque, ReportPendulum, pendul
                             solve_pendulum, solve_report)
 
 from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
+from run_records import read_run_result  # tests/run_records.py
 
 # Analytic and MuJoCo-numeric solve the same NLP; they differ by MuJoCo's I = 1 + 1e-9 and
 # finite-difference rounding, seen at ~1e-8.
@@ -187,8 +186,10 @@ def test_cli_pendulum_writes_result(tmp_path):
     MuJoCo-numeric derivatives agree to 3e-10): a regression check, with no independent source here."""
     out = tmp_path / "pendulum"
     assert main(["report", "pendulum", "--duration", "3", "--derivatives", "both", "--out", str(out)]) == 0
-    record = json.loads((out / "result.json").read_text())
-    assert record["model"] == "pendulum" and record["success"] is True
+    result = read_run_result(out)
+    record = result.extra
+    assert result.model == "pendulum" and result.method == "report/analytic" and result.objective_mps is None
+    assert result.feasible is True and record["success"] is True and result.status == "Solve_Succeeded"
     assert record["ipopt_status_name"] == "Solve_Succeeded" and record["iterations"] > 0
     assert record["cost"] == pytest.approx(36.733, rel=1e-3)
     assert 5 < record["peak_control"] < 7
@@ -199,8 +200,10 @@ def test_cli_pendulum_writes_result(tmp_path):
 
 def test_cli_hs051_and_bad_input(tmp_path, capsys):
     assert main(["report", "hs051", "--out", str(tmp_path)]) == 0
-    record = json.loads((tmp_path / "result.json").read_text())
-    assert record["iterations"] == REPORT_ITERATIONS and record["success"] is True
+    result = read_run_result(tmp_path)
+    assert result.model == "hs051" and result.feasible is True and result.violation < 1e-8
+    assert result.extra["iterations"] == REPORT_ITERATIONS and result.extra["success"] is True
+    np.testing.assert_allclose(result.extra["x"], SOLUTION, atol=1e-8)
     assert main(["collocate", "arm99", "--out", str(tmp_path / "x")]) == 2
     assert "unknown model 'arm99'" in capsys.readouterr().err
     assert main(["report", "pendulum", "--duration", "-1", "--out", str(tmp_path / "y")]) == 2
@@ -219,8 +222,8 @@ def test_command_runs_through_its_own_parser(tmp_path):
     args = parser.parse_args(["report", "pendulum", "--scheme", "trapezoid", "--derivatives", "numeric",
                               "--nodes", "40", "--out", str(tmp_path)])
     assert args.func(args) == 0
-    record = json.loads((tmp_path / "result.json").read_text())
-    assert record["method"] == "collocation/trapezoid/numeric" and record["nodes"] == 40
+    result = read_run_result(tmp_path)
+    assert result.method == "collocation/trapezoid/numeric" and result.extra["nodes"] == 40
     args = parser.parse_args(["collocate", "nope", "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="unknown model 'nope'; choose from arm28, arm26"):
         args.func(args)

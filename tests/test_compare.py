@@ -18,6 +18,8 @@ from agents.compare import Budget, CompareOptions, compare
 from envs.records import run_status
 from envs.task import TossTask
 
+from run_records import read_run_result  # tests/run_records.py
+
 SHORT = TossTask(duration=0.2)
 TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference={"n_guesses": 2, "extra_guesses": 0})
 METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
@@ -73,9 +75,11 @@ def test_every_run_replays_to_its_record(compared):
     out, _, summary = compared
     for run in summary["runs"]:
         if run["method"].startswith("reference"):
+            assert read_run_result(out / run["method"]).objective_mps == run["objective_mps"]
             continue
-        again = load_run(run["method"], out / run["method"] / f"seed{run['seed'] or 0}")
-        assert again.result.objective_mps == run["objective_mps"]
+        folder = out / run["method"] / f"seed{run['seed'] or 0}"
+        again = load_run(run["method"], folder)
+        assert again.result.objective_mps == run["objective_mps"] == read_run_result(folder).objective_mps
 
 
 def test_plots_and_video_are_written(compared):

@@ -32,6 +32,7 @@ from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
 from numeric_checks import dense_jacobian, sparse_to_dense  # tests/numeric_checks.py
+from run_records import read_run_result  # tests/run_records.py
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
@@ -386,11 +387,13 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
                     "--muscle", "rigid", "--cache", str(cache), "--out", str(out)])
     assert code == 0
     assert "(cached)" in capsys.readouterr().out
-    record = json.loads((out / "result.json").read_text())
-    assert record["from_cache"] and record["success"]
-    assert record["objective"] == record["objective_mps"] == spline.result.objective_mps
-    assert record["params"] == spline.result.params
-    for name in record["plots"]:
+    result = read_run_result(out)
+    entry = json.loads((spline.path / "result.json").read_text())
+    assert result.extra == {**entry["extra"], "cache": str(spline.path), "from_cache": True, "success": True}
+    assert {k: v for k, v in result.to_dict().items() if k not in ("extra", "wall_s")} == \
+        {k: v for k, v in entry.items() if k not in ("extra", "wall_s")}
+    assert result.objective_mps == spline.result.objective_mps and result.params == spline.result.params
+    for name in ("trajectory.csv", "trajectory_joints.png", "trajectory_excitations.png", "trajectory_lengths.png"):
         assert (out / name).exists()
     # one transaction: the config evaluate reads is the one the run opened with
     status, config = run_status(out), json.loads((out / "config.json").read_text())

@@ -19,6 +19,8 @@ from optim.reference.settings import ReferenceSettings
 from optim.sweep import (DEFAULT_LOADS, EARTH, MAGNITUDE_FIELDS, Condition, SweepSettings, conditions, judge,
                          parse_gravities, parse_loads, sweep)
 
+from run_records import read_run_result  # tests/run_records.py
+
 SHORT_DURATION = 0.2
 SHORT_REFERENCE = ReferenceSettings(spline=True, n_guesses=2, extra_guesses=0, max_iter=300)
 PLOTS = ("sweep_joints.png", "sweep_hand_velocity.png", "sweep_excitations.png", "sweep_objectives.png")
@@ -97,11 +99,11 @@ def test_short_sweep_writes_one_row_per_condition(earth_and_weightless):
         assert (out / name).stat().st_size > 10_000, name
     for row in rows:
         assert row["feasible"] and row["reference_feasible"] and not row.get("error")
-        reference_record = json.loads((out / row["condition"] / "reference" / "result.json").read_text())
-        assert row["reference_confirmed"] is reference_record["extra"]["confirmed"]
+        reference = read_run_result(out / row["condition"] / "reference")
+        assert row["reference_confirmed"] is reference.extra["confirmed"] and reference.extra["success"]
         assert row["cmaes_rollouts"] <= 300 and row["cmaes_mps"] is not None
         for run in ("reference", "cmaes"):
-            assert json.loads((out / row["condition"] / run / "result.json").read_text())["model"] == "arm28"
+            assert read_run_result(out / row["condition"] / run).model == "arm28"
             assert (out / row["condition"] / run / "trajectory.csv").exists()
 
 

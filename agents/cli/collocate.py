@@ -3,8 +3,9 @@
 Trapezoid (default) or Hermite-Simpson collocation of MuJoCo's continuous dynamics with free
 excitations, then the open-loop replay of its excitations in the simulator. Not a reference: it
 shows why the references are made by multiple shooting (predkin reference). --out gets
-result.json, the replay's trajectory and plots, and collocation_vs_replay.png. Success: IPOPT
-ended at a point that meets its own constraints, whatever the replay gives.
+config.json, result.json (the run record every method writes, of the replay; the collocation's own
+numbers in its extra), the replay's trajectory and plots, and collocation_vs_replay.png. Success:
+IPOPT ended at a point that meets its own constraints, whatever the replay gives.
 """
 from __future__ import annotations
 
@@ -50,8 +51,8 @@ def reference_alias(rest: list[str]) -> list[str] | None:
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder, record_run
-    from optim.arm_collocation import DEFAULT_NODES, MAX_ITER, collocate_toss, collocation_config, collocation_record
+    from envs.records import check_output_folder, run_folder
+    from optim.arm_collocation import DEFAULT_NODES, MAX_ITER, collocate_toss, collocation_config
 
     model = arm_model(args)
     if args.scheme == "report":
@@ -60,17 +61,13 @@ def run(args) -> int:
     out = check_output_folder(default_out("collocate", f"{model}-{args.scheme}") if args.out is None else args.out)
     compiled = arm_task(args, model).compile()
     nodes = DEFAULT_NODES if args.nodes is None else args.nodes
-
-    def solve() -> dict:
+    with run_folder(out, collocation_config(compiled, nodes, args.scheme), args.overwrite):
         with progress_bar(not args.no_progress, f"collocation of {model}", MAX_ITER, "iteration") as bar:
-            record = collocate_toss(compiled, out, nodes, args.scheme, progress=lambda k: bar.update(k - bar.n))
-        return collocation_record(record)
-
-    record = record_run(out, collocation_config(compiled, nodes, args.scheme), solve, args.overwrite)
-    extra, replay = record["extra"], record["extra"]["replay"]
-    print(f"{record['method']} on {model}, {nodes} nodes: {extra['objective_collocation_mps']:.4f} m/s by its own "
-          f"defects ({extra['ipopt_status_name']}, {extra['iterations']} iterations, {record['wall_s']:.1f} s); "
+            result = collocate_toss(compiled, out, nodes, args.scheme, progress=lambda k: bar.update(k - bar.n))
+    extra, replay = result.extra, result.extra["replay"]
+    print(f"{result.method} on {model}, {nodes} nodes: {extra['objective_collocation_mps']:.4f} m/s by its own "
+          f"defects ({extra['ipopt_status_name']}, {extra['iterations']} iterations, {result.wall_s:.1f} s); "
           f"replayed open loop {replay['objective_replayed_mps']:.4f} m/s (relative error {replay['relative_error']:.1e}, "
           f"feasible {replay['feasible']}, joint angles off by up to {replay['max_angle_drift_rad']:.2f} rad)")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if extra["success"] else 1

@@ -3,8 +3,9 @@
 Reference (a) has free excitations (changing every 10 ms), reference (b), with --spline, the
 32-knot spline's. The solution is a trajectory of the simulator itself, so it replays open loop.
 It comes from (and goes to) the reference cache under --cache; --recompute solves again. --out
-gets the run record, the trajectory (CSV, .mot, .sto) and plots of joint angles, excitations and
-muscle lengths.
+gets config.json, result.json (the run record every method writes; the solve's numbers, the cache
+entry and whether it came from there in its extra), the trajectory (CSV, .mot, .sto) and plots of
+joint angles, excitations and muscle lengths.
 """
 from __future__ import annotations
 
@@ -61,9 +62,9 @@ def reference_settings(args, compiled):
 def run(args) -> int:
     from dataclasses import asdict
 
-    from envs.records import check_output_folder, record_run, user_cache
+    from envs.records import check_output_folder, run_folder, user_cache
     from optim.result import run_config
-    from optim.reference.cache import reference_record, write_reference_run
+    from optim.reference.cache import succeeded, write_reference_run
     from optim.reference.multistart import reference
 
     model = arm_model(args)
@@ -72,21 +73,13 @@ def run(args) -> int:
     task = arm_task(args, model, args.model_error)
     compiled = task.compile()
     settings = reference_settings(args, compiled)
-    found = {}
-
-    def solve() -> dict:
+    # the config write_reference_run writes too, so that the folder's digest stays the run's
+    with run_folder(out, run_config(f"multiple-shooting/{kind}", compiled, asdict(settings)), args.overwrite):
         with progress_bar(not args.no_progress, f"reference ({'b' if args.spline else 'a'}) of {model}",
                           unit="stage") as bar:
-            found["ref"] = ref = reference(task, settings, args.cache or user_cache("reference"),
-                                           recompute=args.recompute, compiled=compiled,
-                                           progress=lambda stage: bar.update(1))
+            ref = reference(task, settings, args.cache or user_cache("reference"), recompute=args.recompute,
+                            compiled=compiled, progress=lambda stage: bar.update(1))
         write_reference_run(out, ref)
-        return reference_record(ref)
-
-    # the config write_reference_run writes too, so that the folder's digest stays the run's
-    record = record_run(out, run_config(f"multiple-shooting/{kind}", compiled, asdict(settings)), solve,
-                        args.overwrite)
-    ref = found["ref"]
     result, extra = ref.result, ref.result.extra
     spread, screens = extra["spread"], extra["screen_spread"]
     print(f"{result.method} on {model}: {result.objective_mps:.4f} m/s replayed "
@@ -99,4 +92,4 @@ def run(args) -> int:
           f"worst {spread.get('worst_mps', float('nan')):.4f} m/s, best reached by {extra['confirmations']} "
           f"({'confirmed' if extra['confirmed'] else 'unconfirmed'}); cache {ref.path}")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if succeeded(result) else 1

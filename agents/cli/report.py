@@ -50,7 +50,7 @@ def _register_pendulum(studies) -> None:
 
 
 def run_pendulum(args) -> int:
-    from envs.records import record_run
+    from envs.records import run_folder
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, pendulum_runs
     from optim.result import problem_config
 
@@ -58,19 +58,14 @@ def run_pendulum(args) -> int:
     modes = DERIVATIVES if args.derivatives == "both" else (args.derivatives,)
     config = problem_config("pendulum", {"duration": args.duration, "nodes": args.nodes, "scheme": args.scheme,
                                          "derivatives": list(modes)})
-    solved = {}
-
-    def solve() -> dict:
-        solved["runs"], record = pendulum_runs(out, args.duration, args.nodes, args.scheme, modes)
-        return record
-
-    record = record_run(out, config, solve, args.overwrite)
-    for run in solved["runs"]:
+    with run_folder(out, config, args.overwrite):
+        runs, result = pendulum_runs(out, args.duration, args.nodes, args.scheme, modes)
+    for run in runs:
         print(f"{run.method}: {run.wall_s:.4f} s, {run.n_iter} iterations, {run.status_name}, "
               f"cost {run.objective:.6g}")
     print(f"report: analytic {REPORT_SECONDS['analytic']} s, OpenSim-numeric {REPORT_SECONDS['numeric (OpenSim)']} s")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if result.extra["success"] else 1
 
 
 # ---- hs051 ---------------------------------------------------------------------------------------
@@ -83,16 +78,19 @@ def _register_hs051(studies) -> None:
 
 
 def run_hs051(args) -> int:
-    from envs.records import record_run
-    from optim.hs051 import REPORT_ITERATIONS, hs051_record, solve_hs051
-    from optim.result import problem_config
+    from envs.records import run_folder
+    from optim.hs051 import REPORT_ITERATIONS, hs051_result, solve_hs051
+    from optim.result import problem_config, write_run
 
     out = _study_out(args, "hs051")
-    record = record_run(out, problem_config("hs051", {}), lambda: hs051_record(solve_hs051()), args.overwrite)
-    print(f"HS051: {record['ipopt_status_name']}, {record['iterations']} iterations (report: {REPORT_ITERATIONS}), "
-          f"f = {record['objective']:.3e}")
+    with run_folder(out, problem_config("hs051", {}), args.overwrite):
+        result = hs051_result(solve_hs051())
+        write_run(out, result)
+    extra = result.extra
+    print(f"HS051: {extra['ipopt_status_name']}, {extra['iterations']} iterations (report: {REPORT_ITERATIONS}), "
+          f"f = {extra['objective']:.3e}")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if extra["success"] else 1
 
 
 # ---- moco ----------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """predkin simulate: one toss rollout from given excitations, written and plotted.
 
-Writes result.json, the trajectory (CSV, .mot, .sto) and plots of joint angles, excitations and
-muscle lengths into --out.
+Writes config.json, result.json (the run record every method writes), the trajectory (CSV, .mot,
+.sto) and plots of joint angles, excitations and muscle lengths into --out.
 """
 from __future__ import annotations
 
@@ -23,14 +23,15 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from envs.records import check_output_folder
-    from envs.simulate import simulate_run, simulation_excitations
+    from optim.simulate import simulate_run, simulation_excitations
 
     check_output_folder(args.out)
     task = task_from_args(args).compile()
     excitations, source = simulation_excitations(task, args.constant, args.excitations)
-    m, paths = simulate_run(task, excitations, source, args.out, args.overwrite)
+    result, paths = simulate_run(task, excitations, source, args.out, args.overwrite)
+    failure = result.extra["failure"]
     print(f"{task.task.model}: {source}")
-    print(f"  hand vertical velocity at T: {m['objective_mps']} m/s, feasible: {m['feasible']}"
-          + (f", failure: {m['failure']}" if m["failure"] else ""))
+    print(f"  hand vertical velocity at T: {result.objective_mps} m/s, feasible: {result.feasible}"
+          + (f", failure: {failure}" if failure else ""))
     print(f"  wrote {args.out}/result.json, {paths['csv'].name}, {paths['mot'].name}, {paths['states'].name}, plots")
     return 0

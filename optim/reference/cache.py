@@ -18,7 +18,7 @@ import shutil
 import sys
 import tempfile
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import mujoco
@@ -128,24 +128,27 @@ def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | 
     return Reference(RunResult.from_dict(record), rollouts, excitations, compiled, folder, from_cache=True)
 
 
-def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
-    """A run folder of the reference: config.json (task, settings), result.json, trajectory, plots;
-    ``predkin evaluate`` and ``predkin render`` take it like any run folder."""
+def _write_entry(folder: Path | str, ref: Reference) -> dict[str, Path]:
+    """config.json (task, settings), result.json (the reference's RunResult), trajectory, plots."""
     write_config(folder, ref.result.method, ref.task, ref.result.extra["settings"])
     return write_run(folder, ref.result, ref.task, ref.rollouts)
 
 
-def reference_record(ref: Reference) -> dict:
-    """result.json of a reference's run folder: its RunResult record with the solve's own numbers on
-    top (objective, cost, peak control, IPOPT's iterations and status, where it came from) and
-    ``success``: feasible and replayed within tolerance."""
-    result, extra = ref.result, ref.result.extra
-    return {**result.to_dict(), "objective": result.objective_mps, "cost": extra["cost"],
-            "peak_control": extra["peak_control"], "iterations": extra["iterations"],
-            "ipopt_status": extra["ipopt_status"], "ipopt_status_name": extra["ipopt_status_name"],
-            "from_cache": ref.from_cache, "cache": str(ref.path),
-            "success": bool(result.feasible and extra["replay"]["within_tolerance"]),
-            "plots": ["trajectory_joints.png", "trajectory_excitations.png", "trajectory_lengths.png"]}
+def succeeded(result: RunResult) -> bool:
+    """Whether a reference's record is a solution: feasible, and its replay reproduces the method's
+    own objective (``extra['replay']``)."""
+    return bool(result.feasible and result.extra["replay"]["within_tolerance"])
+
+
+def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
+    """A run folder of the reference (the files of its cache entry but the excitations and digests),
+    ``predkin evaluate`` and ``predkin render`` take it like any run folder; its result.json's
+    ``extra`` also says where the entry is (``cache``: its folder, None if not stored;
+    ``from_cache``: whether it was read from there) and whether it ``succeeded``
+    (:func:`succeeded`)."""
+    extra = {**ref.result.extra, "cache": None if ref.path is None else str(ref.path), "from_cache": ref.from_cache,
+             "success": succeeded(ref.result)}
+    return _write_entry(folder, replace(ref, result=replace(ref.result, extra=extra)))
 
 
 def store_reference(folder: Path, ref: Reference) -> Path:
@@ -159,7 +162,7 @@ def store_reference(folder: Path, ref: Reference) -> Path:
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the cache from the user's group
     ref.result.extra["task"] = ref.task.task.to_dict()
     np.save(tmp / "excitations.npy", ref.excitations)
-    write_reference_run(tmp, ref)
+    _write_entry(tmp, ref)
     digests = {p.name: _sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
     (tmp / DIGESTS).write_text(json.dumps(digests, indent=2) + "\n")
     try:

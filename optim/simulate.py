@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from optim.result import RunResult
+
 
 def simulation_excitations(task, constant: float | None = None, path=None) -> tuple[np.ndarray, str]:
     """(excitations, what they are) for the compiled ``task``: the same ``constant`` for every muscle
@@ -22,24 +24,24 @@ def simulation_excitations(task, constant: float | None = None, path=None) -> tu
     return task.static_excitations(), "static-pose activations (holds the start pose)"
 
 
-def simulate_run(task, excitations: np.ndarray, source: str, out, overwrite: bool = False) -> tuple[dict, dict]:
+def simulate_run(task, excitations: np.ndarray, source: str, out, overwrite: bool = False) -> tuple[RunResult, dict]:
     """Roll the compiled ``task`` out under ``excitations`` into the run folder ``out``
-    (``envs.records.start_run``: refused if it holds another run unless ``overwrite``): config.json,
-    result.json, the trajectory (CSV, .mot, .sto) and its plots -> (the result record, the paths
-    of the trajectory files by kind)."""
-    from envs.records import check_output_folder, running, start_run, write_json
+    (``envs.records.run_folder``: refused if it holds another run unless ``overwrite``):
+    config.json, result.json (``optim.result.write_run``; ``extra``: the excitations' ``source``
+    and the rollout's ``failure``, None if it ran through), the trajectory (CSV, .mot, .sto) and
+    its plots -> (the record, the written paths by kind)."""
+    from envs.records import run_folder
     from envs.rollout import RolloutEngine
-    from envs.trajectory import write_trajectory
+    from optim.result import run_config, write_run
 
-    out = check_output_folder(out)
-    digest = start_run(out, {"command": "simulate", "excitations": source, "task": task.task.to_dict()}, overwrite)
-    with running(out, digest):
+    with run_folder(out, run_config("simulate", task, {"excitations": source}), overwrite):
         with RolloutEngine(task) as engine:
             start = time.perf_counter()
             rollouts = engine.simulate(excitations)
             wall = time.perf_counter() - start
-        paths = write_trajectory(task, rollouts, Path(out))
-        record = {"method": "simulate", "model": task.task.model, "excitations": source,
-                  **rollouts.metrics.record(0), "n_rollouts": 1, "wall_s": wall}
-        write_json(out / "result.json", record)
-    return record, paths
+        failure = rollouts.metrics.record(0)["failure"]
+        result = RunResult.from_rollout("simulate", task, rollouts, seed=None, n_rollouts=1, wall_s=wall,
+                                        status="simulated" if failure is None else "failed",
+                                        extra={"excitations": source, "failure": failure})
+        paths = write_run(Path(out), result, task, rollouts)
+    return result, paths
