@@ -247,6 +247,20 @@ def _solve(objective_mps, origin, independent=True, feasible=True, method_mps=No
     return multistart.Solve(screen, None, 0, False, objective_mps, 0.0, replay)
 
 
+def test_the_solves_rank_by_the_one_feasible_first_order():
+    """A solve counts if its replay is feasible and reproduces its method's objective; those rank
+    first, by objective; a replay that does not reproduce its objective ranks as an infeasible one."""
+    from optim.result import rank
+
+    good, better = _solve(3.0, "a"), _solve(3.1, "b")
+    drifted = _solve(3.5, "c", method_mps=3.5 * (1 + 10 * REPLAY_TOL))
+    infeasible = _solve(4.0, "d", feasible=False)
+    assert good.counts and not drifted.counts and not infeasible.counts
+    assert max([drifted, good, infeasible, better], key=multistart.Solve.rank) is better
+    assert drifted.rank() == rank({"feasible": False, "objective_mps": 3.5, "violation": 0.0}) == (0, 3.5)
+    assert multistart._best([drifted, infeasible]) is infeasible  # neither counts: by objective - 10 * violation
+
+
 def test_two_solves_from_one_start_confirm_once():
     same = [_solve(3.0, "cmaes-1"), _solve(3.0, "cmaes-1")]
     assert multistart._confirmations(same, 1e-3) == 1

@@ -197,9 +197,14 @@ class Solve:
     def polished(self) -> bool:
         return self.chosen is not None
 
-    def rank(self) -> tuple[bool, float]:
+    @property
+    def counts(self) -> bool:
+        """Whether the chosen candidate is a solution (:attr:`Replay.counts`); an unpolished solve is not."""
+        return self.chosen is not None and self.chosen.counts
+
+    def rank(self) -> tuple:
         """:meth:`Replay.rank` of the chosen candidate; an unpolished solve ranks last."""
-        return (False, -np.inf) if self.chosen is None else self.chosen.rank()
+        return (0, -np.inf) if self.chosen is None else self.chosen.rank()
 
     def summary(self) -> dict:
         """This solve's entry in result.json's ``guesses``."""
@@ -432,7 +437,7 @@ def _confirming_rounds(run: Stages, runs: list[Solve], n_guesses: int, compiled:
         while _confirmations(runs, settings.confirm_tol) < 2 and len(runs) < limit:
             batch, best = [], _best(runs)
             for _ in range(min(workers, limit - len(runs))):
-                if settings.spline and (len(runs) + len(batch) - n_guesses) % 2 == 0 and best.rank()[0]:
+                if settings.spline and (len(runs) + len(batch) - n_guesses) % 2 == 0 and best.counts:
                     hops += 1
                     delta = hop_rng.uniform(-settings.hop_amplitude, settings.hop_amplitude, spline.n_params)
                     origin = best.screen.origin
@@ -456,7 +461,7 @@ def _fit_free_round(run: Stages, runs: list[Solve], task: TossTask, compiled: Co
                              progress=progress)
     top = free.result.objective_mps
     near = sorted((r for r in free.runs
-                   if r.rank()[0] and r.chosen.record["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
+                   if r.counts and r.chosen.record["objective_mps"] >= top - FIT_FREE_TOL * abs(top)),
                   key=Solve.rank, reverse=True)[:FIT_FREE_STARTS]
     # A fit inherits its (a) solve's start: independent if that was (the same origin cannot confirm twice).
     fits = [Guess(f"spline fit of (a) from {r.screen.guess}", r.chosen.excitations,
@@ -465,7 +470,7 @@ def _fit_free_round(run: Stages, runs: list[Solve], task: TossTask, compiled: Co
     fit_runs = run(solve_guess, fits)
     return fit_runs, {"free_objective_mps": top, "free_wall_s": time.perf_counter() - free_start,
                       "fits": [{"from": r.screen.guess, "free_mps": r.chosen.record["objective_mps"],
-                                "objective_mps": fit.chosen.record["objective_mps"], "feasible": fit.rank()[0],
+                                "objective_mps": fit.chosen.record["objective_mps"], "feasible": fit.counts,
                                 "independent": fit.screen.independent} for r, fit in zip(near, fit_runs)]}
 
 
@@ -491,7 +496,7 @@ def _best_reference(compiled: CompiledTask, settings: ReferenceSettings, runs: l
         "best_iteration": chosen.iteration, "stalled": best.stalled,
         "replay": replay_summary(chosen.method_objective_mps, rollouts.metrics.record(0)),
         "max_defect": best.max_defect,
-        "spread": _spread([r.chosen.record["objective_mps"] if r.rank()[0] else None for r in runs]),
+        "spread": _spread([r.chosen.record["objective_mps"] if r.counts else None for r in runs]),
         "screen_spread": _spread([r.screen.objective_mps if r.screen.violation <= SCREEN_RANK_VIOLATION else None
                                   for r in runs]),
         "polished": sum(r.polished for r in runs),
@@ -523,7 +528,7 @@ def _best(runs: list[Solve]) -> Solve:
 def _confirmations(runs: list[Solve], tol: float) -> int:
     """How many independent starts (guesses, not hops; distinct origins) have a solve that reached the
     best feasible replay, to ``tol`` relative: two mean that the best is not one start's accident."""
-    ok = [(r.chosen.record["objective_mps"], r.screen.independent, r.screen.origin) for r in runs if r.rank()[0]]
+    ok = [(r.chosen.record["objective_mps"], r.screen.independent, r.screen.origin) for r in runs if r.counts]
     if not ok:
         return 0
     best = max(v for v, _, _ in ok)

@@ -48,6 +48,7 @@ import numpy as np
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask
 from optim.collocation import coo_sum_index
+from optim.result import rank
 from optim.reference.settings import REFERENCE_HESSIANS, ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, check_sharpness
 from optim.segments import TRANSITION_EPS, Endpoint, Segments, check_count
 from optim.spline import SplineParameterization
@@ -96,11 +97,15 @@ class Replay:
     iteration: int
     """The iterate's IPOPT iteration (0: the guess itself)."""
 
-    def rank(self) -> tuple[bool, float]:
-        """Feasible replays that reproduce their method's objective first, then the replayed objective."""
+    @property
+    def counts(self) -> bool:
+        """Whether the replay is a solution: feasible, and reproducing its method's objective (REPLAY_TOL)."""
         error = replay_summary(self.method_objective_mps, self.record)["relative_error"]
-        ok = self.record["feasible"] and error <= REPLAY_TOL
-        return ok, -np.inf if self.record["objective_mps"] is None else self.record["objective_mps"]
+        return bool(self.record["feasible"] and error <= REPLAY_TOL)
+
+    def rank(self) -> tuple:
+        """``optim.result.rank`` of the replay, one that does not count (:attr:`counts`) taken as infeasible."""
+        return rank({**self.record, "feasible": self.counts})
 
 
 @dataclass(frozen=True)
@@ -397,7 +402,7 @@ class MultipleShooting:
         # An iterate no better than the best replay would need a replay above its own objective to beat it.
         if violation <= ITERATE_TOL and method > best:
             run = self.replay(z, method, iteration)
-            if run.rank()[0] and run.record["objective_mps"] > best:
+            if run.counts and run.record["objective_mps"] > best:
                 self.best = run
                 best = run.record["objective_mps"]
         self.history.append((method, best))
