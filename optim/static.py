@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.ipopt import solve_ipopt
+from envs.ipopt import IpoptResult, solve_ipopt
 from envs.static_pose import IPOPT_OPTIONS, SmoothCriterion, StaticModel, activation_bounds, per_muscle
 
 REPORT_PRESCALE = 10.0
@@ -81,7 +81,7 @@ sigma_max cancels from the criterion (Eq. 8 to 9)."""
 @dataclass
 class StaticResult:
     """One static optimization: forces (N), activations F / Fmax, achieved moments D F (N m) and
-    what IPOPT reported."""
+    the IPOPT solve they come from."""
 
     model: str
     criterion: str
@@ -92,13 +92,8 @@ class StaticResult:
     activations: np.ndarray
     moments: np.ndarray
     targets: np.ndarray
-    objective: float
-    status: int
-    status_name: str
-    status_msg: str
-    success: bool
-    n_iter: int
-    wall_s: float
+    ipopt: IpoptResult
+    """The solve: its objective (the criterion in IPOPT's variables), status, iterations, wall time."""
 
     @property
     def moment_error(self) -> float:
@@ -144,7 +139,7 @@ def solve_static(model: StaticModel, criterion: str = "activation", p: float = 2
     ``upper`` are activation bounds per muscle or scalars (default 0 and 1, within [0, 1]); ``x0``
     is the initial activation per muscle (default ``lower``, as OpenSim starts from zero
     activation). Bad arguments and unreachable targets raise ValueError; an IPOPT failure does not
-    (see ``success`` and ``status_name``).
+    (see ``ipopt.success`` and ``ipopt.status_name``).
     """
     if criterion not in _CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; valid: {', '.join(CRITERIA)}")
@@ -183,7 +178,5 @@ def solve_static(model: StaticModel, criterion: str = "activation", p: float = 2
     return StaticResult(
         model=model.name, criterion=criterion, p=None if spec.kind == "minmax" else float(p),
         prescale=prescale, forces=forces, activations=activations, moments=model.moment_arms @ forces,
-        targets=model.targets.copy(), objective=result.objective, status=result.status,
-        status_name=result.status_name, status_msg=result.status_msg, success=result.success,
-        n_iter=result.n_iter, wall_s=result.wall_s,
+        targets=model.targets.copy(), ipopt=result,
     )

@@ -144,13 +144,13 @@ def run_cases(model: StaticModel, criteria: list[str], p_values: list[float]) ->
     optimum = {}
     for p in p_values:
         at_p = [c for c in cases if c.result.p == p]
-        converged = [c.result for c in at_p if c.result.success]
+        converged = [c.result for c in at_p if c.result.ipopt.success]
         if converged:
             optimum[p] = min(converged, key=lambda r: p_norm(r.activations, p))
         for case in at_p:
             if converged:
                 case.optimum_gap_n = float(np.abs(case.result.forces - optimum[p].forces).max())
-            if minmax is not None and minmax.success:
+            if minmax is not None and minmax.ipopt.success:
                 case.minmax_gap = float(np.abs(case.result.activations - minmax.activations).max())
     return Study(cases, optimum, minmax)
 
@@ -159,7 +159,7 @@ def global_check(model: StaticModel, cases: list[Case], trials: int, rng: np.ran
     """Attach a :class:`GlobalCheck` of ``trials`` random starts to every converged case."""
     from tqdm import tqdm
 
-    converged = [case for case in cases if case.result.success]
+    converged = [case for case in cases if case.result.ipopt.success]
     with tqdm(total=len(converged) * trials, desc="global check", unit="solve") as bar:
         for case in converged:
             results = []
@@ -167,8 +167,8 @@ def global_check(model: StaticModel, cases: list[Case], trials: int, rng: np.ran
                 results.append(solve_case(model, case.result.criterion, case.result.p,
                                           x0=rng.uniform(0.0, 1.0, model.n_muscles)))
                 bar.update()
-            forces = np.array([r.forces for r in results if r.success]).reshape(-1, model.n_muscles)
-            case.check = GlobalCheck(Counter(r.status_name for r in results), forces, case.result.forces)
+            forces = np.array([r.forces for r in results if r.ipopt.success]).reshape(-1, model.n_muscles)
+            case.check = GlobalCheck(Counter(r.ipopt.status_name for r in results), forces, case.result.forces)
 
 
 @dataclass
@@ -227,19 +227,19 @@ def write_cases(out: Path, model: StaticModel, cases: list[Case]) -> None:
     head = ["criterion", "p", "status"]
 
     def first(c: Case) -> list:
-        return [c.result.criterion, "" if c.result.p is None else c.result.p, c.result.status_name]
+        return [c.result.criterion, "" if c.result.p is None else c.result.p, c.result.ipopt.status_name]
 
     header = [*head, "success", "iterations", "wall_s", "max |DF-M| N m", "max |F-F_opt| N",
               *(f"{n} N" for n in names)]
-    rows = [[*first(c), c.result.success, c.result.n_iter, c.result.wall_s, c.result.moment_error,
-             c.optimum_gap_n, *c.result.forces.tolist()] for c in cases]
+    rows = [[*first(c), c.result.ipopt.success, c.result.ipopt.n_iter, c.result.ipopt.wall_s,
+             c.result.moment_error, c.optimum_gap_n, *c.result.forces.tolist()] for c in cases]
     _write_table(out, "forces", header, rows, f"Static optimization of {model.name}: muscle forces (N) and "
                  "IPOPT status; F_opt is the converged solution of lowest p-norm of activation at that p")
     rows = [[*first(c), c.minmax_gap, *c.result.activations.tolist()] for c in cases]
     _write_table(out, "activations", [*head, "max |a-a_minmax|", *names], rows,
                  f"Static optimization of {model.name}: activations F/Fmax and IPOPT status")
     p_values = sorted({c.result.p for c in cases if c.result.p is not None})
-    status = {(c.result.criterion, c.result.p): c.result.status_name for c in cases}
+    status = {(c.result.criterion, c.result.p): c.result.ipopt.status_name for c in cases}
     rows = [[criterion, *(status.get((criterion, p), status.get((criterion, None), "")) for p in p_values)]
             for criterion in dict.fromkeys(c.result.criterion for c in cases)]
     _write_table(out, "status", ["criterion", *(f"p={p:.4g}" for p in p_values)], rows,
@@ -261,7 +261,7 @@ def write_table1(out: Path, columns: list[Table1Column], muscle: str) -> None:
         return [name, *(value for col in columns for value in (ours(col), report(col)))]
 
     names = list(dict.fromkeys(name for col in columns for name in col.forces))
-    rows = [row("status", lambda col: col.result.status_name, lambda col: ""),
+    rows = [row("status", lambda col: col.result.ipopt.status_name, lambda col: ""),
             row("Cscale", lambda col: col.factor, lambda col: ""),
             row(f"{muscle} Fmax N", lambda col: col.split_fmax, lambda col: "")]
     rows += [row(name, lambda col: col.forces.get(name, ""), lambda col: col.report.get(name, "")) for name in names]
@@ -301,12 +301,12 @@ def plot_cases(out: Path, model: StaticModel, study: Study) -> list[str]:
         save_figure(fig, out / name, dpi=120)
         written.append(name)
 
-    minmax = study.minmax if study.minmax is not None and study.minmax.success else None
+    minmax = study.minmax if study.minmax is not None and study.minmax.ipopt.success else None
     muscles = list(model.muscle_names)
     for criterion in dict.fromkeys(c.result.criterion for c in study.cases if c.result.p is not None):
         results = [c.result for c in study.cases if c.result.criterion == criterion]
         p_values = np.array([r.p for r in results])
-        success = np.array([r.success for r in results])
+        success = np.array([r.ipopt.success for r in results])
         title = f"{model.name}: {criterion}, {CRITERIA[criterion]}"
         for quantity, ylabel in (("forces", "muscle force, N"), ("activations", "activation F/Fmax")):
             figure(f"{criterion}_{quantity.removesuffix('s')}.png", title, ylabel, muscles, p_values,

@@ -38,7 +38,7 @@ def test_table1_matches_report_to_1_newton():
     columns = static_study.table1(LEG, "Vast")
     assert [col.label for col in columns] == list(REPORT_TABLE1)
     for col in columns:
-        assert col.result.success, col.label
+        assert col.result.ipopt.success, col.label
         assert col.forces.keys() >= REPORT_TABLE1[col.label].keys()
         for muscle, report in REPORT_TABLE1[col.label].items():
             assert col.forces[muscle] == pytest.approx(report, abs=1.0), (col.label, muscle)
@@ -49,7 +49,7 @@ def test_table1_matches_report_to_1_newton():
 @pytest.mark.parametrize("p", [2.0, 3.0])
 def test_moments_met(criterion, p):
     result = solve_static(LEG, criterion, p)
-    assert result.success, result.status_msg
+    assert result.ipopt.success, result.ipopt.status_msg
     assert np.abs(LEG.moment_arms @ result.forces - LEG.targets).max() < 1e-6
     assert np.allclose(result.moments, LEG.moment_arms @ result.forces)
     assert np.allclose(result.activations, result.forces / LEG.max_forces)
@@ -58,7 +58,7 @@ def test_moments_met(criterion, p):
 
 def test_activation_floor_is_honoured():
     result = solve_static(LEG, "activation", 2.0, lower=0.01)
-    assert result.success
+    assert result.ipopt.success
     assert result.activations.min() >= 0.01 - 1e-8
     assert result.moment_error < 1e-6
     # Without the floor Ilio and Tib are off, so the floor binds for them.
@@ -71,7 +71,7 @@ def test_activation_floor_is_honoured():
 def test_holmberg_split_equals_baseline(p):
     baseline = solve_static(LEG, "activation-scaled", p)
     split = solve_static(LEG.split_muscle("Vast", holmberg_factor(p)), "activation-scaled", p)
-    assert baseline.success and split.success
+    assert baseline.ipopt.success and split.ipopt.success
     assert split.forces[VAST] == pytest.approx(split.forces[VAST + 1], abs=1e-3)
     np.testing.assert_allclose(merge_split(split.forces), baseline.forces, atol=1e-3)
     # The naive halves (Fmax / 2) do change the solution: the effect Holmberg's factor removes.
@@ -82,7 +82,7 @@ def test_holmberg_split_equals_baseline(p):
 def test_minmax_split_halves_exactly():
     baseline = solve_static(LEG, "minmax")
     split = solve_static(LEG.split_muscle("Vast", 0.5), "minmax")
-    assert baseline.success and split.success
+    assert baseline.ipopt.success and split.ipopt.success
     np.testing.assert_allclose(split.forces[[VAST, VAST + 1]], baseline.forces[VAST] / 2, atol=1e-3)
     # The other muscles compared in activation, IPOPT's variable (tol 1e-7): one at its zero bound
     # (Tib) sits about 1e-6 off it in one solve and 1e-8 in the other, 1.1e-3 N apart on some machines.
@@ -96,7 +96,7 @@ def test_polynomial_approaches_minmax():
     gaps = []
     for p in (2.0, 5.0, np.sqrt(5.0 * 50.0), 50.0):
         result = solve_static(LEG, "maxnorm", p)
-        assert result.success
+        assert result.ipopt.success
         gaps.append(np.abs(result.activations - minmax.activations).max())
         # max a >= min max a = s, and max a <= |a|_p <= |a_minmax|_p <= n^(1/p) s.
         assert s_min - 1e-6 <= result.activations.max() <= LEG.n_muscles ** (1 / p) * s_min + 1e-6, p

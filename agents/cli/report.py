@@ -168,8 +168,8 @@ def run_static_opt(args) -> int:
         for c in study.cases:
             trials_ok = "" if c.check is None else f"{len(c.check.forces)}/{sum(c.check.statuses.values())}"
             spread = "" if c.check is None else f"{c.check.spread_n:.3g}"
-            print(f"{c.label:26s} {c.result.status_name:28s} {c.result.n_iter:5d} {c.optimum_gap_n:11.3g} "
-                  f"{trials_ok:>9s} {spread:>9s}")
+            print(f"{c.label:26s} {c.result.ipopt.status_name:28s} {c.result.ipopt.n_iter:5d} "
+                  f"{c.optimum_gap_n:11.3g} {trials_ok:>9s} {spread:>9s}")
         for col in columns:
             verdict = "match" if col.deviation_n <= TABLE1_TOLERANCE_N else "MISMATCH"
             print(f"Table 1 {col.label:22s} max |ours-report| = {col.deviation_n:.2f} N  {verdict}")
