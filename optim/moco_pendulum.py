@@ -31,7 +31,8 @@ class MocoRun:
     torques: np.ndarray
 
 
-def _import_opensim():
+def import_opensim():
+    """The opensim module; RuntimeError saying how to install it if it is missing."""
     try:
         import opensim
     except ImportError as err:
@@ -42,7 +43,7 @@ def _import_opensim():
 
 def pendulum_osim_model(params: PendulumParameters = PendulumParameters()):
     """The pendulum as an OpenSim model (angle from hanging down, torque actuator ``/forceset/tau``)."""
-    osim = _import_opensim()
+    osim = import_opensim()
     model = osim.Model()
     model.setName("pendulum")
     model.set_gravity(osim.Vec3(0, -params.gravity, 0))
@@ -61,7 +62,7 @@ def pendulum_osim_model(params: PendulumParameters = PendulumParameters()):
 
 def solve_moco(duration: float, nodes: int = 100, target: float = np.pi) -> MocoRun:
     """Solve the swing-up with Moco's CasADi solver (IPOPT inside)."""
-    osim = _import_opensim()
+    osim = import_opensim()
     study = osim.MocoStudy()
     problem = study.updProblem()
     problem.setModel(pendulum_osim_model())

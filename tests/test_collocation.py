@@ -2,6 +2,8 @@
 transcription, derivative checks, the command, and the Moco comparison."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -270,3 +272,13 @@ def test_moco_agrees_with_our_hermite_simpson():
     ours = row["hermite-simpson"]
     assert ours["cost"] == pytest.approx(row["moco_cost"], rel=1e-5)
     assert ours["max_angle_gap_rad"] < 1e-5 and ours["max_torque_gap_Nm"] < 1e-3
+
+
+@pytest.mark.opensim
+def test_report_moco_writes_its_summary(tmp_path):
+    assert main(["report", "moco", "--durations", "1", "--nodes", "20", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    (row,) = summary["rows"]
+    assert summary["success"] and row["duration"] == 1.0 and row["nodes"] == 20
+    assert row["hermite-simpson"]["cost"] == pytest.approx(row["moco_cost"], rel=1e-3)
+    assert json.loads((tmp_path / "status.json").read_text())["status"] == "complete"

@@ -99,20 +99,27 @@ def _register_moco(studies) -> None:
                            description="The report's pendulum solved by OpenSim Moco (its Hermite-Simpson "
                                        "transcription) and by ours (the report's formulation and "
                                        "Hermite-Simpson) in one process: times, costs and the largest gaps to "
-                                       "Moco's solution.")
+                                       "Moco's solution, printed and written to summary.json in --out.")
     p.add_argument("--nodes", type=int, default=100, help="nodes N, N - 1 mesh intervals (default 100)")
     add_list_argument(p, "--durations", float, default=[1.0, 3.0],
                       help="movement times T in s, comma-separated (default 1,3)")
+    add_out_argument(p, "runs/report/moco")
     p.set_defaults(func=run_moco, command_name="report moco")
 
 
 def run_moco(args) -> int:
-    from optim.moco_pendulum import compare
+    from envs.records import machine_info, study_folder, write_json
+    from optim.moco_pendulum import compare, import_opensim
 
     try:
-        rows = compare(tuple(args.durations), args.nodes)
-    except RuntimeError as err:  # Moco is not installed
+        import_opensim()  # before the folder is opened
+    except RuntimeError as err:
         raise ValueError(str(err)) from None
+    out = _study_out(args, "moco")
+    with study_folder(out, "report moco", study_options(args), args.overwrite):
+        rows = compare(tuple(args.durations), args.nodes)
+        ok = all(row["moco_success"] and row["report"]["success"] and row["hermite-simpson"]["success"] for row in rows)
+        write_json(out / "summary.json", {"rows": rows, "success": ok, "machine": machine_info()})
     for row in rows:
         print(f"T = {row['duration']:g} s, N = {row['nodes']}: Moco {row['moco_s']:.3f} s "
               f"({row['moco_status']}, cost {row['moco_cost']:.4f})")
@@ -120,7 +127,7 @@ def run_moco(args) -> int:
             ours = row[scheme]
             print(f"  ours ({scheme}): {ours['wall_s']:.4f} s, cost {ours['cost']:.4f}; gaps to Moco: "
                   f"angle {ours['max_angle_gap_rad']:.2e} rad, torque {ours['max_torque_gap_Nm']:.2e} N m")
-    ok = all(row["moco_success"] and row["report"]["success"] and row["hermite-simpson"]["success"] for row in rows)
+    print(f"wrote {out / 'summary.json'}")
     return 0 if ok else 1
 
 
