@@ -153,13 +153,38 @@ def test_lists_are_comma_separated_and_the_space_separated_spelling_still_parses
     assert "expected comma-separated int values, got '0,x'" in capsys.readouterr().err
 
 
-def test_compare_seeds_are_a_list_and_a_lone_count_is_converted(capsys):
-    from agents.cli.compare import seed_list
+def test_compare_seeds_are_a_list_and_a_lone_number_is_one_seed(tmp_path, monkeypatch, capsys):
+    seen = []
 
-    assert seed_list("0,2,5") == (0, 2, 5) and seed_list("4,") == (4,) and seed_list(None) is None
-    assert capsys.readouterr().err == ""
-    assert seed_list("3") == (0, 1, 2)
-    assert capsys.readouterr().err == "predkin: '--seeds 3' is deprecated; use '--seeds 0,1,2'\n"
+    def compare(options):
+        seen.append(options)
+        table = tmp_path / "table.md"
+        table.write_text("table\n")
+        return {"files": {"table_md": str(table)}}
+
+    monkeypatch.setattr("agents.compare.compare", compare)
+    for seeds, expected in (("5", (5,)), ("0,2,5", (0, 2, 5)), ("4,", (4,))):
+        assert main(["compare", "--seeds", seeds, "--methods", "cmaes,slsqp", "--no-opensim",
+                     "--out", str(tmp_path / "out")]) == 0
+        assert seen[-1].seeds_of("cmaes") == expected and seen[-1].seeds_of("slsqp") == (0,)
+    assert "deprecated" not in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["compare", "--seeds", "0,x", "--out", str(tmp_path / "out")])
+    assert "argument --seeds: expected comma-separated int values, got '0,x'" in capsys.readouterr().err
+    assert main(["compare", "--methods", "cmaes", "--out", str(tmp_path / "out")]) == 0
+    assert seen[-1].seeds is None and seen[-1].seeds_of("cmaes") == (0, 1, 2, 3, 4)  # the full budget's
+
+
+@pytest.mark.parametrize("command", ["reference", "collocate"])
+def test_reference_and_collocate_take_gravity_and_the_hand_load(command):
+    from agents.cli.arm import arm_task
+    from envs.mjcf import HandLoad
+    from envs.task import TossTask
+
+    args = build_parser().parse_args([command, "arm26", "--gravity", "1.62", "--load", "mass", "--load-mass", "0.5"])
+    task = arm_task(args, "arm26")
+    assert task.gravity == (0.0, -1.62, 0.0) and task.hand_load == HandLoad("mass", mass=0.5)
+    assert arm_task(build_parser().parse_args([command]), "arm28") == TossTask()  # the cache keys of earlier runs
 
 
 def test_train_takes_the_model_or_a_gymnasium_id(monkeypatch, capsys):

@@ -202,8 +202,6 @@ def test_resume_reuses_finished_runs(compared, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["--methods", "cmaes,gradient-descent"], "unknown or no methods"),
-    (["--seeds", "0"], "a count of seeds must be a positive integer"),
-    (["--seeds", "0,x"], "--seeds must be comma-separated integers"),
     (["--seeds", "1,1"], "seeds must be distinct non-negative integers"),
     (["--ppo", "no/such/run"], "not a finished `predkin train` folder"),
 ])

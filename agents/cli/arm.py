@@ -1,9 +1,11 @@
 """The arm toss options that predkin reference and predkin collocate share: the model (as MODEL
-or --model), the movement time and the task's muscle, start and margins."""
+or --model), the movement time, gravity and the hand's load (the task options' own,
+``agents.cli.options.add_gravity_load_arguments``) and the task's muscle, start and margins."""
 from __future__ import annotations
 
 import numpy as np
 
+from agents.cli.options import add_gravity_load_arguments, gravity_and_load
 from envs.mjcf import MUSCLE_MODELS
 
 ARMS = ("arm28", "arm26")
@@ -15,6 +17,7 @@ def add_arm_arguments(parser, nodes_help: str) -> None:
     parser.add_argument("--model", dest="model_option", default=None, metavar="MODEL", help="the same as MODEL")
     parser.add_argument("--duration", type=float, default=None, help="movement time T in s (default 2)")
     parser.add_argument("--nodes", type=int, default=None, help=nodes_help)
+    add_gravity_load_arguments(parser)
     parser.add_argument("--muscle", choices=MUSCLE_MODELS, default=None,
                         help="muscle model, thelen (compliant, OpenSim's) or rigid (default: the task's)")
     parser.add_argument("--start-activation", type=float, default=None, metavar="A",
@@ -42,5 +45,5 @@ def arm_task(args, model: str, model_error: float | None = None):
     angle_margin = None if args.angle_margin is None else float(np.radians(args.angle_margin))
     given = {"muscle": args.muscle, "start_activation": args.start_activation, "angle_margin": angle_margin,
              "position_margin": args.position_margin, "model_error": model_error}
-    return TossTask(model=model, duration=2.0 if args.duration is None else args.duration,
+    return TossTask(model=model, duration=2.0 if args.duration is None else args.duration, **gravity_and_load(args),
                     **{k: v for k, v in given.items() if v is not None})

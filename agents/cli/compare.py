@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from agents.cli.options import RawDescriptionHelpFormatter, add_list_argument, add_out_argument, deprecated
+from agents.cli.options import RawDescriptionHelpFormatter, add_list_argument, add_out_argument
 
 
 def register(subparsers) -> None:
@@ -32,9 +32,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("compare", help="every method against the references: table.md/csv, plots, video",
                               description=__doc__, formatter_class=RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="the quick budgets (about half an hour on 2 cores)")
-    p.add_argument("--seeds", default=None, metavar="LIST",
-                   help="seeds of the stochastic methods, comma-separated, e.g. 0,1,2 (default: the budget's, "
-                        "0 to 4 and 0 to 2 for ppo and sac, quick: 0)")
+    add_list_argument(p, "--seeds", int, default=None,
+                      help="seeds of the stochastic methods, comma-separated, e.g. 0,1,2; a lone number is one "
+                           "seed (default: the budget's, 0 to 4 and 0 to 2 for ppo and sac, quick: 0)")
     p.add_argument("--model", choices=sorted(ENV_IDS), default="arm28", help="arm model (default arm28)")
     add_list_argument(p, "--methods", default=None,
                       help=f"comma-separated subset of {','.join(METHODS)} (default: all; without the rl extra, "
@@ -54,26 +54,6 @@ def register(subparsers) -> None:
                    help="skip the OpenSim replays of the best tosses (done by default where opensim is installed)")
     add_out_argument(p, "runs/compare")
     p.set_defaults(func=run)
-
-
-def seed_list(text: str | None) -> tuple[int, ...] | None:
-    """--seeds as seeds: '0,1,2' -> (0, 1, 2). A lone number N without a comma is the count of
-    earlier releases, seeds 0 .. N-1, with a deprecation note."""
-    if text is None:
-        return None
-    items = [item.strip() for item in text.split(",") if item.strip()]
-    try:
-        seeds = tuple(int(item) for item in items)
-    except ValueError:
-        raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
-    if "," in text or not seeds:
-        return seeds
-    count = seeds[0]
-    if count < 1:
-        raise ValueError(f"--seeds {count}: a count of seeds must be a positive integer; list the seeds, "
-                         "e.g. --seeds 0,1,2")
-    deprecated(f"--seeds {count}", f"--seeds {','.join(str(k) for k in range(count))}")
-    return tuple(range(count))
 
 
 def _opensim_installed() -> bool:
@@ -96,7 +76,7 @@ def run(args) -> int:
         methods = tuple(args.methods)
     learned = {m: getattr(args, m) for m in compare.LEARNED if getattr(args, m) is not None}
     options = compare.CompareOptions(
-        out=args.out, model=args.model, quick=args.quick, seeds=seed_list(args.seeds), methods=methods,
+        out=args.out, model=args.model, quick=args.quick, seeds=args.seeds, methods=methods,
         task=TossTask(model=args.model, model_error=args.model_error), learned_runs=learned,
         cache=args.cache or str(user_cache("reference")), resume=args.resume, overwrite=args.overwrite,
         render=not args.no_render, opensim=not args.no_opensim and _opensim_installed(),

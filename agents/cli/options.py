@@ -6,7 +6,8 @@
 - ``--out``: the output folder; where a command used to require it, it defaults to
   ``runs/<command>/<name>`` under the working directory (:func:`default_out`).
 - ``--no-progress``: no progress bar on commands that run longer than a few seconds.
-- The task options (:func:`add_task_arguments`) and their :class:`envs.task.TossTask`.
+- The task options (:func:`add_task_arguments`; gravity and the hand's load alone:
+  :func:`add_gravity_load_arguments`) and their :class:`envs.task.TossTask`.
 """
 from __future__ import annotations
 
@@ -113,6 +114,13 @@ def study_options(args: argparse.Namespace) -> dict:
 def add_task_arguments(parser) -> None:
     """Options that define the task (shared by every command that builds one)."""
     parser.add_argument("--model", choices=sorted(MODELS), default="arm28", help="arm model (default arm28)")
+    add_gravity_load_arguments(parser)
+    add_muscle_argument(parser)
+    add_start_arguments(parser)
+
+
+def add_gravity_load_arguments(parser) -> None:
+    """Gravity and the hand's load (TossTask's gravity and hand_load; :func:`gravity_and_load`)."""
     parser.add_argument("--gravity", type=float, default=None,
                         help="gravity magnitude in m/s^2, downward (default Earth's 9.80665)")
     parser.add_argument("--load", choices=LOAD_KINDS, default="none", help="load at the hand (default none)")
@@ -121,8 +129,13 @@ def add_task_arguments(parser) -> None:
     parser.add_argument("--load-force", type=float, default=0.0, help="constant_force in N (downward)")
     parser.add_argument("--load-stiffness", type=float, default=0.0, help="spring stiffness in N/m (vertical)")
     parser.add_argument("--load-damping", type=float, default=0.0, help="damper coefficient in N s/m (vertical)")
-    add_muscle_argument(parser)
-    add_start_arguments(parser)
+
+
+def gravity_and_load(args) -> dict:
+    """TossTask keyword arguments (gravity, hand_load) from :func:`add_gravity_load_arguments`'s options."""
+    load = HandLoad(kind=args.load, mass=args.load_mass, radius=args.load_radius, force=args.load_force,
+                    stiffness=args.load_stiffness, damping=args.load_damping)
+    return {"gravity": None if args.gravity is None else (0.0, -args.gravity, 0.0), "hand_load": load}
 
 
 def add_start_arguments(parser) -> None:
@@ -166,7 +179,4 @@ def task_from_args(args):
     """The TossTask of :func:`add_task_arguments`'s options."""
     from envs.task import TossTask
 
-    load = HandLoad(kind=args.load, mass=args.load_mass, radius=args.load_radius, force=args.load_force,
-                    stiffness=args.load_stiffness, damping=args.load_damping)
-    gravity = None if args.gravity is None else (0.0, -args.gravity, 0.0)
-    return TossTask(model=args.model, gravity=gravity, hand_load=load, muscle=args.muscle, **start_options(args))
+    return TossTask(model=args.model, muscle=args.muscle, **gravity_and_load(args), **start_options(args))
