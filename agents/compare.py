@@ -1,34 +1,37 @@
-"""Every method on one toss, against the two references; one table, one set of plots (``predkin compare``).
+"""Every method on one toss, against the two references; one table, one set of plots (the
+library of ``predkin compare``: :func:`compare` of :class:`CompareOptions`).
 
-Methods (``--methods``, default all): the multiple-shooting references (b) ``reference-spline``
-(the 32-knot spline space; the fractions in the table are of (b)) and (a) ``reference-free``
-(excitations free every 10 ms, also started from (b)), the shooting methods ``ipopt``, ``slsqp``, ``cmaes``,
-``cmaes-ipop``, ``cmaes-bipop``, ``cmaes+ipopt``, ``pso-20``, ``pso-95`` and ``ngopt``
-(``optim.methods.run_method``, cold from the static-pose knots)
-and the learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin
-train`` folder given by ``--ppo`` / ``--sac``). Every result is replayed through the same engine
-and judged by the same task metrics. On the command line the task is robust by default
-(``--model-error``, ``envs.task.PREDICTION_MODEL_ERROR``): every method, the references and the
-learned controllers included, is judged by its worst case over the model-error set, so that the
-table's tosses hold in OpenSim too; ``--model-error 0`` judges them on the nominal model alone.
+Methods (``CompareOptions.methods``, default :data:`METHODS`): the multiple-shooting references
+(b) ``reference-spline`` (the 32-knot spline space; the fractions in the table are of (b)) and (a)
+``reference-free`` (excitations free every 10 ms, also started from (b)), the shooting methods
+``ipopt``, ``slsqp``, ``cmaes``, ``cmaes-ipop``, ``cmaes-bipop``, ``cmaes+ipopt``, ``pso-20``,
+``pso-95`` and ``ngopt`` (``optim.methods.run_method``, cold from the static-pose knots) and the
+learned controllers ``ppo`` and ``sac`` (``agents.train``; or a finished ``predkin train`` folder
+given in ``CompareOptions.learned_runs``). Every result is replayed through the same engine and
+judged by the same task metrics, on ``CompareOptions.task``: with a ``model_error`` every method,
+the references and the learned controllers included, is judged by its worst case over the
+model-error set, so that the table's tosses hold in OpenSim too (the command's default is
+``envs.task.PREDICTION_MODEL_ERROR``).
 
-Budgets (:data:`BUDGETS`): ``--quick`` (about half an hour on 2 cores, with OpenSim replays, one seed) and the full
-one (five seeds, three for PPO and SAC, whose full training is long); the stochastic methods (:data:`STOCHASTIC`)
-run the budget's seeds or every one of ``--seeds``, the deterministic ones once.
-The references come from the cache (``--cache``, default ``envs.records.user_cache('reference')``) and are computed
-there if missing; a cached reference's ``wall_s`` is the time it took when it was computed.
+Budgets (:data:`BUDGETS`): ``quick`` (about half an hour on 2 cores, with OpenSim replays, one
+seed) and ``full`` (five seeds, three for PPO and SAC, whose full training is long); the
+stochastic methods (:data:`STOCHASTIC`) run the budget's seeds or every one of
+``CompareOptions.seeds``, the deterministic ones once (:meth:`CompareOptions.seeds_of`). The
+references come from the cache ``CompareOptions.cache`` (default
+``envs.records.user_cache('reference')``) and are computed there if missing; a cached reference's
+``wall_s`` is the time it took when it was computed.
 
-``DIR`` gets one run folder per method and seed (``DIR/<method>/seed<k>/``: result.json,
+``out`` gets one run folder per method and seed (``out/<method>/seed<k>/``: result.json,
 trajectory, plots), ``table.md`` and ``table.csv`` (objective median, min, max and quartiles over
 seeds; fraction of reference (b); feasible fraction; rollouts; wall time), ``summary.json`` (every
 run, the budgets, the machine), ``convergence.png`` (best feasible objective against rollouts, every
 method on one axis; learned controllers against training episodes), ``anytime.png`` and
 ``anytime.csv`` (``agents.anytime``: the fraction of each method's runs whose best feasible toss has
 reached 50, 80, 90, 95 and 99 % of reference (b), against rollouts), ``joints.png`` (joint
-angles and hand velocity of each method's best run), ``excitations.png`` and ``toss.gif``
-(each method's best toss beside reference (b), rendered offscreen; ``--no-render`` skips it).
-``--resume`` keeps the finished runs in ``DIR`` and continues the others (the population methods from
-their last generation, training from its last checkpoint).
+angles and hand velocity of each method's best run), ``excitations.png`` and, with
+``CompareOptions.render``, ``toss.gif`` (each method's best toss beside reference (b), rendered
+offscreen). With ``CompareOptions.resume`` the finished runs in ``out`` are kept and the others
+continued (the population methods from their last generation, training from its last checkpoint).
 """
 from __future__ import annotations
 
@@ -90,7 +93,8 @@ class MethodRun:
     """Rows (rollouts or training episodes, best feasible m/s so far, best m/s of any kind)."""
     path: Path | None
     reused: bool = False
-    """Taken from an earlier run (the cache, a finished folder, ``--ppo``/``--sac``) instead of run now."""
+    """Taken from an earlier run (the cache, a finished folder, ``CompareOptions.learned_runs``)
+    instead of run now."""
 
 
 def reference_settings(budget: Budget, spline: bool):
@@ -180,21 +184,25 @@ def _check_learned_run(method: str, folder: Path, model: str) -> Path:
 # ---- the comparison ----------------------------------------------------------------------------
 @dataclass
 class CompareOptions:
-    """One comparison (the command line of ``predkin compare``)."""
+    """One comparison: where it is written, the toss, the methods, their seeds and budget."""
 
     out: str
     model: str = "arm28"
     quick: bool = False
+    """The quick budget (:data:`BUDGETS`) instead of the full one."""
     seeds: tuple[int, ...] | None = None
     """Seeds of every stochastic method (None: the budget's, 0 .. its count - 1)."""
     methods: tuple = METHODS
     learned_runs: dict = field(default_factory=dict)
     """method -> finished ``predkin train`` folder to evaluate instead of training."""
     cache: str | None = field(default_factory=lambda: str(user_cache("reference")))
+    """The reference cache folder; None: the references are computed and not stored."""
     resume: bool = False
+    """Continue the comparison in ``out`` (:func:`compare`): its finished runs are kept."""
     overwrite: bool = False
     """Replace a shooting method's run folder that holds a run of other options (else it is refused)."""
     render: bool = True
+    """Render ``toss.gif``."""
     task: "TossTask | None" = None
     """None: the model's default toss. Another task (tests use a short one) excludes the learned
     methods, whose environments are registered on the default toss (a ``model_error`` is theirs too)."""

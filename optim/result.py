@@ -81,9 +81,9 @@ class RunResult:
 
 def rank(record) -> tuple:
     """The one order of tosses (a training run's evaluations, a controller's episodes, a comparison's
-    runs, a reference's candidate replays and solves), as a sort key: feasible ones first, by objective; infeasible ones by objective - 10 *
-    violation; a numerical failure (objective None) last. ``record`` maps ``feasible``,
-    ``objective_mps`` and ``violation`` (a metrics record)."""
+    runs, a reference's candidate replays and solves), as a sort key: feasible ones first, by
+    objective; infeasible ones by objective - 10 * violation; a numerical failure (objective None)
+    last. ``record`` maps ``feasible``, ``objective_mps`` and ``violation`` (a metrics record)."""
     if record["feasible"]:
         return (1, record["objective_mps"])
     if record["objective_mps"] is None:

@@ -1,46 +1,46 @@
-"""``predkin sweep``: the report's question, how the predicted toss changes with gravity and the hand's load.
+"""The report's question, how the predicted toss changes with gravity and the hand's load
+(the library of ``predkin sweep``).
 
-    predkin sweep [--gravity 9.81,3.71,1.62,0] [--load none,ball,free_weight,constant_force,inertial,damper]
-                  [--product] [--quick] [--model arm28|arm26] [--duration T] [--muscle M] [--model-error E]
-                  [--cmaes-rollouts N] [--seed S] [--cache DIR] [--out DIR]
-
-Conditions. ``--gravity`` lists downward gravity magnitudes (m/s^2; Earth 9.81, Mars 3.71, Moon
-1.62, weightless 0); ``--load`` lists hand loads as ``KIND`` or ``KIND:MAGNITUDE``. By default one
-factor changes at a time: every gravity with no load, then every other load at the first gravity
-listed (so ``--gravity 9.81 --load none,ball`` is Earth bare-handed and Earth with a ball).
-``--product`` solves every gravity with every load instead.
+Conditions (:class:`Condition`): a downward gravity magnitude (m/s^2; Earth 9.81, Mars 3.71,
+Moon 1.62, weightless 0) and a hand load. :func:`conditions` changes one factor at a time by
+default (every gravity with no load, then every other load at the first gravity) or, with
+``product``, makes every gravity with every load. :func:`parse_gravities` and :func:`parse_loads`
+read comma-separated lists (loads as ``KIND`` or ``KIND:MAGNITUDE``); bad input raises
+ValueError naming the list.
 
 Loads (``envs.mjcf.HandLoad``; the report names the device profiles free weight, constant,
 inertial and resistive but gives no magnitudes, so the defaults are one 1-kg dumbbell seen four
 ways, the ball a baseball): see :data:`DEFAULT_LOADS`. ``KIND:MAGNITUDE`` sets the kind's main
 field (:data:`MAGNITUDE_FIELDS`: kg, N, N s/m or N/m).
 
-Per condition, in ``DIR/<condition>/``:
+:func:`sweep` solves each condition (:func:`solve_condition`) with :class:`SweepSettings` into
+``out/<condition>/``:
 
 - ``reference/``: the spline-constrained toss reference (b) (``optim.reference``: multiple shooting
-  on the simulator with IPOPT, cached under ``--cache``), written as a run folder (result.json,
-  trajectory CSV/.mot/.sto, plots);
+  on the simulator with IPOPT, from and to the cache ``SweepSettings.cache_dir``), written as a run
+  folder (result.json, trajectory CSV/.mot/.sto, plots);
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.methods``),
   its own run folder (checkpoint, history, convergence plot).
 
-Every condition is solved on its model-error set by default (``--model-error``,
-``envs.task.PREDICTION_MODEL_ERROR``: worst case over the nominal model, OpenSim's abrupt
-activation switch and every muscle weaker and stronger), so each predicted toss holds in OpenSim
-too; ``--model-error 0`` solves the nominal model alone.
+``SweepSettings.model_error`` > 0 solves every condition on its model-error set (worst case over
+the nominal model, OpenSim's abrupt activation switch and every muscle weaker and stronger), so
+each predicted toss holds in OpenSim too (the command's default is
+``envs.task.PREDICTION_MODEL_ERROR``).
 
 Budgets: the reference with ``optim.reference``'s defaults (5 guesses screened, the best polished,
-confirming rounds) and CMA-ES 3,000 rollouts; ``--quick``: 2 guesses (the static one and one
-CMA-ES search) of up to 500 iterations (:func:`quick_reference_settings`) and CMA-ES 1,500
-rollouts (the budgets' evidence: ``docs/decisions.md``, sweep budgets).
+confirming rounds) and CMA-ES :data:`FULL_CMAES_ROLLOUTS`; the quick budget
+(:func:`quick_reference_settings`, :data:`QUICK_CMAES_ROLLOUTS`): 2 guesses (the static one and
+one CMA-ES search) of up to 500 iterations and CMA-ES 1,500 rollouts (the budgets' evidence:
+``docs/decisions.md``, sweep budgets).
 
-``DIR`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
+``out`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
 times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
 the hand starts to rise and peaks in vertical velocity, mean excitation), ``summary.json`` (the
 settings, the loads and every row) and plots with one line per condition, the reference solid and
 CMA-ES dashed: ``sweep_joints.png``, ``sweep_hand_velocity.png``, ``sweep_excitations.png`` (the
 reference only) and ``sweep_objectives.png``. A condition whose solve fails or is infeasible is
 still a row (``feasible`` false, ``error``); a reference below CMA-ES gets a ``warning`` (:func:`judge`);
-bad input raises ValueError.
+bad settings raise ValueError.
 """
 from __future__ import annotations
 
@@ -84,7 +84,7 @@ ONSET_FRACTION = 0.1
 
 
 def quick_reference_settings():
-    """--quick's reference (b): 2 guesses (static, one CMA-ES search), no confirming rounds and no last
+    """The quick budget's reference (b): 2 guesses (static, one CMA-ES search), no confirming rounds and no last
     round from a free reference, 500 IPOPT iterations (``optim.reference`` is imported lazily: the
     parser is built without it)."""
     from optim.reference.settings import ReferenceSettings
