@@ -39,6 +39,7 @@ import numpy as np
 
 from agents.policies import (ALGOS, algorithm_class, check_algo, make_env, make_eval_env, read_snapshot_meta,
                              require_rl, run_policy, save_snapshot)
+from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
 from envs.wrappers import ACTION_CENTRES
 from optim.result import rank
@@ -56,7 +57,7 @@ class TrainOptions:
 
     algo: str
     """'ppo' or 'sac'."""
-    env: str = "Arm28Toss-v0"
+    env: str = ENV_IDS["arm28"]
     """Gymnasium id (``import envs`` registers Arm28Toss-v0 and Arm26Toss-v0)."""
     timesteps: int | None = None
     """Total decision steps to train for (None: the config's ``n_timesteps``); with ``resume``, the

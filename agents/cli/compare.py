@@ -26,7 +26,8 @@ from agents.cli.options import RawDescriptionHelpFormatter, add_list_argument, a
 
 
 def register(subparsers) -> None:
-    from agents.compare import ENV_IDS, METHODS
+    from agents.compare import METHODS
+    from envs import ENV_IDS
     from envs.task import PREDICTION_MODEL_ERROR
 
     p = subparsers.add_parser("compare", help="every method against the references: table.md/csv, plots, video",

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 
-from agents.cli.options import add_out_argument, add_progress_argument
+from agents.cli.options import add_progress_argument
 
 
 def register(subparsers) -> None:
@@ -46,8 +46,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from agents.compare import ENV_IDS
     from agents.train import TrainOptions, train
+    from envs import ENV_IDS
     from envs.records import check_output_folder
 
     if args.out is not None:
