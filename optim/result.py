@@ -75,7 +75,7 @@ class RunResult:
 
     @classmethod
     def from_dict(cls, record: dict) -> "RunResult":
-        """The record of a result.json; keys that are not fields (a command's own additions) are left out."""
+        """The record of a result.json; keys that are not fields (an earlier release's additions) are left out."""
         return cls(**{k: v for k, v in record.items() if k in cls.__dataclass_fields__})
 
 
