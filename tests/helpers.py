@@ -1,6 +1,11 @@
 """Helpers shared by the test modules (a helper module, not a test file): dense derivative
-references for the derivative checks, and small training runs for the learned controllers."""
+references for the derivative checks, the check of a run folder's one result record, and small
+training runs for the learned controllers."""
+import json
+
 import numpy as np
+
+from optim.result import RunResult
 
 TRAIN_ENV = "Arm28Toss-v0"
 SMALL_CONFIGS = {
@@ -26,6 +31,15 @@ def sparse_to_dense(structure, values, shape):
     dense = np.zeros(shape)
     np.add.at(dense, structure, values)
     return dense
+
+
+def read_run_result(folder) -> RunResult:
+    """``folder``'s result.json as the one run record; a key that is not one of its fields, or a
+    field it lacks, fails the test."""
+    record = json.loads((folder / "result.json").read_text())
+    fields = set(RunResult.__dataclass_fields__)
+    assert set(record) == fields, sorted(set(record) ^ fields)
+    return RunResult.from_dict(record)
 
 
 def write_config(path, section: dict, env_id: str = TRAIN_ENV):

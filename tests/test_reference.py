@@ -31,7 +31,7 @@ from optim.reference.settings import ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, SC
 from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
-from helpers import dense_jacobian, sparse_to_dense  # tests/helpers.py
+from helpers import dense_jacobian, read_run_result, sparse_to_dense  # tests/helpers.py
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
@@ -246,6 +246,20 @@ def _solve(objective_mps, origin, independent=True, feasible=True, method_mps=No
     return multistart.Solve(screen, None, 0, False, objective_mps, 0.0, replay)
 
 
+def test_the_solves_rank_by_the_one_feasible_first_order():
+    """A solve counts if its replay is feasible and reproduces its method's objective; those rank
+    first, by objective; a replay that does not reproduce its objective ranks as an infeasible one."""
+    from optim.result import rank
+
+    good, better = _solve(3.0, "a"), _solve(3.1, "b")
+    drifted = _solve(3.5, "c", method_mps=3.5 * (1 + 10 * REPLAY_TOL))
+    infeasible = _solve(4.0, "d", feasible=False)
+    assert good.counts and not drifted.counts and not infeasible.counts
+    assert max([drifted, good, infeasible, better], key=multistart.Solve.rank) is better
+    assert drifted.rank() == rank({"feasible": False, "objective_mps": 3.5, "violation": 0.0}) == (0, 3.5)
+    assert multistart._best([drifted, infeasible]) is infeasible  # neither counts: by objective - 10 * violation
+
+
 def test_two_solves_from_one_start_confirm_once():
     same = [_solve(3.0, "cmaes-1"), _solve(3.0, "cmaes-1")]
     assert multistart._confirmations(same, 1e-3) == 1
@@ -386,11 +400,13 @@ def test_command_writes_the_cached_reference(short, tmp_path, capsys):
                     "--muscle", "rigid", "--cache", str(cache), "--out", str(out)])
     assert code == 0
     assert "(cached)" in capsys.readouterr().out
-    record = json.loads((out / "result.json").read_text())
-    assert record["from_cache"] and record["success"]
-    assert record["objective"] == record["objective_mps"] == spline.result.objective_mps
-    assert record["params"] == spline.result.params
-    for name in record["plots"]:
+    result = read_run_result(out)
+    entry = json.loads((spline.path / "result.json").read_text())
+    assert result.extra == {**entry["extra"], "cache": str(spline.path), "from_cache": True, "success": True}
+    assert {k: v for k, v in result.to_dict().items() if k not in ("extra", "wall_s")} == \
+        {k: v for k, v in entry.items() if k not in ("extra", "wall_s")}
+    assert result.objective_mps == spline.result.objective_mps and result.params == spline.result.params
+    for name in ("trajectory.csv", "trajectory_joints.png", "trajectory_excitations.png", "trajectory_lengths.png"):
         assert (out / name).exists()
     # one transaction: the config evaluate reads is the one the run opened with
     status, config = run_status(out), json.loads((out / "config.json").read_text())

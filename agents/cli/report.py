@@ -50,7 +50,7 @@ def _register_pendulum(studies) -> None:
 
 
 def run_pendulum(args) -> int:
-    from envs.records import record_run
+    from envs.records import run_folder
     from optim.pendulum import DERIVATIVES, REPORT_SECONDS, pendulum_runs
     from optim.result import problem_config
 
@@ -58,19 +58,14 @@ def run_pendulum(args) -> int:
     modes = DERIVATIVES if args.derivatives == "both" else (args.derivatives,)
     config = problem_config("pendulum", {"duration": args.duration, "nodes": args.nodes, "scheme": args.scheme,
                                          "derivatives": list(modes)})
-    solved = {}
-
-    def solve() -> dict:
-        solved["runs"], record = pendulum_runs(out, args.duration, args.nodes, args.scheme, modes)
-        return record
-
-    record = record_run(out, config, solve, args.overwrite)
-    for run in solved["runs"]:
+    with run_folder(out, config, args.overwrite):
+        runs, result = pendulum_runs(out, args.duration, args.nodes, args.scheme, modes)
+    for run in runs:
         print(f"{run.method}: {run.wall_s:.4f} s, {run.n_iter} iterations, {run.status_name}, "
               f"cost {run.objective:.6g}")
     print(f"report: analytic {REPORT_SECONDS['analytic']} s, OpenSim-numeric {REPORT_SECONDS['numeric (OpenSim)']} s")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if result.extra["success"] else 1
 
 
 # ---- hs051 ---------------------------------------------------------------------------------------
@@ -83,16 +78,19 @@ def _register_hs051(studies) -> None:
 
 
 def run_hs051(args) -> int:
-    from envs.records import record_run
-    from optim.hs051 import REPORT_ITERATIONS, hs051_record, solve_hs051
-    from optim.result import problem_config
+    from envs.records import run_folder
+    from optim.hs051 import REPORT_ITERATIONS, hs051_result, solve_hs051
+    from optim.result import problem_config, write_run
 
     out = _study_out(args, "hs051")
-    record = record_run(out, problem_config("hs051", {}), lambda: hs051_record(solve_hs051()), args.overwrite)
-    print(f"HS051: {record['ipopt_status_name']}, {record['iterations']} iterations (report: {REPORT_ITERATIONS}), "
-          f"f = {record['objective']:.3e}")
+    with run_folder(out, problem_config("hs051", {}), args.overwrite):
+        result = hs051_result(solve_hs051())
+        write_run(out, result)
+    extra = result.extra
+    print(f"HS051: {extra['ipopt_status_name']}, {extra['iterations']} iterations (report: {REPORT_ITERATIONS}), "
+          f"f = {extra['objective']:.3e}")
     print(f"wrote {out / 'result.json'}")
-    return 0 if record["success"] else 1
+    return 0 if extra["success"] else 1
 
 
 # ---- moco ----------------------------------------------------------------------------------------
@@ -101,20 +99,27 @@ def _register_moco(studies) -> None:
                            description="The report's pendulum solved by OpenSim Moco (its Hermite-Simpson "
                                        "transcription) and by ours (the report's formulation and "
                                        "Hermite-Simpson) in one process: times, costs and the largest gaps to "
-                                       "Moco's solution.")
+                                       "Moco's solution, printed and written to summary.json in --out.")
     p.add_argument("--nodes", type=int, default=100, help="nodes N, N - 1 mesh intervals (default 100)")
     add_list_argument(p, "--durations", float, default=[1.0, 3.0],
                       help="movement times T in s, comma-separated (default 1,3)")
+    add_out_argument(p, "runs/report/moco")
     p.set_defaults(func=run_moco, command_name="report moco")
 
 
 def run_moco(args) -> int:
-    from optim.moco_pendulum import compare
+    from envs.records import machine_info, study_folder, write_json
+    from optim.moco_pendulum import compare, import_opensim
 
     try:
-        rows = compare(tuple(args.durations), args.nodes)
-    except RuntimeError as err:  # Moco is not installed
+        import_opensim()  # before the folder is opened
+    except RuntimeError as err:
         raise ValueError(str(err)) from None
+    out = _study_out(args, "moco")
+    with study_folder(out, "report moco", study_options(args), args.overwrite):
+        rows = compare(tuple(args.durations), args.nodes)
+        ok = all(row["moco_success"] and row["report"]["success"] and row["hermite-simpson"]["success"] for row in rows)
+        write_json(out / "summary.json", {"rows": rows, "success": ok, "machine": machine_info()})
     for row in rows:
         print(f"T = {row['duration']:g} s, N = {row['nodes']}: Moco {row['moco_s']:.3f} s "
               f"({row['moco_status']}, cost {row['moco_cost']:.4f})")
@@ -122,7 +127,7 @@ def run_moco(args) -> int:
             ours = row[scheme]
             print(f"  ours ({scheme}): {ours['wall_s']:.4f} s, cost {ours['cost']:.4f}; gaps to Moco: "
                   f"angle {ours['max_angle_gap_rad']:.2e} rad, torque {ours['max_torque_gap_Nm']:.2e} N m")
-    ok = all(row["moco_success"] and row["report"]["success"] and row["hermite-simpson"]["success"] for row in rows)
+    print(f"wrote {out / 'summary.json'}")
     return 0 if ok else 1
 
 
@@ -170,8 +175,8 @@ def run_static_opt(args) -> int:
         for c in study.cases:
             trials_ok = "" if c.check is None else f"{len(c.check.forces)}/{sum(c.check.statuses.values())}"
             spread = "" if c.check is None else f"{c.check.spread_n:.3g}"
-            print(f"{c.label:26s} {c.result.status_name:28s} {c.result.n_iter:5d} {c.optimum_gap_n:11.3g} "
-                  f"{trials_ok:>9s} {spread:>9s}")
+            print(f"{c.label:26s} {c.result.ipopt.status_name:28s} {c.result.ipopt.n_iter:5d} "
+                  f"{c.optimum_gap_n:11.3g} {trials_ok:>9s} {spread:>9s}")
         for col in columns:
             verdict = "match" if col.deviation_n <= TABLE1_TOLERANCE_N else "MISMATCH"
             print(f"Table 1 {col.label:22s} max |ours-report| = {col.deviation_n:.2f} N  {verdict}")
