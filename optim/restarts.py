@@ -6,7 +6,7 @@ schedule on its own (pycma 4.x, ``fmin2(..., restarts, incpopsize=2, bipop)``), 
 :class:`RestartCMAES` runs one :class:`optim.population.CMAES` after another by it, each ended by
 pycma's own termination criteria (tolfun, tolx, tolstagnation, ...; the single-run ``cmaes``
 switches the stagnation tests off), so the restarts run through ``run_population``: one batch per
-generation, a checkpoint after each. ``tests/test_baselines.py`` checks that the schedule driving
+generation, a checkpoint after each. ``tests/optim/test_baselines.py`` checks that the schedule driving
 pycma reproduces ``cma.fmin2`` exactly on a test function.
 
 - IPOP (Auger and Hansen 2005): every restart from the start point with sigma0 and twice the

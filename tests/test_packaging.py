@@ -247,3 +247,15 @@ def test_the_readmes_python_example_runs(tmp_path):
     done = _python("-c", code + "\nprint('objective', info['objective_mps'])\n", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "objective" in done.stdout
+
+
+def test_the_tests_mirror_the_packages():
+    """A package's tests live in tests/<package>/; only the whole-project checks stay on top. Test
+    modules import no other test module: what they share is in tests/helpers.py."""
+    tests = ROOT / "tests"
+    assert {p.name for p in tests.glob("test_*.py")} == {"test_packaging.py"}
+    assert {p.parent.name for p in tests.rglob("test_*.py")} == {"tests", "envs", "optim", "agents"}
+    test_modules = {p.stem for p in tests.rglob("test_*.py")}
+    for path in tests.rglob("*.py"):
+        imported = {name.split(".")[0] for name in _imported_names(path)}
+        assert not imported & (test_modules | {"tests"}), f"{path.relative_to(ROOT)} imports a test module"

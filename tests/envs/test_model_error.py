@@ -1,6 +1,6 @@
 """The model-error set of a robust task (``TossTask.model_error``): its models, worst-case metrics
 in the engine and the shooting problem, domain randomisation in the env, and collocation, which
-refuses it (the robust multiple-shooting reference: tests/test_reference.py)."""
+refuses it (the robust multiple-shooting reference: tests/optim/test_reference.py)."""
 import json
 
 import numpy as np
