@@ -7,6 +7,8 @@ loads no plugins, so a process that has not imported ``envs`` names the module i
 ``max_episode_steps`` is the default task's number of decisions (2 s at 10 ms); the episode ends
 by itself at T with ``terminated=True``, and a task with more decisions needs
 ``gymnasium.make(..., max_episode_steps=N)`` (``envs.toss_env``, Registration).
+``gymnasium.make_vec(id, num_envs=N)`` gives ``envs.vector.ArmTossVector``, N arms stepped in
+one native call (``vectorization_mode="sync"`` or ``"async"`` gives Gymnasium's own vectors).
 """
 import os
 
@@ -25,4 +27,4 @@ ENV_IDS = {"arm28": "Arm28Toss-v0", "arm26": "Arm26Toss-v0"}
 for _model, _id in ENV_IDS.items():
     for _registered in (f"predkin/{_id}", _id):
         register(id=_registered, entry_point="envs.toss_env:ArmTossEnv", kwargs={"model": _model},
-                 max_episode_steps=EPISODE_STEPS)
+                 max_episode_steps=EPISODE_STEPS, vector_entry_point="envs.vector:ArmTossVector")

@@ -430,6 +430,8 @@ class CompiledTask:
 
         ``q_path``: (B, K, nq), the angles at t = 0, dt, ..., T; ``point_*_T``: (B, 3), position and
         velocity of the objective point at T; ``failure``: per rollout None or the reason it failed.
+        The path enters only through each angle's minimum and maximum over time, so (B, 2, nq)
+        running extrema give the same metrics (``envs.vector`` keeps those).
         """
         q_path = np.asarray(q_path)
         batch = q_path.shape[0]

@@ -110,6 +110,18 @@ def _hand_load(value) -> HandLoad:
     raise ValueError(f"hand_load must be None, a HandLoad or a dict, got {type(value).__name__}")
 
 
+def real_array(value, shape: tuple, name: str) -> np.ndarray:
+    """``value`` as a float array of ``shape``; a dtype that is not real numbers (complex, object,
+    bool) or another shape is a ValueError naming ``name``."""
+    a = np.asarray(value)
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"{name} must be real numbers, got an array of dtype {a.dtype}")
+    a = a.astype(float)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {a.shape}")
+    return a
+
+
 class ArmTossEnv(gym.Env):
     __doc__ = __doc__  # the module docstring documents the environment, as Gymnasium's envs do
 
@@ -153,20 +165,26 @@ class ArmTossEnv(gym.Env):
     # -- Gymnasium API --------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self.begin_episode(self.np_random)
+        return self.observation(), {}
+
+    def begin_episode(self, rng: np.random.Generator) -> None:
+        """Put ``data`` (and ``model``, ``variant``) at the start of an episode, drawing the variant
+        and the start noise from ``rng`` as ``reset`` does with ``np_random`` (the vector
+        environment, ``envs.vector``, starts each of its arms through this)."""
         t, d = self.task, self.data
         if len(t.variants) > 1:  # the variants share sizes, so one MjData serves them all
-            self.variant = list(t.variants)[int(self.np_random.integers(len(t.variants)))]
+            self.variant = list(t.variants)[int(rng.integers(len(t.variants)))]
             self.model = t.variants[self.variant]
         mujoco.mj_resetData(self.model, d)
         mujoco.mj_setState(self.model, d, t.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         if self.reset_noise_scale > 0:
-            d.qpos[:] += self.np_random.uniform(-self.reset_noise_scale, self.reset_noise_scale, self.model.nq)
+            d.qpos[:] += rng.uniform(-self.reset_noise_scale, self.reset_noise_scale, self.model.nq)
             t.set_muscles_at_rest(d, t.initial_activation)  # compliant fibres at rest in the moved pose
         mujoco.mj_forward(self.model, d)
         self._step, self._failure, self._phase = 0, None, "running"
         self._q_path[0, 0] = d.qpos
         self._last_potential = 0.0  # at rest in the start pose: no velocity, no violation
-        return self._obs(), {}
 
     def step(self, action):
         t, d = self.task, self.data
@@ -174,12 +192,7 @@ class ArmTossEnv(gym.Env):
             raise RuntimeError("step() called before reset(); call reset() to start an episode")
         if self._phase == "ended":
             raise RuntimeError("step() called after the episode ended; call reset()")
-        a = np.asarray(action)
-        if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-            raise ValueError(f"action must be real numbers, got an array of dtype {a.dtype}")
-        a = a.astype(float)
-        if a.shape != (t.n_muscles,):
-            raise ValueError(f"action must have shape ({t.n_muscles},), got {a.shape}")
+        a = real_array(action, (t.n_muscles,), "action")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action contains NaN or inf: {a}")
         d.ctrl[: t.n_muscles] = np.clip(a, 0.0, 1.0)
@@ -209,7 +222,7 @@ class ArmTossEnv(gym.Env):
                     info["variant"] = self.variant
         else:
             reward = 0.0
-        return self._obs(), reward, done, False, info
+        return self.observation(), reward, done, False, info
 
     @property
     def dt(self) -> float:
@@ -231,7 +244,8 @@ class ArmTossEnv(gym.Env):
             self._renderer = None
 
     # -- internals ------------------------------------------------------------------------------
-    def _obs(self) -> np.ndarray:
+    def observation(self) -> np.ndarray:
+        """The observation of the current state (module docstring, Observation)."""
         d, t = self.data, self.task
         vel = np.empty(6)
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._hand, vel, 0)

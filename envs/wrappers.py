@@ -6,7 +6,8 @@ library.
 
 is ``HoldAction(gymnasium.make("predkin/Arm28Toss-v0", dense_reward=True, penalty_weight=50.0),
 5, "static")``: the settings of ``agents/configs/ppo.yaml`` (SB3's ``VecNormalize`` goes on top
-there). It makes the toss learnable without changing it:
+there); ``envs.vector.make_learnable_vector(64, ...)`` is 64 of them stepped together. It
+makes the toss learnable without changing it:
 
 - ``HoldAction`` holds each decision for k control intervals (k = 5: 50 ms, 40 decisions per
   episode). The policy is still a 10-ms excitation series of the same task: the 200 excitations
@@ -83,3 +84,4 @@ def make_learnable(env_id: str = "predkin/Arm28Toss-v0", action_repeat: int = 5,
     except TypeError as err:
         raise ValueError(f"env_kwargs for {env_id}: {err}") from None
     return HoldAction(env, action_repeat, action_centre)
+

@@ -1,6 +1,6 @@
 """Helpers shared by the test modules (a helper module, not a test file): dense derivative
-references for the derivative checks, the check of a run folder's one result record, and small
-training runs for the learned controllers."""
+references for the derivative checks, the check of a run folder's one result record, small
+training runs for the learned controllers, and the bit-for-bit comparison of environment outputs."""
 import json
 
 import numpy as np
@@ -59,3 +59,24 @@ def small_run(tmp_path, algo: str, timesteps: int, **options):
     result = train(TrainOptions(algo=algo, timesteps=timesteps, seed=1, out=str(out), config=config,
                                 progress_bar=False, **options))
     return out, result
+
+
+def assert_same(a, b, where=""):
+    """Equal to the last bit, of the same types, down through dicts and object arrays."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), (where, set(a) ^ set(b))
+        for key in a:
+            assert_same(a[key], b[key], f"{where}/{key}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, (where, a, b)
+        if a.dtype == object:
+            for x, y in zip(a, b):
+                assert_same(x, y, where)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, (tuple, list)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for x, y in zip(a, b):
+            assert_same(x, y, where)
+    else:
+        assert type(a) is type(b) and (a == b or (a != a and b != b)), (where, a, b)
