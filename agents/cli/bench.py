@@ -3,10 +3,14 @@
 Suite engine (default): 2-s toss rollouts per second through the engine on all cores; the same
 model stepped by bare mujoco.rollout with precomputed controls (the limit on this machine);
 their ratio; environment steps per second; where opensim is installed, OpenSim's 2-s forward
-simulation of the same model and the speed ratio; and the other muscle model on the same
-excitations. Runs are interleaved and figures are the best of --repeats (at least 3), with the
-ratios of medians beside the ratios of bests, so ratios compare like with like on a shared
-machine.
+simulation of the same model and the speed ratio; the other muscle model on the same
+excitations; and, with the rl extra, the vector environment of --batch arms against SB3's
+SubprocVecEnv with --workers processes (default one per core), environment steps per second of
+each and their ratio (vector_vs_subproc_ratio), for the toss and the learnable setup
+(--no-vector skips it). Each comparison's runs are interleaved (A B A B ...), --repeats times (at
+least 3): times_s and vector_times_s hold each side's minimum and median, figures are of the
+minima, and every ratio is given of the minima and of the medians (..._median), so ratios compare
+like with like on a shared machine.
 
 Suite collocation: the report's pendulum by direct collocation (analytic and MuJoCo-numeric
 derivatives, T = 1 and 3 s), and the toss references (b) and (a) of --model solved from scratch,
@@ -35,9 +39,12 @@ def register(subparsers) -> None:
     p.add_argument("--suite", choices=SUITES, default="engine", help="which benchmark (default engine)")
     p.add_argument("--model", choices=sorted(MODELS), default="arm28", help="arm model (default arm28)")
     p.add_argument("--batch", type=int, default=64, help="rollouts per batch (default 64)")
-    p.add_argument("--repeats", type=int, default=3, help="take the best of this many runs (default 3)")
+    p.add_argument("--repeats", type=int, default=3, help="runs of each side (engine suite: interleaved, at least 3; default 3)")
     p.add_argument("--threads", type=int, default=None, help="rollout threads (default: all cores)")
     p.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
+    p.add_argument("--no-vector", action="store_true", help="skip the vector environment's comparison")
+    p.add_argument("--workers", type=int, default=None,
+                   help="SubprocVecEnv processes against the vector environment (default: one per core)")
     p.add_argument("--max-rollouts", type=int, default=3000, help="shooting: rollout budget per method (default 3000)")
     add_list_argument(p, "--seeds", int, default=[0, 1, 2],
                       help="shooting: seeds of the stochastic methods, comma-separated (default 0,1,2)")
@@ -74,6 +81,15 @@ def run(args) -> int:
             from envs.bench import bench_engine
 
             result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+            if not args.no_vector:
+                from agents.policies import missing_rl_packages
+
+                if missing_rl_packages():
+                    result["vector"] = f"not run: needs the rl extra ({', '.join(missing_rl_packages())})"
+                else:
+                    from agents.bench_vector import bench_vector
+
+                    result.update(bench_vector(args.model, args.batch, args.repeats, args.threads, args.workers))
         elif args.suite == "collocation":
             from optim.pendulum import bench_pendulum
 
@@ -96,9 +112,17 @@ def run(args) -> int:
         path = write_json(f"{args.out}/bench.json", result)
         width = max(len(k) for k in result)
         for key, value in result.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            if isinstance(value, list):
-                shown = f"{len(value)} entries (see bench.json)"
-            print(f"{key:<{width}}  {shown}")
+            print(f"{key:<{width}}  {_shown(value)}")
         print(f"wrote {path}")
     return 0
+
+
+def _shown(value) -> str:
+    """A figure as printed: floats to 4 digits, lists by their length, dicts (times per side) inline."""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return f"{len(value)} entries (see bench.json)"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_shown(v)}" for k, v in value.items()) + "}"
+    return str(value)

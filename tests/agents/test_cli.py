@@ -94,16 +94,38 @@ def test_simulate_rejects_a_missing_file_and_bad_constant(tmp_path, capsys):
 
 
 def test_bench_writes_its_figures(tmp_path):
-    assert main(["bench", "--batch", "4", "--repeats", "1", "--no-opensim", "--out", str(tmp_path)]) == 0
+    assert main(["bench", "--batch", "4", "--repeats", "1", "--no-opensim", "--no-vector", "--out", str(tmp_path)]) == 0
     bench = json.loads((tmp_path / "bench.json").read_text())
     for key in ("engine_rollouts_per_s", "bare_rollouts_per_s", "engine_vs_bare_ratio", "env_steps_per_s",
                 "opensim_rollout_s", "speedup_vs_opensim", "cores", "mujoco", "muscle", "thelen_rollouts_per_s", "rigid_rollouts_per_s",
-                "compliant_vs_rigid_time_ratio", "engine_vs_bare_ratio_median"):
+                "compliant_vs_rigid_time_ratio", "engine_vs_bare_ratio_median", "compliant_vs_rigid_time_ratio_median"):
         assert key in bench, key
     assert np.isfinite(bench["compliant_vs_rigid_time_ratio"]) and bench["compliant_vs_rigid_time_ratio"] > 0
     # Wall-time ratios belong to the benchmark, not to a test on a shared machine: only their form.
     assert bench["engine_rollouts_per_s"] > 0 and np.isfinite(bench["engine_vs_bare_ratio"]) \
         and bench["engine_vs_bare_ratio"] > 0
+    # Every ratio's sides ran interleaved, at least 3 times each, with both statistics kept.
+    assert set(bench["times_s"]) == {"engine", "bare", "rigid"}
+    for side in bench["times_s"].values():
+        assert side["repeats"] == 3 and 0 < side["min"] <= side["median"]
+    assert bench["engine_vs_bare_ratio"] == pytest.approx(bench["times_s"]["bare"]["min"] / bench["times_s"]["engine"]["min"])
+
+
+@pytest.mark.slow
+def test_bench_compares_the_vector_with_subproc_vec_env(tmp_path):
+    """Starts SB3's SubprocVecEnv workers (each imports torch): a benchmark, run with -m slow."""
+    from agents.bench_vector import bench_vector
+
+    bench = bench_vector(batch=4, repeats=1, workers=2)
+    for key in ("vector_steps_per_s", "subproc_steps_per_s", "vector_vs_subproc_ratio", "vector_vs_subproc_ratio_median",
+                "learnable_vector_decisions_per_s", "learnable_subproc_decisions_per_s",
+                "learnable_vector_vs_subproc_ratio", "learnable_vector_vs_subproc_ratio_median"):
+        assert np.isfinite(bench[key]) and bench[key] > 0, key
+    times = bench["vector_times_s"]
+    assert set(times) == {"vector", "subproc", "learnable_vector", "learnable_subproc"}
+    assert all(side["repeats"] == 3 and 0 < side["min"] <= side["median"] for side in times.values())
+    rate = {side: bench[f"{side}_steps_per_s"] for side in ("vector", "subproc")}
+    assert bench["vector_vs_subproc_ratio"] == pytest.approx(rate["vector"] / rate["subproc"])
 
 
 # ---- the old spellings ---------------------------------------------------------------------------
