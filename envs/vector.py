@@ -145,6 +145,8 @@ class ArmTossVector(VectorEnv):
         ``SyncVectorEnv``'s: None, an int (arm i gets seed + i) or one seed (or None) per arm."""
         if seed is None or isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [None if seed is None else int(seed) + i for i in range(self.num_envs)]
+        elif not isinstance(seed, (list, tuple)):
+            raise ValueError(f"seed must be None, an int or a list of one seed (or None) per arm, got {seed!r}")
         else:
             seeds = list(seed)
             if len(seeds) != self.num_envs:

@@ -148,6 +148,8 @@ def test_bad_options_raise(kwargs, message):
 def test_bad_seeds_and_reset_masks_raise(vector):
     with pytest.raises(ValueError, match=r"one per arm \(2\), got 3"):
         vector.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="seed must be None, an int or a list"):
+        vector.reset(seed="0")
     with pytest.raises(ValueError, match="resets no arm"):
         vector.reset(options={"reset_mask": np.zeros(2, dtype=bool)})
     with pytest.raises(ValueError, match="must be a bool array of shape"):
