@@ -233,10 +233,12 @@ def test_every_command_rejects_an_unusable_out_before_any_work(command, tmp_path
 
 
 def test_evaluate_of_a_missing_controller_writes_nothing(tmp_path, capsys, monkeypatch):
+    from agents.shipped import available
+
     monkeypatch.chdir(tmp_path)
     assert predkin(["evaluate", "no-such-run"]) == 2
     assert capsys.readouterr().err == ("predkin evaluate: error: controller no-such-run does not exist "
-                                       "(nor is it a shipped policy: ppo-arm28)\n")
+                                       f"(nor is it a shipped policy: {', '.join(available())})\n")
     assert list(tmp_path.iterdir()) == []
 
 
