@@ -47,7 +47,7 @@ import numpy as np
 
 from agents.anytime import TARGETS, write_anytime
 from agents.policies import missing_rl_packages, require_rl
-from agents.shipped import TRAINED, shipped_policy
+from agents.shipped import is_shipped, shipped_policy
 from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, user_cache
@@ -172,9 +172,10 @@ def load_run(method: str, folder: Path, reused: bool = False, task=None) -> Meth
 
 def trained_task(folder: Path) -> "TossTask":
     """The task a finished train run folder's best snapshot was trained on."""
+    from agents.policies import read_snapshot_meta
     from envs.task import TossTask
 
-    return TossTask.from_dict(json.loads((Path(folder) / "best_model.json").read_text())["task"])
+    return TossTask.from_dict(read_snapshot_meta(Path(folder) / "best_model")["task"])
 
 
 def _check_learned_run(method: str, folder: Path, model: str) -> Path:
@@ -470,8 +471,7 @@ def learned_budgets(options: CompareOptions) -> list[str]:
             parts.append(f"{method} {options.budget.timesteps[method]:,} decision steps")
         else:
             steps = json.loads((Path(folder) / "model.json").read_text()).get("num_timesteps")
-            source = (f"the shipped agents/trained/{Path(folder).name}"
-                      if Path(folder).resolve().parent == TRAINED.resolve() else str(folder))
+            source = f"the shipped agents/trained/{Path(folder).name}" if is_shipped(folder) else str(folder)
             parts.append(f"{method} from {source} ({steps:,} decision steps)" if steps else f"{method} from {source}")
     return parts
 

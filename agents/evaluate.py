@@ -245,10 +245,10 @@ def controller_path(path: str | Path) -> Path:
 def default_out(path: Path, simulator: str = "mujoco") -> Path:
     """Where an evaluation of the controller at ``path`` goes by default: beside or inside it, or
     ``runs/<name>_evaluate`` for a shipped policy (whose package folder stays as shipped)."""
-    from agents.shipped import TRAINED
+    from agents.shipped import is_shipped
 
     name = "evaluate" if simulator == "mujoco" else f"evaluate_{simulator}"
-    if Path(path).resolve().parent == TRAINED.resolve():
+    if is_shipped(path):
         return Path("runs") / f"{Path(path).name}_{name}"
     return path / name if path.is_dir() else path.parent / f"{path.stem}_{name}"
 

@@ -48,6 +48,11 @@ def resolve(name: str) -> Path:
     return folder
 
 
+def is_shipped(folder: str | Path) -> bool:
+    """Whether ``folder`` is one of the shipped policies' folders (whose files stay as shipped)."""
+    return Path(folder).resolve().parent == TRAINED.resolve()
+
+
 def provenance(folder: str | Path) -> dict:
     return json.loads((Path(folder) / "provenance.json").read_text())
 

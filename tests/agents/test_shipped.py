@@ -28,7 +28,6 @@ def trained(tmp_path_factory):
 def in_package(trained, monkeypatch):
     root, run, result = trained
     monkeypatch.setattr(shipped, "TRAINED", root)
-    monkeypatch.setattr(compare, "TRAINED", root)
     return root / "ppo-arm28", run, result
 
 
