@@ -13,7 +13,6 @@ folder does (``predkin evaluate ppo-arm28``, ``predkin compare --ppo``), and ``p
 """
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -54,7 +53,9 @@ def is_shipped(folder: str | Path) -> bool:
 
 
 def provenance(folder: str | Path) -> dict:
-    return json.loads((Path(folder) / "provenance.json").read_text())
+    from envs.records import read_json
+
+    return read_json(Path(folder) / "provenance.json")
 
 
 def bundle(run: str | Path, dest: str | Path, command: str, commit: str, note: str = "") -> Path:
@@ -64,7 +65,7 @@ def bundle(run: str | Path, dest: str | Path, command: str, commit: str, note: s
     import datetime
     import importlib.metadata
 
-    from envs.records import run_status, write_json
+    from envs.records import read_json, run_status, write_json
 
     run, dest = Path(run), Path(dest)
     missing = [name for name in FILES if not (run / name).exists()]
@@ -73,10 +74,8 @@ def bundle(run: str | Path, dest: str | Path, command: str, commit: str, note: s
     status = (run_status(run) or {}).get("status")
     if status != "complete":
         raise ValueError(f"{run}: the training is {status or 'unmarked'}, not complete")
-    snapshot = json.loads((run / "best_model.json").read_text())
-    final = json.loads((run / "model.json").read_text())
-    config = json.loads((run / "config.json").read_text())
-    result = json.loads((run / "result.json").read_text())
+    snapshot, final, config, result = (read_json(run / f"{name}.json")
+                                       for name in ("best_model", "model", "config", "result"))
     dest.mkdir(parents=True, exist_ok=True)
     for name in FILES:
         shutil.copy2(run / name, dest / name)
