@@ -14,7 +14,9 @@ model-error set, so that the table's tosses hold in OpenSim too (the command's d
 ``envs.task.PREDICTION_MODEL_ERROR``).
 
 Budgets (:data:`BUDGETS`): ``quick`` (about half an hour on 2 cores, with OpenSim replays, one
-seed) and ``full`` (five seeds, three for PPO and SAC, whose full training is long); the
+seed, 2,000 rollouts a shooting run) and ``full`` (five seeds, three for PPO and SAC, whose full
+training is long; 10,000 rollouts a shooting run, 5,000 for ``cmaes+ipopt``: the budgets of the
+baselines' goals, ``agents.bench_baselines``); the
 stochastic methods (:data:`STOCHASTIC`) run the budget's seeds or every one of
 ``CompareOptions.seeds``, the deterministic ones once (:meth:`CompareOptions.seeds_of`). The
 references come from the cache ``CompareOptions.cache`` (default
@@ -46,7 +48,7 @@ from typing import Callable
 import numpy as np
 
 from agents.anytime import TARGETS, write_anytime
-from agents.policies import missing_rl_packages, require_rl
+from agents.policies import missing_rl_packages, require_rl  # noqa: F401 - the command asks compare
 from agents.shipped import is_shipped, shipped_policy
 from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
@@ -73,12 +75,20 @@ class Budget:
     """ReferenceSettings fields that differ from the defaults."""
     learned_seeds: int | None = None
     """Seeds of the learned methods, fewer where their training is long (None: ``seeds``)."""
+    method_rollouts: dict = field(default_factory=dict)
+    """Shooting method -> its rollouts per run where they differ from ``max_rollouts``."""
+
+    def rollouts_of(self, method: str) -> int:
+        """Rollouts per run of the shooting ``method``."""
+        return self.method_rollouts.get(method, self.max_rollouts)
 
 
 BUDGETS = {
     "quick": Budget(seeds=1, max_rollouts=2000, timesteps={"ppo": 20_000, "sac": 2_000},
                     reference={"n_guesses": 2, "extra_guesses": 0, "fit_free_round": False}),
-    "full": Budget(seeds=5, max_rollouts=3000, timesteps={"ppo": 1_000_000, "sac": 200_000}, learned_seeds=3),
+    # The baselines' goals (agents.bench_baselines): 10,000 rollouts for a pure black-box method, 5,000 for cmaes+ipopt.
+    "full": Budget(seeds=5, max_rollouts=10_000, timesteps={"ppo": 1_000_000, "sac": 200_000}, learned_seeds=3,
+                   method_rollouts={"cmaes+ipopt": 5_000}),
 }
 
 
@@ -128,7 +138,7 @@ def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path,
     from optim.methods import CHECKPOINT, run_method
 
     name, _, popsize = method.partition("-") if method.startswith("pso-") else (method, "", "")
-    options = {"seed": seed, "max_rollouts": budget.max_rollouts, "progress": True}
+    options = {"seed": seed, "max_rollouts": budget.rollouts_of(method), "progress": True}
     if popsize:
         options["popsize"] = int(popsize)
     continuing = resume and (folder / CHECKPOINT).exists()
@@ -476,6 +486,12 @@ def learned_budgets(options: CompareOptions) -> list[str]:
     return parts
 
 
+def shooting_budget_clause(budget: Budget) -> str:
+    """The shooting runs' rollouts, the methods with their own apart."""
+    own = "".join(f", {method} {rollouts}" for method, rollouts in budget.method_rollouts.items())
+    return f"{budget.max_rollouts} rollouts per run{own}"
+
+
 def seeds_clause(options: CompareOptions) -> str:
     """How many seeds the stochastic methods ran, the learned ones' apart where the budget gives them fewer."""
     budget = options.budget
@@ -495,13 +511,13 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              f"Hand vertical velocity at T = {options.task.duration:g} s (m/s), every result replayed open loop "
              f"through the same engine. "
              f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "
-             f"Shooting: {budget.max_rollouts} rollouts per run, cold from the static pose; "
+             f"Shooting: {shooting_budget_clause(budget)}, cold from the static pose; "
              + (f"learned: {', '.join(learned)} (rollouts = training episodes); " if learned else "")
              + f"{seeds_clause(options)}. "
              f"Reused: taken from the reference cache or an earlier run, with the wall time it took then. "
              f"Whole comparison: {wall_s:.0f} s.", "",
-             *([f"OpenSim: each method's best toss replayed open loop in OpenSim 4.6 (the OpenSim model of the "
-                f"same definition, compliant Thelen tendons, ellipsoid wraps).", ""] if options.opensim else []),
+             *(["OpenSim: each method's best toss replayed open loop in OpenSim 4.6 (the OpenSim model of the "
+                "same definition, compliant Thelen tendons, ellipsoid wraps).", ""] if options.opensim else []),
              f"Anytime: anytime.png and anytime.csv, when each run's best feasible toss first reached "
              f"{', '.join(f'{100 * t:g}' for t in TARGETS)} % of reference (b).", "",
              "| method | runs | objective median (min - max) [quartiles] | fraction of (b) | feasible | rollouts | wall s |"

@@ -16,9 +16,13 @@ Suite collocation: the report's pendulum by direct collocation (analytic and MuJ
 derivatives, T = 1 and 3 s), and the toss references (b) and (a) of --model solved from scratch,
 without the cache (--no-reference skips them).
 
-Suite shooting: every shooting method (--methods) on the default Arm28 toss from the static pose:
-best feasible objective, rollouts and wall time; the fractions are of the spline-constrained
-reference (b), taken from the reference cache, or --reference m/s.
+Suite baselines: reference (b) and the shooting methods (--methods, default the pure black-box
+methods and cmaes+ipopt) over --seeds (default 0 to 4) on the prediction task (Arm28, worst case
+over the model-error set), at the full comparison's budget (10,000 rollouts a run, 5,000 for
+cmaes+ipopt; --max-rollouts for another): a `predkin compare` in --out (every run, table.md,
+anytime.png), and in bench.json each run's fraction of (b) at 500 to 10,000 rollouts, the median
+over seeds, and the goals: the best pure black-box method at or above 95 % of (b) within 10,000
+rollouts, cmaes+ipopt at or above 99 % within 5,000. Long: --resume continues an interrupted run.
 
 Suite rl: PPO (--algo) trained on Arm28Toss-v0: steps per second, the learning curve and the
 final deterministic objective (--timesteps, --reference).
@@ -27,12 +31,12 @@ from __future__ import annotations
 
 from agents.cli.options import RawDescriptionHelpFormatter, add_list_argument, add_out_argument, study_options
 
-SUITES = ("engine", "collocation", "shooting", "rl")
+SUITES = ("engine", "collocation", "baselines", "rl")
 
 
 def register(subparsers) -> None:
+    from agents.bench_baselines import DEFAULT_METHODS
     from envs.models import MODELS
-    from optim.bench_shooting import DEFAULT_METHODS
 
     p = subparsers.add_parser("bench", help="speed benchmarks; prints figures and writes bench.json",
                               description=__doc__, formatter_class=RawDescriptionHelpFormatter)
@@ -45,14 +49,16 @@ def register(subparsers) -> None:
     p.add_argument("--no-vector", action="store_true", help="skip the vector environment's comparison")
     p.add_argument("--workers", type=int, default=None,
                    help="SubprocVecEnv processes against the vector environment (default: one per core)")
-    p.add_argument("--max-rollouts", type=int, default=3000, help="shooting: rollout budget per method (default 3000)")
-    add_list_argument(p, "--seeds", int, default=[0, 1, 2],
-                      help="shooting: seeds of the stochastic methods, comma-separated (default 0,1,2)")
+    p.add_argument("--max-rollouts", type=int, default=None,
+                   help="baselines: rollouts of every run (default: the full comparison's, 10,000 and 5,000 for "
+                        "cmaes+ipopt)")
+    add_list_argument(p, "--seeds", int, default=[0, 1, 2, 3, 4],
+                      help="baselines: seeds of the stochastic methods, comma-separated (default 0,1,2,3,4)")
     add_list_argument(p, "--methods", default=list(DEFAULT_METHODS),
-                      help="shooting: method labels, comma-separated: a method of predkin optimize, pso-N for N "
-                           f"particles, <method>+ipopt for a polish (default {','.join(DEFAULT_METHODS)})")
+                      help=f"baselines: shooting methods, comma-separated (default {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--resume", action="store_true", help="baselines: keep the finished runs in --out, continue the others")
     p.add_argument("--reference", type=float, default=None,
-                   help="shooting/rl: the spline-constrained reference in m/s, for the fractions "
+                   help="rl: the spline-constrained reference in m/s, for the fractions "
                         "(default: reference (b) from the cache, computed if missing)")
     p.add_argument("--no-reference", action="store_true", help="collocation: skip the arm references")
     p.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="rl: algorithm (default ppo)")
@@ -73,47 +79,70 @@ def _spline_reference(args, model: str) -> float:
 
 
 def run(args) -> int:
-    from envs.records import check_output_folder, study_folder, write_json
+    from envs.records import check_output_folder, study_folder
 
     check_output_folder(args.out)
+    if args.suite == "baselines":  # a comparison, which opens --out itself, so that it can resume
+        return _report(args, _baselines(args))
+    if args.resume:
+        raise ValueError("--resume is for --suite baselines only")
     with study_folder(args.out, "bench", study_options(args), args.overwrite):
-        if args.suite == "engine":
-            from envs.bench import bench_engine
+        return _report(args, _suite(args))
 
-            result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
-            if not args.no_vector:
-                from agents.policies import missing_rl_packages
 
-                if missing_rl_packages():
-                    result["vector"] = f"not run: needs the rl extra ({', '.join(missing_rl_packages())})"
-                else:
-                    from agents.bench_vector import bench_vector
+def _baselines(args) -> dict:
+    from dataclasses import replace
 
-                    result.update(bench_vector(args.model, args.batch, args.repeats, args.threads, args.workers))
-        elif args.suite == "collocation":
-            from optim.pendulum import bench_pendulum
+    from agents.bench_baselines import bench_baselines
+    from agents.compare import BUDGETS
+    from envs.task import PREDICTION_MODEL_ERROR, TossTask
 
-            result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
-            if not args.no_reference:
-                from optim.reference.bench import bench_reference
+    budget = None
+    if args.max_rollouts is not None:
+        budget = replace(BUDGETS["full"], max_rollouts=args.max_rollouts, method_rollouts={})
+    return bench_baselines(args.out, tuple(args.methods), tuple(args.seeds), resume=args.resume,
+                           overwrite=args.overwrite, log=lambda line: print(line, flush=True),
+                           task=TossTask(model=args.model, model_error=PREDICTION_MODEL_ERROR), budget=budget)
 
-                result["reference"] = bench_reference(args.model)
-        elif args.suite == "shooting":
-            from optim.bench_shooting import bench_shooting
 
-            reference_mps = _spline_reference(args, "arm28")
-            result = bench_shooting(tuple(args.methods), args.max_rollouts, tuple(args.seeds), reference_mps,
-                                    out=args.out, log=lambda line: print(line, flush=True))
-        else:
-            from agents.bench_rl import bench_rl
+def _suite(args) -> dict:
+    if args.suite == "engine":
+        from envs.bench import bench_engine
 
-            result = bench_rl(args.algo, args.timesteps, out=args.out, reference=_spline_reference(args, "arm28"),
-                              progress_bar=True)
-        path = write_json(f"{args.out}/bench.json", result)
-        width = max(len(k) for k in result)
-        for key, value in result.items():
-            print(f"{key:<{width}}  {_shown(value)}")
-        print(f"wrote {path}")
+        result = bench_engine(args.model, args.batch, args.repeats, args.threads, opensim=not args.no_opensim)
+        if not args.no_vector:
+            from agents.policies import missing_rl_packages
+
+            if missing_rl_packages():
+                result["vector"] = f"not run: needs the rl extra ({', '.join(missing_rl_packages())})"
+            else:
+                from agents.bench_vector import bench_vector
+
+                result.update(bench_vector(args.model, args.batch, args.repeats, args.threads, args.workers))
+        return result
+    if args.suite == "collocation":
+        from optim.pendulum import bench_pendulum
+
+        result = {"suite": "collocation", **bench_pendulum(repeats=args.repeats)}
+        if not args.no_reference:
+            from optim.reference.bench import bench_reference
+
+            result["reference"] = bench_reference(args.model)
+        return result
+    from agents.bench_rl import bench_rl
+
+    return bench_rl(args.algo, args.timesteps, out=args.out, reference=_spline_reference(args, "arm28"),
+                    progress_bar=True)
+
+
+def _report(args, result: dict) -> int:
+    from envs.records import write_json
+
+    path = write_json(f"{args.out}/bench.json", result)
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        print(f"{key:<{width}}  {_shown(value)}")
+    print(f"wrote {path}")
     return 0
 
 

@@ -317,8 +317,7 @@ def test_optimize_command_writes_its_run_folder(tmp_path, capsys):
     assert "unknown option(s) ['bogus']" in capsys.readouterr().err
 
 
-def test_fd_study_and_bench_smoke(tmp_path):
-    from optim.bench_shooting import _parse_label, bench_shooting
+def test_fd_study_smoke(tmp_path):
     from optim.fd_study import fd_study
 
     summary = fd_study(tmp_path, integrators=("Euler",), timesteps=(0.001,), n_points=3)
@@ -326,9 +325,3 @@ def test_fd_study_and_bench_smoke(tmp_path):
     assert task["adaptive"]["rollouts"] > 0 and np.isfinite(task["adaptive"]["slope"])
     for name in ("fd_study.csv", "fd_summary.json", "fig10_sweep.png", "fig11_zoom.png", "fd_error.png"):
         assert (tmp_path / name).exists()
-    assert _parse_label("pso-95", 3000) == ("pso", {"popsize": 95})
-    assert _parse_label("cmaes+ipopt", 3000) == ("cmaes+ipopt", {})  # a method of its own
-    assert _parse_label("pso-20+ipopt", 3000) == ("pso", {"popsize": 20, "polish_rollouts": 1000})
-    assert _parse_label("cmaes-bipop", 3000) == ("cmaes-bipop", {})
-    bench = bench_shooting(("pso-4",), max_rollouts=8, reference_mps=5.0)
-    assert bench["runs"][0]["method"] == "pso-4" and bench["runs"][0]["n_rollouts"] == 8
