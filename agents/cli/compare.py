@@ -9,10 +9,12 @@ evaluates the policies that ship in agents/trained/ unless --retrain). Every res
 the same task metrics, by default on the model-error set (--model-error), so that the table's
 tosses hold in OpenSim too; --model-error 0 judges them on the nominal model alone.
 
-Budgets: --quick (about half an hour on 2 cores, with OpenSim replays, one seed) and the full
-one (five seeds, three for PPO and SAC); the stochastic methods (the population methods, PPO,
-SAC) run the budget's seeds or every seed of --seeds, the deterministic ones once. The references
-come from the reference cache (--cache) and are computed there if missing.
+Budgets: --quick (about half an hour on 2 cores, with OpenSim replays, one seed, 2,000 rollouts a
+shooting run) and the full one (five seeds, three for PPO and SAC; 10,000 rollouts a shooting
+run, 5,000 for cmaes+ipopt, the budgets of the goals of predkin bench --suite baselines); the
+stochastic methods (the population methods, PPO, SAC) run the budget's seeds or every seed of
+--seeds, the deterministic ones once. The references come from the reference cache (--cache) and
+are computed there if missing.
 
 --out gets one run folder per method and seed (<method>/seed<k>/), table.md and table.csv,
 summary.json, convergence.png, anytime.png and anytime.csv (when each run first reached 50 to 99 %
