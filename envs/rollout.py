@@ -6,8 +6,9 @@ forces, hand (and wrist) position and velocity at every control time ``t = 0, dt
 the task metrics of every rollout (``CompiledTask.metrics``, from the joint angles at every
 physics step).
 
-All rollouts of a call run in one ``mujoco.rollout`` call on a persistent thread pool (all cores by
-default): no Python runs per physics step. Results do not depend on the thread count.
+All rollouts of a call run in one ``mujoco.rollout`` call on a persistent thread pool (by default
+``envs.fanout.cores()``: every core, or a Ray task's CPUs): no Python runs per physics step.
+Results do not depend on the thread count.
 
 A robust task (``model_error > 0``) is judged on its model-error set (``CompiledTask.variants``):
 every rollout then runs once per variant in the same call, the trajectories returned are the
@@ -20,7 +21,6 @@ that rollout failed, with a reason; the others are unaffected.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import mujoco
@@ -28,6 +28,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from envs import thelen
+from envs.fanout import cores
 from envs.task import CompiledTask, TaskMetrics, worst_case
 
 MAX_JOINT_SPEED = 500.0
@@ -95,7 +96,7 @@ class RolloutEngine:
     def __init__(self, task: CompiledTask, nthread: int | None = None):
         self.task = task
         self.model = task.model
-        self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        self.nthread = cores() if nthread is None else int(nthread)
         if self.nthread < 1:
             raise ValueError(f"nthread must be >= 1, got {nthread}")
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]

@@ -10,7 +10,7 @@ last bit. :class:`HoldActionVector` is N copies of ``envs.wrappers.make_learnabl
 
 ## Stepping
 The arms are the simulations of one ``mujoco.batch.Batch`` (MuJoCo's native batch, on a thread
-pool of all cores by default; the native Thelen muscle runs inside its threads). A step is one
+pool of ``envs.fanout.cores()`` by default; the native Thelen muscle runs inside its threads). A step is one
 native call that advances every stepping arm by its control interval (``HoldActionVector``: by
 the k intervals of a decision) and records its state at every physics step, for the path
 constraints, and one that computes the kinematics at the new states, for the observations. Each
@@ -33,13 +33,12 @@ array, ``"_" + key`` -> which arms have it); :meth:`ArmTossVector.step_each` giv
 ## Arguments
 ``num_envs``; ``max_episode_steps`` (None: no time limit; ``make_vec`` passes the registration's
 200, as ``make`` wraps each environment in ``TimeLimit``); ``autoreset_mode`` (an
-``AutoresetMode`` or its value); ``nthread`` (None: all cores); and the keyword arguments of
+``AutoresetMode`` or its value); ``nthread`` (None: ``envs.fanout.cores()``); and the keyword arguments of
 ``ArmTossEnv`` but ``render_mode``, ``width`` and ``height``: a vector does not render.
 """
 from __future__ import annotations
 
 import importlib
-import os
 
 import gymnasium as gym
 import mujoco
@@ -50,6 +49,7 @@ from gymnasium.vector.utils import batch_space
 from mujoco import batch as mj_batch
 
 from envs import thelen
+from envs.fanout import cores
 from envs.rollout import state_slices
 from envs.toss_env import ArmTossEnv, real_array
 from envs.wrappers import HoldAction
@@ -100,7 +100,7 @@ class ArmTossVector(VectorEnv):
 
         model = self.task.model
         thelen.install_for(model)
-        self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        self.nthread = cores() if nthread is None else int(nthread)
         self._batch = mj_batch.Batch(model, self.num_envs, nthread=self.nthread)
         self._models = [model] * self.num_envs
         self._batch.set_models(self._models)

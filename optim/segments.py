@@ -16,13 +16,13 @@ derivatives (``optim.derivatives.TransitionDerivatives``) both stand on this mod
 from __future__ import annotations
 
 import copy
-import os
 
 import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
 from envs import thelen
+from envs.fanout import cores
 from envs.rollout import state_slices
 from envs.task import CompiledTask
 
@@ -61,7 +61,7 @@ class Segments:
         self.models = [without_sensors(m) for m in task.variants.values()]
         """The task's variants (``CompiledTask.variants``), sensors off; the nominal one first."""
         self.model = self.models[0]
-        self.nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        self.nthread = cores() if nthread is None else int(nthread)
         self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
         thelen.install_for(self.model)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
@@ -31,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from envs.fanout import cores
 from envs.rollout import RolloutEngine
 from envs.task import CompiledTask, TossTask
 from envs.ipopt import IpoptResult, solve_ipopt
@@ -369,7 +369,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                       start_from: Guess | None = None, progress: Progress | None = None) -> Reference:
     """Screen every guess, polish the best, keep the best feasible replay (no caching of this result).
 
-    ``workers``: parallel solves (one core each; default min(cores, guesses)); a batch of polishes
+    ``workers``: parallel solves (one core each; default min(``envs.fanout.cores()``, guesses)); a batch of polishes
     or a round of further guesses takes one per worker, so how many solves run can depend on it.
     ``cache_dir``: where (a) looks up (b) for its warm start (None: (b) is computed).
     ``compiled``: the caller's compilation of ``task``, if it has one. ``start_from``: one more
@@ -396,7 +396,7 @@ def compute_reference(task: TossTask, settings: ReferenceSettings | None = None,
                 else compute_reference(task, spline_settings, workers, compiled=compiled, progress=progress))
         start += time.perf_counter() - warm_start  # (a)'s own time excludes (b)'s
         guesses.append(Guess("best spline reference (b)", warm.excitations))
-    workers = min(os.cpu_count() or 1, len(guesses)) if workers is None else int(workers)
+    workers = min(cores(), len(guesses)) if workers is None else int(workers)
     with ExitStack() as stack:
         run = _stages(stack, task, compiled, settings, workers, progress)
         runs = _screen_and_polish(run, guesses, settings, workers)

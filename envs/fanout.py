@@ -1,0 +1,264 @@
+"""Independent units of work, run one after another in this process or as Ray tasks.
+
+A study (a sweep's conditions, say) is a list of :class:`Unit`: a key, a module-level function
+and its arguments. An executor runs them and returns one :class:`Outcome` per unit, in the
+units' order: the function's value, or the error it raised, while the other units go on.
+
+- :class:`SerialExecutor`, the default: the units in order, in this process; Ray is not imported.
+- :class:`RayExecutor`: each unit a Ray task of ``cpus`` CPUs, on a local Ray instance or on the
+  cluster at ``address``. A unit that kills its worker (a crash in native code, the memory
+  killer) is reported failed and not retried within the run: rerunning the study retries it,
+  as it does a unit that failed serially.
+
+Units are seeded and deterministic and write their own run folders, so an executor changes
+where and when a unit runs, not what it computes. The driver opens the study's folder; every
+node must reach it (a shared file system on a cluster), and ``run(..., shared=FILE)`` makes each
+unit check that it sees ``FILE``, written there by the driver, and fail naming its node if not.
+
+Threads: :func:`cores` is how many cores one predkin process uses (the rollout engine's and the
+vector env's thread pools, a reference's parallel guesses): ``$PREDKIN_THREADS`` if set, else
+every core of the machine. A Ray task sets it to the CPUs Ray assigned it, so MuJoCo's thread
+pools inside workers do not oversubscribe a node.
+
+Progress: one tqdm line for the whole study (units done of all, elapsed and time left, and how
+many run, wait and failed; on Ray, running is the units that fit the cluster's CPUs).
+"""
+from __future__ import annotations
+
+import os
+import platform
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+THREADS_VARIABLE = "PREDKIN_THREADS"
+"""An environment variable: the cores one predkin process may use (a Ray task's CPUs)."""
+
+ADDRESS = re.compile(r"^(auto|(ray://)?[A-Za-z0-9_.-]+:\d{1,5})$")
+
+
+def cores() -> int:
+    """The cores this process uses: ``$PREDKIN_THREADS`` (a positive integer) or the machine's."""
+    value = os.environ.get(THREADS_VARIABLE, "").strip()
+    if not value:
+        return os.cpu_count() or 1
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"${THREADS_VARIABLE} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One independent piece of a study: ``function(*args)``, named ``key`` (unique in the study).
+    ``function`` is importable by its module and name (Ray's workers import it)."""
+
+    key: str
+    function: Callable
+    args: tuple = ()
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of a unit: its ``value``, or ``error`` ('Type: message'); where it ran (``node``:
+    the host serially, Ray's node id on Ray) and for how long."""
+
+    key: str
+    value: object = None
+    error: str | None = None
+    node: str = ""
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def _message(err: BaseException) -> str:
+    lines = [line for line in str(err).splitlines() if line.strip()]
+    return f"{type(err).__name__}: {lines[0] if lines else ''}".rstrip(": ")
+
+
+def _call(unit: Unit, shared: str | None, node: str) -> Outcome:
+    start = time.perf_counter()
+    try:
+        if shared is not None and not Path(shared).exists():
+            raise FileNotFoundError(f"{shared} is not visible on node {node}: put the study's folder (--out) and "
+                                    "the reference cache on a file system every node reaches")
+        value = unit.function(*unit.args)
+    except Exception as err:  # noqa: BLE001 - one unit's failure is reported, the others go on
+        return Outcome(unit.key, error=_message(err), node=node, wall_s=time.perf_counter() - start)
+    return Outcome(unit.key, value, node=node, wall_s=time.perf_counter() - start)
+
+
+class _Progress:
+    """The study's one progress line."""
+
+    def __init__(self, total: int, enabled: bool, slots: int):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc="units", unit="unit", disable=not enabled, dynamic_ncols=True)
+        self.total, self.slots, self.failed = total, max(1, slots), 0
+
+    def show(self, finished: int) -> None:
+        pending = self.total - finished
+        running = min(pending, self.slots)
+        self.bar.set_postfix_str(f"running {running}, waiting {pending - running}, failed {self.failed}")
+
+    def done(self, outcome: Outcome, finished: int, on_done: Callable[[Outcome, int], None] | None) -> None:
+        from tqdm import tqdm
+
+        self.failed += not outcome.ok
+        if on_done is not None:
+            with tqdm.external_write_mode():
+                on_done(outcome, finished)
+        self.bar.update(1)
+        self.show(finished)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _check_keys(units: list[Unit]) -> None:
+    keys = [unit.key for unit in units]
+    if len(set(keys)) < len(keys):
+        raise ValueError(f"unit keys repeat: {sorted({k for k in keys if keys.count(k) > 1})}")
+
+
+class SerialExecutor:
+    """The units one after another in this process, in order (every core for each)."""
+
+    name = "serial"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
+            progress: bool = False) -> list[Outcome]:
+        """Every unit's outcome, in order; ``on_done(outcome, finished)`` hears each as it ends."""
+        _check_keys(units)
+        bar, outcomes = _Progress(len(units), progress, 1), []
+        try:
+            bar.show(0)
+            for unit in units:
+                outcomes.append(_call(unit, None if shared is None else str(shared), platform.node()))
+                bar.done(outcomes[-1], len(outcomes), on_done)
+        finally:
+            bar.close()
+        return outcomes
+
+
+def _ray_call(unit: Unit, shared: str | None) -> Outcome:
+    """A unit inside a Ray task: its threads are the CPUs Ray gave the task."""
+    import ray
+
+    context = ray.get_runtime_context()
+    os.environ[THREADS_VARIABLE] = str(max(1, int(context.get_assigned_resources().get("CPU", 1))))
+    return _call(unit, shared, context.get_node_id())
+
+
+def check_address(address: str) -> str:
+    """``address`` if it names a Ray cluster as ``ray.init`` takes it (auto, HOST:PORT,
+    ray://HOST:PORT), else ValueError."""
+    text = address.strip() if isinstance(address, str) else ""
+    if not ADDRESS.match(text) or (text != "auto" and not 0 < int(text.rsplit(":", 1)[1]) < 65536):
+        raise ValueError(f"--ray-address {address!r} is not a Ray address: auto, HOST:PORT or ray://HOST:PORT")
+    return text
+
+
+def require_ray():
+    """The ray module, or ValueError saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("Ray is not installed: pip install 'predkin[ray]'") from None
+    return ray
+
+
+class RayExecutor:
+    """Each unit a Ray task of ``cpus`` CPUs: on the cluster at ``address`` (see
+    :func:`check_address`), or on a local instance of ``num_cpus`` CPUs (None: every core) that
+    the executor starts and stops. Inside ``with``, or :meth:`start` and :meth:`close`; a Ray
+    connection made by the caller is used and left open."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, cpus: int = 1, num_cpus: int | None = None):
+        self.ray = require_ray()
+        self.address = None if address is None else check_address(address)
+        if isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1:
+            raise ValueError(f"--unit-cpus must be a positive integer, got {cpus!r}")
+        self.cpus, self.num_cpus, self._started = cpus, num_cpus, False
+
+    def start(self) -> None:
+        ray = self.ray
+        if ray.is_initialized():
+            return
+        try:
+            ray.init(address=self.address, num_cpus=None if self.address else self.num_cpus,
+                     include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except ConnectionError as err:
+            raise ValueError(f"--ray-address {self.address}: no Ray cluster answers there ({_message(err)})") from None
+        self._started = True
+
+    def close(self) -> None:
+        if self._started:
+            self.ray.shutdown()
+            self._started = False
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def node_cpus(self) -> list[int]:
+        """The CPUs of every live node of the cluster."""
+        return [int(node["Resources"].get("CPU", 0)) for node in self.ray.nodes() if node.get("Alive")]
+
+    def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
+            progress: bool = False) -> list[Outcome]:
+        """Every unit's outcome, in the units' order; ``on_done(outcome, finished)`` hears each as it
+        ends, in the order they end."""
+        _check_keys(units)
+        self.start()
+        ray, nodes = self.ray, self.node_cpus()
+        if not nodes or self.cpus > max(nodes):
+            raise ValueError(f"--unit-cpus {self.cpus}: no node of the Ray cluster has that many CPUs "
+                             f"(its nodes have {nodes})")
+        task = ray.remote(_ray_call)
+        refs = {task.options(num_cpus=self.cpus, max_retries=0, name=unit.key).remote(
+            unit, None if shared is None else str(shared)): k for k, unit in enumerate(units)}
+        outcomes: list[Outcome | None] = [None] * len(units)
+        bar = _Progress(len(units), progress, sum(n // self.cpus for n in nodes))
+        try:
+            bar.show(0)
+            pending, finished = list(refs), 0
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                for ref in ready:
+                    k = refs[ref]
+                    try:
+                        outcomes[k] = ray.get(ref)
+                    except ray.exceptions.RayError as err:  # the worker or its node died
+                        outcomes[k] = Outcome(units[k].key, error=_message(err))
+                    finished += 1
+                    bar.done(outcomes[k], finished, on_done)
+        finally:
+            bar.close()
+        return outcomes
+
+
+def executor(ray: bool = False, address: str | None = None, cpus: int | None = None):
+    """The executor a command's options ask for: Ray on the cluster at ``address``, a local Ray
+    instance with ``ray``, else :class:`SerialExecutor`; ``cpus``: each Ray task's CPUs (default 1)."""
+    if address is not None or ray:
+        return RayExecutor(address, 1 if cpus is None else cpus)
+    if cpus is not None:
+        raise ValueError("--unit-cpus needs --ray or --ray-address")
+    return SerialExecutor()
