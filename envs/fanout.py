@@ -101,10 +101,11 @@ class _Progress:
         self.bar = tqdm(total=total, desc="units", unit="unit", disable=not enabled, dynamic_ncols=True)
         self.total, self.slots, self.failed = total, max(1, slots), 0
 
-    def show(self, finished: int) -> None:
+    def show(self, finished: int, refresh: bool = True) -> None:
         pending = self.total - finished
         running = min(pending, self.slots)
-        self.bar.set_postfix_str(f"running {running}, waiting {pending - running}, failed {self.failed}")
+        self.bar.set_postfix_str(f"running {running}, waiting {pending - running}, failed {self.failed}",
+                                 refresh=refresh)
 
     def done(self, outcome: Outcome, finished: int, on_done: Callable[[Outcome, int], None] | None) -> None:
         from tqdm import tqdm
@@ -113,8 +114,8 @@ class _Progress:
         if on_done is not None:
             with tqdm.external_write_mode():
                 on_done(outcome, finished)
+        self.show(finished, refresh=False)
         self.bar.update(1)
-        self.show(finished)
 
     def close(self) -> None:
         self.bar.close()
@@ -188,22 +189,28 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, address: str | None = None, cpus: int = 1, num_cpus: int | None = None):
-        self.ray = require_ray()
         self.address = None if address is None else check_address(address)
         if isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1:
             raise ValueError(f"--unit-cpus must be a positive integer, got {cpus!r}")
+        self.ray = require_ray()
         self.cpus, self.num_cpus, self._started = cpus, num_cpus, False
 
     def start(self) -> None:
+        """Connect (or start the local instance) and check that a node has ``cpus`` CPUs, else ValueError."""
         ray = self.ray
-        if ray.is_initialized():
-            return
-        try:
-            ray.init(address=self.address, num_cpus=None if self.address else self.num_cpus,
-                     include_dashboard=False, log_to_driver=False, configure_logging=False)
-        except ConnectionError as err:
-            raise ValueError(f"--ray-address {self.address}: no Ray cluster answers there ({_message(err)})") from None
-        self._started = True
+        if not ray.is_initialized():
+            try:
+                ray.init(address=self.address, num_cpus=None if self.address else self.num_cpus,
+                         include_dashboard=False, log_to_driver=False, configure_logging=False)
+            except ConnectionError as err:
+                raise ValueError(f"--ray-address {self.address}: no Ray cluster answers there "
+                                 f"({_message(err)})") from None
+            self._started = True
+        nodes = self.node_cpus()
+        if not nodes or self.cpus > max(nodes):
+            self.close()
+            raise ValueError(f"--unit-cpus {self.cpus}: no node of the Ray cluster has that many CPUs "
+                             f"(its nodes have {nodes})")
 
     def close(self) -> None:
         if self._started:
@@ -228,9 +235,6 @@ class RayExecutor:
         _check_keys(units)
         self.start()
         ray, nodes = self.ray, self.node_cpus()
-        if not nodes or self.cpus > max(nodes):
-            raise ValueError(f"--unit-cpus {self.cpus}: no node of the Ray cluster has that many CPUs "
-                             f"(its nodes have {nodes})")
         task = ray.remote(_ray_call)
         refs = {task.options(num_cpus=self.cpus, max_retries=0, name=unit.key).remote(
             unit, None if shared is None else str(shared)): k for k, unit in enumerate(units)}

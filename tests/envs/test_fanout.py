@@ -18,7 +18,7 @@ from envs.fanout import (THREADS_VARIABLE, Outcome, RayExecutor, SerialExecutor,
 @pytest.fixture(scope="module")
 def two_nodes():
     """A local Ray cluster of two nodes of one CPU each, connected; -> their node ids."""
-    import ray
+    ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
@@ -102,3 +102,5 @@ def test_bad_executor_options_are_refused(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
     with pytest.raises(ValueError, match=r"Ray is not installed: pip install 'predkin\[ray\]'"):
         executor(ray=True)
+    with pytest.raises(ValueError, match="is not a Ray address"):  # the options are checked first
+        executor(address="head")
