@@ -20,7 +20,15 @@ field (:data:`MAGNITUDE_FIELDS`: kg, N, N s/m or N/m).
   on the simulator with IPOPT, from and to the cache ``SweepSettings.cache_dir``), written as a run
   folder (result.json, trajectory CSV/.mot/.sto, plots);
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.methods``),
-  its own run folder (checkpoint, history, convergence plot).
+  its own run folder (checkpoint, history, convergence plot);
+- ``condition.json``: the condition's row, written last: the condition is finished.
+
+Each condition is one unit of ``envs.fanout`` (:func:`solve_unit`): the executor runs them one
+after another in this process (the default) or as Ray tasks, and the tables and plots are
+assembled from the condition folders, so they do not depend on where the units ran. With
+``resume`` a condition whose ``condition.json`` holds no error is kept; the others are solved
+again (a reference already solved comes from the cache). A unit that fails outright (its worker
+killed, say) is a row with its ``error`` and no ``condition.json``.
 
 ``SweepSettings.model_error`` > 0 solves every condition on its model-error set (worst case over
 the nominal model, OpenSim's abrupt activation switch and every muscle weaker and stronger), so
@@ -33,10 +41,11 @@ confirming rounds) and CMA-ES :data:`FULL_CMAES_ROLLOUTS`; the quick budget
 one CMA-ES search) of up to 500 iterations and CMA-ES 1,500 rollouts (the budgets' evidence:
 ``docs/decisions.md``, sweep budgets).
 
-``out`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility, wall
-times, and how the movement changes: peak and final joint angles, hand rise and drop, the times
-the hand starts to rise and peaks in vertical velocity, mean excitation), ``summary.json`` (the
-settings, the loads and every row) and plots with one line per condition, the reference solid and
+``out`` gets ``table.md`` and ``table.csv`` (one row per condition: objectives, feasibility and how
+the movement changes: peak and final joint angles, hand rise and drop, the times the hand starts
+to rise and peaks in vertical velocity, mean excitation; table.md also the wall times),
+``summary.json`` (the settings, the loads, every row with its wall times and whether the reference
+came from the cache, and where each condition ran) and plots with one line per condition, the reference solid and
 CMA-ES dashed: ``sweep_joints.png``, ``sweep_hand_velocity.png``, ``sweep_excitations.png`` (the
 reference only) and ``sweep_objectives.png``. A condition whose solve fails or is infeasible is
 still a row (``feasible`` false, ``error``); a reference below CMA-ES gets a ``warning`` (:func:`judge`);
@@ -236,7 +245,8 @@ class SweepSettings:
 
 @dataclass
 class Solved:
-    """One condition's row and the trajectories it plots (None where a solve failed)."""
+    """One condition's row and the trajectories it plots (:class:`Curves` of its run folders; None
+    where a solve failed)."""
 
     row: dict
     reference: object = None
@@ -262,31 +272,33 @@ def _error(err: Exception) -> str:
     return f"{type(err).__name__}: {err}"
 
 
-def solve_condition(condition: Condition, settings: SweepSettings, folder: Path) -> Solved:
-    """Reference (b) and CMA-ES for one condition, into ``folder``; a failure becomes the row's ``error``."""
+def condition_row(condition: Condition, task) -> dict:
+    """The row's identity columns, before anything is solved (``task``: the condition's TossTask)."""
+    return {"condition": condition.name, "label": condition.label, "muscle": task.muscle,
+            "model_error": task.model_error, "gravity_mps2": condition.gravity, "load": condition.load.kind,
+            "load_magnitude": condition.magnitude, "feasible": False}
+
+
+def solve_condition(condition: Condition, settings: SweepSettings, folder: Path) -> dict:
+    """Reference (b) and CMA-ES for one condition, into ``folder`` -> its row; a failure becomes the
+    row's ``error``."""
     from optim.methods import run_method
     from optim.reference.cache import write_reference_run
     from optim.reference.multistart import reference
 
     folder.mkdir(parents=True, exist_ok=True)
     task = condition.task(settings.model, settings.duration, **settings.task_options())
-    row = {"condition": condition.name, "label": condition.label, "muscle": task.muscle,
-           "model_error": task.model_error,
-           "gravity_mps2": condition.gravity, "load": condition.load.kind, "load_magnitude": condition.magnitude,
-           "feasible": False}
-    solved, errors = Solved(row), []
+    row, errors = condition_row(condition, task), []
     try:
         compiled = task.compile()  # e.g. a load too heavy for the muscles to hold the start pose
     except ValueError as err:
         row["error"] = _error(err)
-        return solved
-    solved.muscles, solved.coordinates = compiled.muscles, compiled.coordinates
+        return row
     # Any failure of one solver is a finding about this condition, not the end of the sweep.
     try:
         ref = reference(task, settings.resolved_reference(), settings.cache_dir, workers=settings.workers,
                         compiled=compiled)
         write_reference_run(folder / "reference", ref)
-        solved.reference = ref.rollouts
         row.update(reference_mps=ref.result.objective_mps, reference_feasible=ref.result.feasible,
                    reference_confirmed=bool(ref.result.extra.get("confirmed")), reference_status=ref.result.status,
                    reference_wall_s=ref.result.wall_s, reference_from_cache=ref.from_cache, **_kinematics(ref.rollouts))
@@ -295,8 +307,7 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     try:
         start = time.perf_counter()
         budget = {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed}
-        result, best, _ = run_method("cmaes", compiled, budget, folder / "cmaes")
-        solved.cmaes = best
+        result, _, _ = run_method("cmaes", compiled, budget, folder / "cmaes")
         row.update(cmaes_mps=result.objective_mps, cmaes_feasible=result.feasible, cmaes_rollouts=result.n_rollouts,
                    cmaes_wall_s=time.perf_counter() - start)
     except Exception as err:  # noqa: BLE001
@@ -304,6 +315,74 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     if errors:
         row["error"] = "; ".join(errors)
     judge(row)
+    return row
+
+
+UNIT_RECORD = "condition.json"
+
+
+def solve_unit(condition: Condition, settings: SweepSettings, folder: Path) -> dict:
+    """One condition as a unit of work (``envs.fanout``): :func:`solve_condition` into ``folder``,
+    then its row (with the condition's ``wall_s``) into ``folder/condition.json`` -> the row."""
+    from envs.records import write_json
+
+    (Path(folder) / UNIT_RECORD).unlink(missing_ok=True)
+    begin = time.perf_counter()
+    row = solve_condition(condition, settings, Path(folder))
+    row["wall_s"] = time.perf_counter() - begin
+    write_json(Path(folder) / UNIT_RECORD, row)
+    return row
+
+
+def finished_row(folder: Path) -> dict | None:
+    """The row of a condition solved into ``folder`` without error, else None."""
+    from envs.records import read_json
+
+    path = Path(folder) / UNIT_RECORD
+    if not path.exists():
+        return None
+    try:
+        row = read_json(path)
+    except ValueError:
+        return None
+    return None if row.get("error") else row
+
+
+@dataclass
+class Curves:
+    """A run folder's best toss as the sweep's plots draw it (read from ``trajectory.csv``),
+    arrays shaped as ``Rollouts``' (one rollout)."""
+
+    times: np.ndarray
+    q: np.ndarray
+    hand_vel: np.ndarray
+    excitation: np.ndarray
+
+
+def read_curves(folder: Path) -> tuple[Curves, tuple, tuple] | None:
+    """(curves, coordinates, muscles) of ``folder/trajectory.csv``; None if it has none."""
+    path = Path(folder) / "trajectory.csv"
+    if not path.exists():
+        return None
+    header = path.read_text().split("\n", 1)[0].split(",")
+    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    column = {name: k for k, name in enumerate(header)}
+    coordinates = tuple(name.removesuffix("_speed") for name in header if name.endswith("_speed"))
+    muscles = tuple(name.removesuffix("_excitation") for name in header if name.endswith("_excitation"))
+    q = table[:, [column[c] for c in coordinates]]
+    hand_vel = table[:, [column[f"hand_v{axis}"] for axis in "xyz"]]
+    excitation = table[:-1, [column[f"{m}_excitation"] for m in muscles]]
+    return Curves(table[:, 0], q[None], hand_vel[None], excitation[None]), coordinates, muscles
+
+
+def load_solved(row: dict, folder: Path) -> Solved:
+    """A condition's row and the curves of its run folders (``reference/``, ``cmaes/``)."""
+    solved = Solved(row)
+    for run in ("reference", "cmaes"):
+        read = read_curves(Path(folder) / run) if row.get(f"{run}_mps") is not None else None
+        if read is not None:
+            setattr(solved, run, read[0])
+            solved.coordinates, solved.muscles = read[1], read[2]
     return solved
 
 
@@ -324,12 +403,16 @@ def judge(row: dict) -> dict:
 
 # ---- outputs ------------------------------------------------------------------------------------
 COLUMNS = ("condition", "label", "muscle", "model_error", "gravity_mps2", "load", "load_magnitude", "feasible",
-           "reference_mps", "reference_feasible", "reference_confirmed", "reference_status", "reference_wall_s", "reference_from_cache",
-           "cmaes_mps", "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "cmaes_wall_s", "shoulder_peak_deg",
-           "shoulder_T_deg", "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m",
-           "onset_s", "peak_velocity_s", "mean_excitation", "wall_s", "warning", "error")
-"""table.csv's columns; ``reference_wall_s`` is the solve's own time (also when it came from the cache),
-``wall_s`` the condition's time in this sweep."""
+           "reference_mps", "reference_feasible", "reference_confirmed", "reference_status", "cmaes_mps",
+           "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "shoulder_peak_deg", "shoulder_T_deg",
+           "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m", "onset_s",
+           "peak_velocity_s", "mean_excitation", "warning", "error")
+"""table.csv's columns: what was solved, so that the same sweep writes the same table.csv wherever and
+however fast its conditions ran."""
+RUN_COLUMNS = ("reference_wall_s", "reference_from_cache", "cmaes_wall_s", "wall_s")
+"""How a row's solves ran, in summary.json's rows (and the times in table.md) but not in table.csv:
+``reference_wall_s`` is the solve's own time (also when it came from the cache), ``wall_s`` the
+condition's time in this sweep."""
 MARKDOWN_COLUMNS = (("condition", "label", "{}"), ("reference (m/s)", "reference_mps", "{:.3f}"),
                     ("feasible", "reference_feasible", "{}"), ("confirmed", "reference_confirmed", "{}"),
                     ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"),
@@ -373,14 +456,15 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
     plt = pyplot()
 
     def lines(ax, series):
-        """series(rollouts) -> (t, y) drawn for every condition's reference and CMA-ES."""
+        """series(curves) -> (t, y) drawn for every condition's reference and CMA-ES."""
         for k, s in enumerate(solved):
-            for rollouts, style, method in ((s.reference, "-", ""), (s.cmaes, "--", "CMA-ES")):
-                if rollouts is not None:
+            runs = ((s.reference, "-", "", "reference"), (s.cmaes, "--", "CMA-ES", "cmaes"))
+            for curves, style, method, run in runs:
+                if curves is not None:
                     notes = [method] if method else []
-                    if not rollouts.metrics.feasible[0]:
+                    if not s.row.get(f"{run}_feasible"):
                         notes.append("infeasible")
-                    ax.plot(*series(rollouts), style, color=f"C{k}", lw=1.6 if style == "-" else 1.0,
+                    ax.plot(*series(curves), style, color=f"C{k}", lw=1.6 if style == "-" else 1.0,
                             label=s.row["label"] + (f" ({', '.join(notes)})" if notes else ""))
 
     coordinates = next((s.coordinates for s in solved if s.coordinates), ("r_shoulder_elev", "r_elbow_flex"))
@@ -435,45 +519,75 @@ def plot_sweep(out: Path, solved: list[Solved]) -> list[str]:
 
 
 def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSettings = SweepSettings(),
-          log: Callable[..., None] | None = None, overwrite: bool = False) -> list[dict]:
+          log: Callable[..., None] | None = None, overwrite: bool = False, resume: bool = False,
+          executor=None, progress: bool = False) -> list[dict]:
     """Solve every condition into ``out/<condition>/``; write the tables, plots and summary.json; return the rows.
     ``out`` is opened as a run folder (``envs.records.start_run``): one holding another sweep is
-    refused unless ``overwrite``. ``log`` (print's signature) hears a line as each condition
-    starts and ends."""
+    refused unless ``overwrite``; ``resume`` continues the sweep of the same settings in ``out``
+    (``envs.records.resume_run``), keeping its finished conditions. ``executor``: an
+    ``envs.fanout`` executor, each condition a unit (None: ``SerialExecutor``, this process);
+    ``progress``: its progress line. ``log`` (print's signature) hears a line as each condition ends."""
     if not condition_list:
         raise ValueError("a sweep needs at least one condition")
     names = [c.name for c in condition_list]
     if len(set(names)) < len(names):
         raise ValueError(f"conditions repeat: {names}")
     settings.validate()
-    from envs.records import machine_info, running, start_run
+    from envs.fanout import SerialExecutor
+    from envs.records import CONFIG, machine_info, resume_run, running, start_run
 
     out = Path(out)
     config = {"command": "sweep", "model": settings.model, "duration_s": settings.duration,
               "task_options": settings.task_options(), "reference_settings": asdict(settings.resolved_reference()),
               "cmaes": {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed},
               "loads": {c.name: asdict(c.load) for c in condition_list}, "machine": machine_info()}
-    digest = start_run(out, config, overwrite)
+    if resume and (out / CONFIG).exists():
+        digest = resume_run(out, config)
+    else:
+        digest = start_run(out, config, overwrite)
     with running(out, digest):
-        return _sweep(condition_list, out, settings, log or (lambda *lines, **options: None))
+        return _sweep(condition_list, out, settings, log or (lambda *lines, **options: None),
+                      executor or SerialExecutor(), resume, progress)
 
 
-def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, log) -> list[dict]:
-    from envs.records import machine_info, write_json
+def _log_row(log, k: int, n: int, label: str, r: dict) -> None:
+    log(f"[{k}/{n}] {label}: reference {_cell(r, 'reference_mps', '{:.3f}')} m/s "
+        f"(feasible {r.get('reference_feasible')}, {_cell(r, 'reference_wall_s', '{:.0f}')} s"
+        f"{', cached' if r.get('reference_from_cache') else ''}), CMA-ES {_cell(r, 'cmaes_mps', '{:.3f}')} m/s "
+        f"(feasible {r.get('cmaes_feasible')}, {_cell(r, 'cmaes_wall_s', '{:.0f}')} s)"
+        + "".join(f"; {key}: {r[key]}" for key in ("warning", "error") if r.get(key)), flush=True)
 
-    start, solved = time.perf_counter(), []
-    for k, condition in enumerate(condition_list, 1):
-        log(f"[{k}/{len(condition_list)}] {condition.label}: solving ...", flush=True)
-        begin = time.perf_counter()
-        s = solve_condition(condition, settings, out / condition.name)
-        s.row["wall_s"] = time.perf_counter() - begin
-        solved.append(s)
-        r = s.row
-        log(f"[{k}/{len(condition_list)}] {condition.label}: reference {_cell(r, 'reference_mps', '{:.3f}')} m/s "
-            f"(feasible {r.get('reference_feasible')}, {_cell(r, 'reference_wall_s', '{:.0f}')} s"
-            f"{', cached' if r.get('reference_from_cache') else ''}), CMA-ES {_cell(r, 'cmaes_mps', '{:.3f}')} m/s "
-            f"(feasible {r.get('cmaes_feasible')}, {_cell(r, 'cmaes_wall_s', '{:.0f}')} s)"
-            + "".join(f"; {key}: {r[key]}" for key in ("warning", "error") if r.get(key)), flush=True)
+
+def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, log, executor, resume: bool,
+           progress: bool) -> list[dict]:
+    from envs.fanout import Unit
+    from envs.records import CONFIG, machine_info, read_json, write_json
+
+    start, n = time.perf_counter(), len(condition_list)
+    by_name = {c.name: c for c in condition_list}
+    kept = {c.name: finished_row(out / c.name) for c in condition_list} if resume else {}
+    kept = {name: row for name, row in kept.items() if row is not None}
+    for k, name in enumerate(kept, 1):
+        log(f"[{k}/{n}] {by_name[name].label}: kept from the earlier run", flush=True)
+    units = [Unit(c.name, solve_unit, (c, settings, out / c.name)) for c in condition_list if c.name not in kept]
+
+    def done(outcome, finished):
+        row = outcome.value if outcome.ok else {"error": f"unit failed: {outcome.error}"}
+        _log_row(log, len(kept) + finished, n, by_name[outcome.key].label, row)
+
+    outcomes = {o.key: o for o in executor.run(units, shared=out / CONFIG, on_done=done, progress=progress)}
+    solved, units_record = [], {}
+    for condition in condition_list:
+        folder, outcome = out / condition.name, outcomes.get(condition.name)
+        if outcome is None or outcome.ok:
+            row = read_json(folder / UNIT_RECORD)  # the table is assembled from the folders
+        else:
+            task = condition.task(settings.model, settings.duration, **settings.task_options())
+            row = {**condition_row(condition, task), "error": f"unit failed: {outcome.error}", "wall_s": outcome.wall_s}
+        solved.append(load_solved(row, folder))
+        units_record[condition.name] = ({"reused": True} if outcome is None else
+                                        {"reused": False, "node": outcome.node, "wall_s": outcome.wall_s,
+                                         "error": outcome.error})
     rows = [s.row for s in solved]
     write_tables(out, rows)
     plots = plot_sweep(out, solved)
@@ -483,6 +597,7 @@ def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, 
             "max_rollouts": settings.cmaes_rollouts, "seed": settings.seed, "start": "static-pose knots"},
         "cache": None if settings.cache_dir is None else str(settings.cache_dir),
         "loads": {c.name: asdict(c.load) for c in condition_list}, "conditions": rows,
+        "executor": executor.name, "units": units_record,
         "tables": ["table.md", "table.csv"], "plots": plots, "wall_s": time.perf_counter() - start,
         "machine": machine_info()})
     log(f"wrote {out}/table.md, table.csv, summary.json, {', '.join(plots)}", flush=True)

@@ -1,5 +1,6 @@
 """``predkin sweep`` (``optim.sweep``): conditions from the options, a short two-gravity sweep end to end,
-failed conditions reported as rows, and bad input.
+failed conditions reported as rows, the same table.csv on a local Ray instance, a resumed sweep solving
+only what failed or was killed, and bad input.
 
 The sweep runs on a 0.2-s toss (reference (b) from two guesses of 100 iterations, one worker; CMA-ES
 a few hundred rollouts), the structure of the full sweep at a small fraction of its cost.
@@ -8,6 +9,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 
@@ -35,6 +41,36 @@ def _short_settings(cache, **changes) -> SweepSettings:
 @pytest.fixture
 def predkin():
     return cli.main
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """An executor on a local Ray instance of two CPUs, stopped after the module's tests."""
+    pytest.importorskip("ray")
+    from envs.fanout import RayExecutor
+
+    with RayExecutor(num_cpus=2) as executor:
+        yield executor
+
+
+def _table(out) -> bytes:
+    return (out / "table.csv").read_bytes()
+
+
+def _kill_task(name: str, timeout: float = 120.0) -> bool:
+    """SIGKILL the Ray worker running the task ``name`` (process title 'ray::<name>') once it starts."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for pid in filter(str.isdigit, os.listdir("/proc")):
+            try:
+                title = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].strip()
+            except OSError:
+                continue
+            if title == f"ray::{name}".encode():
+                os.kill(int(pid), signal.SIGKILL)
+                return True
+        time.sleep(0.05)
+    return False
 
 
 @pytest.fixture(scope="module")
@@ -213,3 +249,67 @@ def test_a_sweep_folder_holds_one_sweep(earth_and_weightless, tmp_path):
     sweep([earth], out, _short_settings(cache), log=quiet, overwrite=True)
     assert not (out / weightless.name).exists() and (out / earth.name / "reference" / "result.json").exists()
     assert run_status(out)["status"] == "complete"
+
+
+def test_on_ray_the_sweep_writes_the_same_table(earth_and_weightless, local_ray, tmp_path):
+    """Each condition a Ray task, with a cache of its own, so that the references are solved there too."""
+    out, _, _ = earth_and_weightless
+    sweep([Condition(EARTH), Condition(0.0)], tmp_path, _short_settings(tmp_path / "cache"), executor=local_ray)
+    assert _table(tmp_path) == _table(out)
+    record = json.loads((tmp_path / "summary.json").read_text())
+    assert [row["reference_from_cache"] for row in record["conditions"]] == [False, False]
+    assert record["executor"] == "ray" and json.loads((out / "summary.json").read_text())["executor"] == "serial"
+    assert all(not unit["reused"] and unit["node"] and unit["error"] is None for unit in record["units"].values())
+    for name in PLOTS:
+        assert (tmp_path / name).stat().st_size > 10_000, name
+
+
+def test_a_killed_condition_is_solved_again_on_resume(earth_and_weightless, local_ray, tmp_path):
+    """The worker of one condition is killed: that condition is a row with the error, the other is
+    solved; the resumed sweep solves the killed one and keeps the other, to the same table."""
+    out, cache, _ = earth_and_weightless
+    earth, weightless = Condition(EARTH), Condition(0.0)
+    lines = []
+    with ThreadPoolExecutor(1) as pool:
+        killed = pool.submit(_kill_task, earth.name)
+        rows = sweep([earth, weightless], tmp_path, _short_settings(cache), executor=local_ray,
+                     log=lambda *a, **k: lines.extend(a))
+    assert killed.result()
+    assert rows[0]["error"].startswith("unit failed: ") and not rows[0]["feasible"]
+    assert any(line.startswith("[") and "Earth" in line and "unit failed: " in line for line in lines)
+    assert not (tmp_path / earth.name / "condition.json").exists()
+    assert rows[1]["feasible"] and not rows[1].get("error")
+    assert run_status(tmp_path)["status"] == "complete" and _table(tmp_path) != _table(out)
+    kept = (tmp_path / weightless.name / "condition.json").stat().st_mtime_ns
+    sweep([earth, weightless], tmp_path, _short_settings(cache), executor=local_ray, resume=True)
+    assert _table(tmp_path) == _table(out)
+    units = json.loads((tmp_path / "summary.json").read_text())["units"]
+    assert not units[earth.name]["reused"] and units[earth.name]["error"] is None
+    assert units[weightless.name] == {"reused": True}
+    assert (tmp_path / weightless.name / "condition.json").stat().st_mtime_ns == kept
+    assert run_status(tmp_path)["status"] == "complete"
+
+
+def test_a_resumed_sweep_solves_only_the_conditions_that_failed(earth_and_weightless, tmp_path, monkeypatch):
+    import optim.methods
+
+    out, cache, _ = earth_and_weightless
+    earth, weightless, solve = Condition(EARTH), Condition(0.0), optim.methods.run_method
+
+    def crash_under_gravity(method, compiled, *args, **kwargs):
+        if compiled.task.gravity[1]:
+            raise RuntimeError("simulated optimizer crash")
+        return solve(method, compiled, *args, **kwargs)
+
+    monkeypatch.setattr("optim.methods.run_method", crash_under_gravity)
+    rows = sweep([earth, weightless], tmp_path, _short_settings(cache))
+    assert "cmaes: RuntimeError: simulated optimizer crash" in rows[0]["error"] and not rows[1].get("error")
+    kept = (tmp_path / weightless.name / "condition.json").stat().st_mtime_ns
+    monkeypatch.undo()
+    lines = []
+    sweep([earth, weightless], tmp_path, _short_settings(cache), resume=True, log=lambda *a, **k: lines.extend(a))
+    assert lines[0] == "[1/2] weightless (0): kept from the earlier run" and lines[1].startswith("[2/2] Earth")
+    assert (tmp_path / weightless.name / "condition.json").stat().st_mtime_ns == kept
+    assert _table(tmp_path) == _table(out)
+    with pytest.raises(ValueError, match="holds a run of other options"):  # another list of conditions
+        sweep([earth], tmp_path, _short_settings(cache), resume=True)
