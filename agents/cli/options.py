@@ -6,6 +6,8 @@
 - ``--out``: the output folder; where a command used to require it, it defaults to
   ``runs/<command>/<name>`` under the working directory (:func:`default_out`).
 - ``--no-progress``: no progress bar on commands that run longer than a few seconds.
+- ``--ray``, ``--ray-address ADDRESS``, ``--unit-cpus N``: a study's independent units as Ray
+  tasks (:func:`add_fanout_arguments`, ``envs.fanout``).
 - The task options (:func:`add_task_arguments`; gravity and the hand's load alone:
   :func:`add_gravity_load_arguments`) and their :class:`envs.task.TossTask`.
 """
@@ -104,10 +106,32 @@ def progress_bar(enabled: bool, description: str, total: int | None = None, unit
     return tqdm(total=total, desc=description, unit=unit, disable=not enabled, leave=False)
 
 
+def add_fanout_arguments(parser, units: str) -> None:
+    """``--ray``, ``--ray-address`` and ``--unit-cpus``: run the study's ``units`` (e.g. 'conditions')
+    as Ray tasks; without them, one after another in this process (:func:`fanout_executor`)."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--ray", action="store_true",
+                       help=f"run the {units} as tasks on a local Ray instance over this machine's cores "
+                            "(needs predkin[ray])")
+    group.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                       help=f"run the {units} on the Ray cluster at ADDRESS (auto, HOST:PORT or ray://HOST:PORT); "
+                            "--out and the cache must be on a file system every node reaches")
+    parser.add_argument("--unit-cpus", type=int, default=None, metavar="N",
+                        help="CPUs of each Ray task, its MuJoCo threads and parallel reference guesses (default 1)")
+
+
+def fanout_executor(args):
+    """The ``envs.fanout`` executor of :func:`add_fanout_arguments`'s options (a context manager)."""
+    from envs.fanout import executor
+
+    return executor(ray=args.ray, address=args.ray_address, cpus=args.unit_cpus)
+
+
 def study_options(args: argparse.Namespace) -> dict:
     """What of a study command's parsed options is its identity (its run folder's config):
     every option but where it is written and how the command is dispatched."""
-    left_out = ("func", "out", "overwrite", "command", "command_name", "study", "no_progress")
+    left_out = ("func", "out", "overwrite", "command", "command_name", "study", "no_progress", "ray", "ray_address",
+                "unit_cpus")
     return {k: str(v) if isinstance(v, Path) else v for k, v in sorted(vars(args).items()) if k not in left_out}
 
 

@@ -9,13 +9,23 @@ Per condition, in <out>/<condition>/: reference/, the spline-constrained toss re
 (multiple shooting, cached under --cache), and cmaes/, CMA-ES from the static pose over the same
 spline knots. Every condition is solved on its model-error set by default (--model-error), so
 each predicted toss holds in OpenSim too. --out gets table.md, table.csv, summary.json and plots
-with one line per condition. One progress line per condition as it is solved.
+with one line per condition. A line per condition as it ends, and one progress line.
+
+Each condition is an independent unit: one after another here by default, or as Ray tasks with
+--ray (a local Ray instance) or --ray-address (a cluster; --out and --cache on a shared file
+system), --unit-cpus each. table.csv is the same either way (the wall times are in table.md and
+summary.json), but for one thing: a reference solved with the full budget polishes and adds guesses
+in batches of one per core of a serial run, or per CPU of a Ray task, so it is the same when
+--unit-cpus matches the serial run's cores (or the reference comes from the cache); the quick
+budget's references do not depend on it. --resume keeps the finished conditions in --out and
+solves the others (those that failed or were interrupted).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from agents.cli.options import RawDescriptionHelpFormatter, add_out_argument, default_out
+from agents.cli.options import (RawDescriptionHelpFormatter, add_fanout_arguments, add_out_argument,
+                                add_progress_argument, default_out, fanout_executor)
 
 
 def register(subparsers) -> None:
@@ -48,6 +58,10 @@ def register(subparsers) -> None:
     p.add_argument("--cache", type=Path, default=None,
                    help="reference cache folder (default: $PREDKIN_CACHE/reference, else the user cache, "
                         "~/.cache/predkin/reference)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the finished conditions in --out and solve the others")
+    add_fanout_arguments(p, "conditions")
+    add_progress_argument(p)
     add_out_argument(p, None, "runs/sweep/<model>")
     p.set_defaults(func=run)
 
@@ -69,5 +83,7 @@ def run(args) -> int:
     settings = SweepSettings(model=args.model, duration=args.duration, muscle=args.muscle,
                              model_error=args.model_error, reference=replace(reference, seed=args.seed),
                              cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache or user_cache("reference"))
-    rows = sweep(condition_list, out, settings, log=print, overwrite=args.overwrite)
+    with fanout_executor(args) as executor:
+        rows = sweep(condition_list, out, settings, log=print, overwrite=args.overwrite, resume=args.resume,
+                     executor=executor, progress=not args.no_progress)
     return 0 if all(row["feasible"] for row in rows) else 1

@@ -1,6 +1,6 @@
 """``predkin sweep`` (``optim.sweep``): conditions from the options, a short two-gravity sweep end to end,
 failed conditions reported as rows, the same table.csv on a local Ray instance, a resumed sweep solving
-only what failed or was killed, and bad input.
+only what failed or was killed, no Ray imported by a serial sweep, and bad input.
 
 The sweep runs on a 0.2-s toss (reference (b) from two guesses of 100 iterations, one worker; CMA-ES
 a few hundred rollouts), the structure of the full sweep at a small fraction of its cost.
@@ -11,8 +11,11 @@ import csv
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -208,7 +211,8 @@ def test_command_runs_quick_from_the_cache(earth_and_weightless, tmp_path, predk
 @pytest.mark.parametrize("argv, message", [
     (["--gravity", "9.81,-3"], "gravity"), (["--gravity", "moon"], "not a number"), (["--gravity", ""], "gravity"),
     (["--load", "rocket"], "rocket"), (["--cmaes-rollouts", "0"], "cmaes_rollouts"),
-    (["--duration", "0.123"], "duration"),
+    (["--duration", "0.123"], "duration"), (["--ray-address", "nowhere"], "not a Ray address"),
+    (["--unit-cpus", "2"], "--unit-cpus needs --ray or --ray-address"),
 ])
 def test_command_rejects_bad_input(argv, message, tmp_path, predkin, capsys):
     assert predkin(["sweep", *argv, "--out", str(tmp_path)]) == 2
@@ -313,3 +317,41 @@ def test_a_resumed_sweep_solves_only_the_conditions_that_failed(earth_and_weight
     assert _table(tmp_path) == _table(out)
     with pytest.raises(ValueError, match="holds a run of other options"):  # another list of conditions
         sweep([earth], tmp_path, _short_settings(cache), resume=True)
+
+
+def _command(cache, out) -> list[str]:
+    """The short sweep of weightlessness, its reference from ``cache``, as predkin's arguments."""
+    return ["sweep", "--gravity", "0", "--quick", "--cmaes-rollouts", "100", "--duration", str(SHORT_DURATION),
+            "--cache", str(cache), "--muscle", "rigid", "--model-error", "0", "--no-progress", "--out", str(out)]
+
+
+def test_command_on_ray_and_resumed(earth_and_weightless, local_ray, tmp_path, predkin, monkeypatch, capsys):
+    """--ray runs on the Ray instance already connected (the fixture's); --resume keeps its one condition."""
+    _, cache, _ = earth_and_weightless
+    monkeypatch.setattr(sweep_module, "quick_reference_settings", lambda: SHORT_REFERENCE)  # the fixture's cache
+    assert predkin([*_command(cache, tmp_path), "--ray", "--unit-cpus", "2"]) == 0
+    record = json.loads((tmp_path / "summary.json").read_text())
+    assert record["executor"] == "ray" and not record["units"]["g0_none"]["reused"]
+    assert predkin([*_command(cache, tmp_path), "--resume"]) == 0
+    assert "[1/1] weightless (0): kept from the earlier run" in capsys.readouterr().out
+    assert json.loads((tmp_path / "summary.json").read_text())["units"] == {"g0_none": {"reused": True}}
+    assert predkin([*_command(cache, tmp_path), "--ray", "--unit-cpus", "3"]) == 2  # more than a node has
+    assert "--unit-cpus 3: no node of the Ray cluster has that many CPUs" in capsys.readouterr().err
+    assert (tmp_path / "g0_none" / "condition.json").exists()  # refused before the folder was opened
+
+
+def test_a_serial_sweep_imports_no_ray(earth_and_weightless, tmp_path):
+    _, cache, _ = earth_and_weightless
+    script = ("import sys; import agents.cli as cli; import optim.sweep as s; "
+              "from optim.reference.settings import ReferenceSettings; "
+              f"s.quick_reference_settings = lambda: ReferenceSettings(**{asdict(SHORT_REFERENCE)!r}); "
+              "code = cli.main(sys.argv[1:]); assert 'ray' not in sys.modules, 'ray imported'; sys.exit(code)")
+    done = subprocess.run([sys.executable, "-c", script, *_command(cache, tmp_path)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["executor"] == "serial"
+
+
+def test_ray_options_without_ray_say_how_to_install_it(tmp_path, predkin, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
+    assert predkin(["sweep", "--ray", "--out", str(tmp_path)]) == 2
+    assert "Ray is not installed: pip install 'predkin[ray]'" in capsys.readouterr().err
