@@ -1,10 +1,16 @@
 import atexit
 import os
 import shutil
+import sys
 import tempfile
 
 # Headless rendering; must be set before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One SIMD path of NumPy on every machine: with its AVX-512 kernels (X86_V4) the last bits of some
+# functions differ, and a nonconvex solve (the references' frozen objectives) may end in another
+# local optimum. Set before NumPy is first imported; reference workers inherit it.
+assert "numpy" not in sys.modules, "tests/conftest.py must run before NumPy is imported"
+os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
 # The tests' caches are their own, never the user's (envs.records.user_cache), and go with the run.
 os.environ["PREDKIN_CACHE"] = tempfile.mkdtemp(prefix="predkin-test-cache-")
 atexit.register(shutil.rmtree, os.environ["PREDKIN_CACHE"], True)

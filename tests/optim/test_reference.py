@@ -46,7 +46,7 @@ minimum replays to 4e-8, and t lies 1.5e-5 below it."""
 FROZEN = {("rigid", "spline"): 7.060395, ("rigid", "free"): 7.293469, ("rigid", "robust spline"): 6.978602,
           ("thelen", "spline"): 9.217024, ("thelen", "free"): 9.263520}
 """Objectives (m/s) of the short references: a frozen copy of this code's output at commit 237ff95 (a
-regression check, not an independent value), to be met to FROZEN_TOL."""
+regression check, not an independent value), to be met to FROZEN_TOL, on NumPy's AVX2 path (tests/conftest.py)."""
 FROZEN_TOL = 1e-3
 """The method's own confirm_tol: solves this close count as one optimum."""
 
