@@ -94,9 +94,9 @@ def _load_trajectory(path: Path) -> Controller:
     require_complete(path)
     task = _task_of(path)
     compiled = task.compile()
-    with open(path / "trajectory.csv") as f:
-        header = f.readline().strip().split(",")
-    table = np.loadtxt(path / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    from envs.trajectory import read_trajectory_table
+
+    header, table = read_trajectory_table(path / "trajectory.csv")
     try:
         columns = [header.index(f"{m}_excitation") for m in compiled.muscles]
     except ValueError:

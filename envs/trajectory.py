@@ -10,6 +10,7 @@ A simulated toss is written as
   ``/forceset/<muscle>/fiber_length``, and coordinate values and speeds in OpenSim 4's state names), so that a biomechanist can replay it in the OpenSim GUI against the report's model;
 - PNG plots: joint angles and velocities, excitations and activations, muscle lengths.
 
+A trajectory CSV is read back as its columns and rows (:func:`read_trajectory_table`).
 Excitations are also read back from CSV (``time`` plus one column per muscle, OpenSim names) or
 from an OpenSim controls ``.sto``, and interpolated linearly onto the control times.
 """
@@ -52,6 +53,14 @@ def trajectory_table(task: CompiledTask, rollouts: Rollouts, i: int = 0) -> tupl
             cols.append(f"{point}_v{axis}")
             data.append(vel[:, a])
     return cols, np.column_stack(data)
+
+
+def read_trajectory_table(path) -> tuple[list[str], np.ndarray]:
+    """(column names, rows) of a trajectory CSV as :func:`write_trajectory` wrote it
+    (:func:`trajectory_table`'s columns), read in one pass."""
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        return header, np.loadtxt(f, delimiter=",", ndmin=2)
 
 
 def _write_opensim_table(path: Path, name: str, cols: list[str], table: np.ndarray, in_degrees: bool):

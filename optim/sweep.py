@@ -364,8 +364,9 @@ def read_curves(folder: Path) -> tuple[Curves, tuple, tuple] | None:
     path = Path(folder) / "trajectory.csv"
     if not path.exists():
         return None
-    header = path.read_text().split("\n", 1)[0].split(",")
-    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    from envs.trajectory import read_trajectory_table
+
+    header, table = read_trajectory_table(path)
     column = {name: k for k, name in enumerate(header)}
     coordinates = tuple(name.removesuffix("_speed") for name in header if name.endswith("_speed"))
     muscles = tuple(name.removesuffix("_excitation") for name in header if name.endswith("_excitation"))
