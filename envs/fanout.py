@@ -5,6 +5,8 @@ and its arguments. An executor runs them and returns one :class:`Outcome` per un
 units' order: the function's value, or the error it raised, while the other units go on.
 
 - :class:`SerialExecutor`, the default: the units in order, in this process; Ray is not imported.
+- :class:`ProcessExecutor`: the units in a pool of processes of this machine, for units that use
+  one core each (an OpenSim replay: OpenSim is single-threaded).
 - :class:`RayExecutor`: each unit a Ray task of ``cpus`` CPUs, on a local Ray instance or on the
   cluster at ``address``. A unit that kills its worker (a crash in native code, the memory
   killer) is reported failed and not retried within the run: rerunning the study retries it,
@@ -127,16 +129,32 @@ def _check_keys(units: list[Unit]) -> None:
         raise ValueError(f"unit keys repeat: {sorted({k for k in keys if keys.count(k) > 1})}")
 
 
-class SerialExecutor:
-    """The units one after another in this process, in order (every core for each)."""
+def logger(log: Callable[[str], None], headline: Callable[[object], str]) -> Callable[[Outcome, int], None]:
+    """An ``on_done`` that logs 'KEY: headline(value) (N s)' for a unit that ended, 'KEY: unit
+    failed: ERROR' for one that did not."""
+    def on_done(outcome: Outcome, finished: int) -> None:
+        if outcome.ok:
+            log(f"{outcome.key}: {headline(outcome.value)} ({outcome.wall_s:.0f} s)")
+        else:
+            log(f"{outcome.key}: unit failed: {outcome.error}")
 
-    name = "serial"
+    return on_done
+
+
+class _LocalExecutor:
+    """An executor of this machine: nothing to start or stop."""
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         pass
+
+
+class SerialExecutor(_LocalExecutor):
+    """The units one after another in this process, in order (every core for each)."""
+
+    name = "serial"
 
     def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
             progress: bool = False) -> list[Outcome]:
@@ -150,6 +168,54 @@ class SerialExecutor:
                 bar.done(outcomes[-1], len(outcomes), on_done)
         finally:
             bar.close()
+        return outcomes
+
+
+def _set_threads(threads: int) -> None:
+    os.environ[THREADS_VARIABLE] = str(threads)
+
+
+class ProcessExecutor(_LocalExecutor):
+    """The units in a pool of ``workers`` fresh processes of this machine (None: one per core of
+    :func:`cores`), each with that many cores' share of threads; ``on_done`` hears the units in the
+    order they end. A unit that kills its process is reported failed, as are the units that were
+    still to run in the broken pool."""
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None):
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+            raise ValueError(f"workers must be a positive integer, got {workers!r}")
+        self.workers = workers
+
+    def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
+            progress: bool = False) -> list[Outcome]:
+        """Every unit's outcome, in the units' order."""
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        _check_keys(units)
+        if not units:
+            return []
+        workers = min(len(units), self.workers or cores())
+        outcomes: list[Outcome | None] = [None] * len(units)
+        bar, node = _Progress(len(units), progress, workers), platform.node()
+        # Fresh interpreters (spawn): no copy of the driver's MuJoCo thread pools.
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_set_threads,
+                                 initargs=(max(1, cores() // workers),)) as pool:
+            futures = {pool.submit(_call, unit, None if shared is None else str(shared), node): k
+                       for k, unit in enumerate(units)}
+            try:
+                bar.show(0)
+                for finished, future in enumerate(as_completed(futures), 1):
+                    k = futures[future]
+                    try:
+                        outcomes[k] = future.result()
+                    except Exception as err:  # noqa: BLE001 - the process died (BrokenProcessPool)
+                        outcomes[k] = Outcome(units[k].key, error=_message(err), node=node)
+                    bar.done(outcomes[k], finished, on_done)
+            finally:
+                bar.close()
         return outcomes
 
 
@@ -229,17 +295,17 @@ class RayExecutor:
         return [int(node["Resources"].get("CPU", 0)) for node in self.ray.nodes() if node.get("Alive")]
 
     def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
-            progress: bool = False) -> list[Outcome]:
+            progress: bool = False, cpus: int | None = None) -> list[Outcome]:
         """Every unit's outcome, in the units' order; ``on_done(outcome, finished)`` hears each as it
-        ends, in the order they end."""
+        ends, in the order they end; ``cpus``: each task's CPUs this time (None: the executor's)."""
         _check_keys(units)
         self.start()
-        ray, nodes = self.ray, self.node_cpus()
+        ray, nodes, cpus = self.ray, self.node_cpus(), cpus or self.cpus
         task = ray.remote(_ray_call)
-        refs = {task.options(num_cpus=self.cpus, max_retries=0, name=unit.key).remote(
+        refs = {task.options(num_cpus=cpus, max_retries=0, name=unit.key).remote(
             unit, None if shared is None else str(shared)): k for k, unit in enumerate(units)}
         outcomes: list[Outcome | None] = [None] * len(units)
-        bar = _Progress(len(units), progress, sum(n // self.cpus for n in nodes))
+        bar = _Progress(len(units), progress, sum(n // cpus for n in nodes))
         try:
             bar.show(0)
             pending, finished = list(refs), 0

@@ -20,6 +20,16 @@ import pytest  # noqa: E402
 from envs.task import TossTask  # noqa: E402
 
 
+@pytest.fixture(scope="module")
+def local_ray():
+    """An ``envs.fanout`` executor on a local Ray instance of two CPUs, stopped after the module's tests."""
+    pytest.importorskip("ray")
+    from envs.fanout import RayExecutor
+
+    with RayExecutor(num_cpus=2) as executor:
+        yield executor
+
+
 @pytest.fixture(scope="session")
 def arm28():
     return TossTask().compile()

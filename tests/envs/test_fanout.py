@@ -1,5 +1,5 @@
-"""``envs.fanout``: the cores a process uses, the serial and Ray executors' outcomes (values,
-errors, a killed worker, the CPUs a task is given), units landing on both nodes of a two-node
+"""``envs.fanout``: the cores a process uses, the serial, process-pool and Ray executors' outcomes
+(values, errors, a killed worker, the CPUs a task is given), units landing on both nodes of a two-node
 local cluster, and bad options.
 
 The units are builtins and the module's own ``cores``, which Ray's workers import by name."""
@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from envs.fanout import (THREADS_VARIABLE, Outcome, RayExecutor, SerialExecutor, Unit, check_address, cores,
-                         executor)
+from envs.fanout import (THREADS_VARIABLE, Outcome, ProcessExecutor, RayExecutor, SerialExecutor, Unit,
+                         check_address, cores, executor)
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,23 @@ def test_the_serial_executor_reports_a_failed_unit_and_goes_on(tmp_path):
     assert "absent.json is not visible on node" in missing.error and "every node reaches" in missing.error
     with pytest.raises(ValueError, match="unit keys repeat: \\['a'\\]"):
         SerialExecutor().run([Unit("a", int), Unit("a", int)])
+
+
+def test_the_process_pool_shares_the_cores_and_reports_failures_and_a_dead_process(monkeypatch):
+    """Units in two processes of one thread each; an error is its unit's outcome; a unit that ends
+    its process breaks the pool, and it and the units still waiting are reported failed."""
+    monkeypatch.setenv(THREADS_VARIABLE, "2")
+    heard = []
+    units = [Unit("threads", cores), Unit("bad", int, ("x",)), Unit("good", int, ("7",))]
+    outcomes = ProcessExecutor().run(units, on_done=lambda outcome, finished: heard.append(finished))
+    assert [o.key for o in outcomes] == ["threads", "bad", "good"] and sorted(heard) == [1, 2, 3]
+    assert outcomes[0].value == 1 and outcomes[2].value == 7
+    assert outcomes[1].error == "ValueError: invalid literal for int() with base 10: 'x'"
+    dead = ProcessExecutor(workers=1).run([Unit("exit", os._exit, (1,)), Unit("after", int, ("7",))])
+    assert not dead[0].ok and "BrokenProcessPool" in dead[0].error and not dead[1].ok
+    assert ProcessExecutor().run([]) == []
+    with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
+        ProcessExecutor(workers=0)
 
 
 def test_ray_tasks_get_their_cpus_and_report_failures_and_killed_workers(two_nodes):

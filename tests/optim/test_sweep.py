@@ -46,16 +46,6 @@ def predkin():
     return cli.main
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    """An executor on a local Ray instance of two CPUs, stopped after the module's tests."""
-    pytest.importorskip("ray")
-    from envs.fanout import RayExecutor
-
-    with RayExecutor(num_cpus=2) as executor:
-        yield executor
-
-
 def _table(out) -> bytes:
     return (out / "table.csv").read_bytes()
 
