@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -48,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 from agents.anytime import TARGETS, write_anytime
-from agents.policies import missing_rl_packages, require_rl  # noqa: F401 - the command asks compare
+from agents.policies import require_rl
 from agents.shipped import is_shipped, shipped_policy
 from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
@@ -119,7 +118,8 @@ def reference_settings(budget: Budget, spline: bool):
 
 
 # ---- running the methods ---------------------------------------------------------------------
-def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, out: Path) -> MethodRun:
+def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, folder: Path) -> None:
+    """Reference (b) (``spline``) or (a) from ``cache`` (computed there if missing) into the run folder ``folder``."""
     from optim.reference.cache import write_reference_run
     from optim.reference.multistart import reference
 
@@ -129,12 +129,11 @@ def run_reference(compiled, budget: Budget, spline: bool, cache: Path | None, ou
     with tqdm(desc=method, unit="stage", leave=False) as bar:  # the bar the shooting runs show too
         ref = reference(compiled.task, reference_settings(budget, spline), cache, compiled=compiled,
                         progress=lambda stage: bar.update(1))
-    write_reference_run(out / method, ref)
-    return MethodRun(method, None, ref.result, ref.rollouts, None, ref.path, reused=ref.from_cache)
+    write_reference_run(folder, ref)
 
 
 def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path, resume: bool,
-                 overwrite: bool = False) -> MethodRun:
+                 overwrite: bool = False) -> None:
     from optim.methods import CHECKPOINT, run_method
 
     name, _, popsize = method.partition("-") if method.startswith("pso-") else (method, "", "")
@@ -142,11 +141,10 @@ def run_shooting(method: str, compiled, budget: Budget, seed: int, folder: Path,
     if popsize:
         options["popsize"] = int(popsize)
     continuing = resume and (folder / CHECKPOINT).exists()
-    result, rollouts, history = run_method(name, compiled, options, folder, resume=continuing, overwrite=overwrite)
-    return MethodRun(method, seed if method in STOCHASTIC else None, result, rollouts, history, folder)
+    run_method(name, compiled, options, folder, resume=continuing, overwrite=overwrite)
 
 
-def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resume: bool) -> MethodRun:
+def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resume: bool) -> None:
     from agents.train import TrainOptions, load_config, train
 
     env_id = ENV_IDS[task.model]
@@ -156,7 +154,44 @@ def run_learned(method: str, task, budget: Budget, seed: int, folder: Path, resu
     continuing = resume and any((folder / "checkpoints").glob("*.zip"))
     train(TrainOptions(algo=method, env=env_id, timesteps=timesteps, seed=seed, out=str(folder), resume=continuing,
                        eval_freq=eval_freq, progress_bar=True, model_error=task.model_error))
-    return load_run(method, folder, task=task)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a comparison, a unit of ``envs.fanout`` (:func:`run_unit`): the method and seed,
+    its run folder, and what it runs with."""
+
+    method: str
+    seed: int
+    folder: Path
+    task: "TossTask"
+    budget: Budget
+    cache: Path | None
+    resume: bool = False
+    """Continue a population method from its checkpoint, training from its last one."""
+    overwrite: bool = False
+
+    @property
+    def label(self) -> str:
+        return run_label(self.method, self.seed)
+
+
+def run_label(method: str, seed: int) -> str:
+    """A run's name in logs, the progress line and summary.json: the method, and its seed if it has seeds."""
+    return method + (f" seed {seed}" if method in STOCHASTIC else "")
+
+
+def run_unit(spec: RunSpec) -> dict:
+    """Run ``spec`` into its folder -> its record's headline (objective, feasible, rollouts, wall time)."""
+    compiled = spec.task.compile()
+    if spec.method in REFERENCES:
+        run_reference(compiled, spec.budget, spec.method == "reference-spline", spec.cache, spec.folder)
+    elif spec.method in SHOOTING:
+        run_shooting(spec.method, compiled, spec.budget, spec.seed, spec.folder, spec.resume, spec.overwrite)
+    else:
+        run_learned(spec.method, spec.task, spec.budget, spec.seed, spec.folder, spec.resume)
+    record = json.loads((spec.folder / "result.json").read_text())
+    return {k: record.get(k) for k in ("objective_mps", "feasible", "n_rollouts", "wall_s")}
 
 
 def load_run(method: str, folder: Path, reused: bool = False, task=None) -> MethodRun:
@@ -176,6 +211,7 @@ def load_run(method: str, folder: Path, reused: bool = False, task=None) -> Meth
         raise ValueError(f"{folder}: its controller replays to {replayed} m/s, not the recorded "
                          f"{result.objective_mps} m/s (another model or task?)")
     history = read_history(folder / "history.csv")
+    reused = reused or (method in REFERENCES and bool(result.extra.get("from_cache")))
     return MethodRun(method, result.seed if method in STOCHASTIC else None, result, evaluation.rollouts, history,
                      folder, reused)
 
@@ -234,8 +270,14 @@ class CompareOptions:
     log: Callable[[str], None] | None = None
     """Hears a line as each method and seed starts and ends, and the comparison's warnings and notes."""
     opensim: bool = False
-    """Replay each method's best toss open loop in OpenSim too (``envs.opensim_model.opensim_rollouts``,
-    one process per core): the table's OpenSim objective and feasibility columns."""
+    """Replay each method's best toss open loop in OpenSim too (``envs.opensim_model.opensim_rollouts``):
+    the table's OpenSim objective and feasibility columns."""
+    executor: object = None
+    """The ``envs.fanout`` executor of the runs, each method and seed a unit, and of the OpenSim
+    replays (None: ``SerialExecutor``, the runs one after another in this process, the replays in a
+    pool of processes, one per core)."""
+    progress: bool = False
+    """Show the executor's one progress line for the runs."""
 
     def __post_init__(self):
         from envs.task import TossTask
@@ -309,34 +351,54 @@ def compare(options: CompareOptions) -> dict:
         return _compare(options, out)
 
 
+def run_folder_of(out: Path, method: str, seed: int) -> Path:
+    """Where a comparison in ``out`` writes ``method``'s run of ``seed``."""
+    return out / method if method in REFERENCES else out / method / f"seed{seed}"
+
+
 def _compare(options: CompareOptions, out: Path) -> dict:
-    from envs.records import machine_info, write_json
+    from envs.fanout import SerialExecutor, Unit, logger
+    from envs.records import CONFIG, machine_info, write_json
 
     budget, task = options.budget, options.task
-    compiled = task.compile()  # once, for every method and plot
+    compiled = task.compile()  # once, for every plot
     cache = None if options.cache is None else Path(options.cache)
+    executor = options.executor or SerialExecutor()
     start = time.perf_counter()
-    runs: list[MethodRun] = []
     log = options.log or (lambda line: None)
-    for method in options.methods:
-        for seed in options.seeds_of(method):
-            folder = out / method / f"seed{seed}"
-            t0 = time.perf_counter()
-            log(f"{method}" + (f" seed {seed}" if method in STOCHASTIC else "") + " ...")
-            if method in REFERENCES:
-                run = run_reference(compiled, budget, method == "reference-spline", cache, out)
-            elif method in options.learned_runs:
-                run = load_run(method, options.learned_runs[method], reused=True, task=task)
-            elif options.resume and (folder / "result.json").exists():
-                run = load_run(method, folder, reused=True, task=task)
-            elif method in SHOOTING:
-                run = run_shooting(method, compiled, budget, seed, folder, options.resume, options.overwrite)
-            else:
-                run = run_learned(method, task, budget, seed, folder, options.resume)
-            runs.append(run)
-            log(f"{method}: {_fmt(run.result.objective_mps)} m/s, feasible {run.result.feasible}, "
-                f"{run.result.n_rollouts} rollouts, {run.result.wall_s:.1f} s"
-                + (" (reused)" if run.reused else f" ({time.perf_counter() - t0:.0f} s now)"))
+    order = [(method, seed) for method in options.methods for seed in options.seeds_of(method)]
+    runs: dict[tuple, MethodRun] = {}
+    specs: dict[tuple, RunSpec] = {}
+    for method, seed in order:
+        folder = run_folder_of(out, method, seed)
+        if method in options.learned_runs:
+            runs[method, seed] = load_run(method, options.learned_runs[method], reused=True, task=task)
+        elif options.resume and (folder / "result.json").exists():
+            runs[method, seed] = load_run(method, folder, reused=True, task=task)
+            log(f"{run_label(method, seed)}: kept from the earlier run")
+        else:
+            specs[method, seed] = RunSpec(method, seed, folder, task, budget, cache, options.resume, options.overwrite)
+
+    done = logger(log, lambda r: f"{_fmt(r['objective_mps'])} m/s, feasible {r['feasible']}, "
+                                 f"{r['n_rollouts']} rollouts, {r['wall_s']:.1f} s of its own")
+
+    # (a) starts from (b) (from the cache): it runs after everything else.
+    waves = [[k for k in specs if k[0] != "reference-free"], [k for k in specs if k[0] == "reference-free"]]
+    outcomes = {}
+    for wave in filter(None, waves):
+        units = [Unit(specs[k].label, run_unit, (specs[k],)) for k in wave]
+        for key, outcome in zip(wave, executor.run(units, shared=out / CONFIG, on_done=done,
+                                                   progress=options.progress)):
+            outcomes[key] = outcome
+    failed = {specs[k].label: o.error for k, o in outcomes.items() if not o.ok}
+    for key, outcome in outcomes.items():
+        if outcome.ok:  # the table is assembled from the run folders
+            runs[key] = load_run(key[0], specs[key].folder, task=task)
+    units_record = {specs[k].label: {"node": o.node, "wall_s": o.wall_s, "error": o.error} for k, o in outcomes.items()}
+    runs = [runs[k] for k in order if k in runs]
+    if not runs:
+        raise RuntimeError("every run of the comparison failed: "
+                           + "; ".join(f"{label}: {error}" for label, error in failed.items()))
     wall = time.perf_counter() - start
 
     reference_mps = next((r.result.objective_mps for r in runs if r.method == "reference-spline"), None)
@@ -349,12 +411,13 @@ def _compare(options: CompareOptions, out: Path) -> dict:
         log(f"note: {note}")
     rows = table_rows(runs, reference_mps)
     if options.opensim:
-        judged = opensim_judgements(best_runs(runs), compiled)
+        judged = opensim_judgements(best_runs(runs), compiled, executor)
         for row in rows:
             row.update(judged.get(row["method"], {}))
         log(f"OpenSim replays of {len(judged)} best tosses: "
-            f"{max((j['opensim_wall_s'] for j in judged.values()), default=0):.0f} s the longest")
-    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning or note),
+            f"{max((j.get('opensim_wall_s', 0) for j in judged.values()), default=0):.0f} s the longest")
+    paths = {"table_md": write_table_md(out / "table.md", rows, options, reference_mps, wall, warning or note,
+                                             failed),
              "table_csv": write_table_csv(out / "table.csv", rows),
              "convergence": plot_convergence_all(out / "convergence.png", runs, task.model),
              "joints": plot_joints(out / "joints.png", best_runs(runs), compiled),
@@ -365,7 +428,7 @@ def _compare(options: CompareOptions, out: Path) -> dict:
     if options.render:
         paths["video"] = render_comparison(out / "toss.gif", best_runs(runs), compiled)
     summary = {"model": options.model, "task": task.to_dict(), "budget": budget_name(options),
-               "budgets": asdict(budget),
+               "budgets": asdict(budget), "failed": failed, "executor": executor.name, "units": units_record,
                "wall_s": wall, "reference_spline_mps": reference_mps, "warning": warning, "table": rows,
                "runs": [{**r.result.to_dict(), "label": r.result.method, "method": r.method, "seed": r.seed,
                          "path": str(r.path), "reused": r.reused} for r in runs],
@@ -405,8 +468,8 @@ def budget_name(options: CompareOptions) -> str:
     return "custom" if options.budget_override else "quick" if options.quick else "full"
 
 
-def _judge_in_opensim(args) -> dict:
-    task, excitation = args
+def judge_in_opensim(task, excitation: np.ndarray) -> dict:
+    """OpenSim's objective and feasibility of ``excitation`` (steps x muscles) on ``task``, replayed open loop."""
     from envs.opensim_model import opensim_rollouts
 
     replay, wall = opensim_rollouts(task.compile(), excitation)
@@ -415,14 +478,19 @@ def _judge_in_opensim(args) -> dict:
             "opensim_wall_s": wall}
 
 
-def opensim_judgements(runs: list[MethodRun], compiled) -> dict:
-    """method -> OpenSim's objective and feasibility of its best toss, replayed open loop; the
-    replays run in a process pool over the cores (OpenSim itself is single-threaded)."""
-    from concurrent.futures import ProcessPoolExecutor
+def opensim_judgements(runs: list[MethodRun], compiled, executor=None) -> dict:
+    """method -> OpenSim's objective and feasibility of its best toss, each replay a unit of
+    ``executor`` if it runs on Ray (one CPU each: OpenSim is single-threaded), else of a pool of
+    processes over this machine's cores (``envs.fanout.ProcessExecutor``); a failed replay gives its
+    ``opensim_error``."""
+    from envs.fanout import ProcessExecutor, Unit
 
-    jobs = [(compiled.task, r.rollouts.excitation[0]) for r in runs]
-    with ProcessPoolExecutor(max_workers=min(len(jobs), os.cpu_count() or 1)) as pool:
-        return dict(zip((r.method for r in runs), pool.map(_judge_in_opensim, jobs)))
+    units = [Unit(r.method, judge_in_opensim, (compiled.task, r.rollouts.excitation[0])) for r in runs]
+    if getattr(executor, "name", None) == "ray":
+        outcomes = executor.run(units, cpus=1)
+    else:
+        outcomes = ProcessExecutor().run(units)
+    return {o.key: o.value if o.ok else {"opensim_error": o.error} for o in outcomes}
 
 
 def best_runs(runs: list[MethodRun]) -> list[MethodRun]:
@@ -461,10 +529,15 @@ def _fmt(value, digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+CSV_LEFT_OUT = ("wall_s_median", "reused", "opensim_wall_s")
+"""Row keys table.csv leaves to table.md and summary.json: they depend on where and when the runs
+ran, and the same comparison gives the same table.csv serially and on Ray."""
+
+
 def write_table_csv(path: Path, rows: list[dict]) -> Path:
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in CSV_LEFT_OUT], extrasaction="ignore")
             writer.writeheader()
             writer.writerows(rows)
 
@@ -503,8 +576,9 @@ def seeds_clause(options: CompareOptions) -> str:
 
 
 def write_table_md(path: Path, rows: list[dict], options: CompareOptions, reference_mps, wall_s: float,
-                   warning: str | None = None) -> Path:
-    """table.md; ``warning``: a caveat about reference (b) printed above the table."""
+                   warning: str | None = None, failed: dict | None = None) -> Path:
+    """table.md; ``warning``: a caveat about reference (b) printed above the table; ``failed``: run
+    label -> the error of each run that failed (listed below the table)."""
     budget, learned = options.budget, learned_budgets(options)
     lines = [f"# predkin compare: {options.model}, {budget_name(options)} budget", "",
              *([f"**Warning: {warning}.**", ""] if warning else []),
@@ -534,6 +608,9 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
                   if options.opensim else "")
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |" + judged)
+    if failed:
+        lines += ["", "Failed, not in the table (rerun with --resume to retry them):", "",
+                  *(f"- {label}: {error}" for label, error in failed.items())]
     text = "\n".join(lines) + "\n"
     atomic_write(path, lambda tmp: tmp.write_text(text))
     return path

@@ -113,12 +113,12 @@ def test_compare_leaves_out_the_learned_methods_only_when_the_rl_extra_is_missin
     table.write_text("| method |\n")
     seen = []
     monkeypatch.setattr(compare, "compare", lambda options: seen.append(options.methods)
-                        or {"files": {"table_md": str(table)}})
+                        or {"files": {"table_md": str(table)}, "failed": {}})
     parser = argparse.ArgumentParser()
     command.register(parser.add_subparsers())
     args = parser.parse_args(["compare", "--quick", "--out", str(tmp_path / "run")])
     for missing, methods in (([], compare.METHODS), (["torch"], compare.REFERENCES + compare.SHOOTING)):
-        monkeypatch.setattr(compare, "missing_rl_packages", lambda missing=missing: missing)
+        monkeypatch.setattr("agents.policies.missing_rl_packages", lambda missing=missing: missing)
         assert command.run(args) == 0
         assert seen[-1] == methods
         assert ("ppo, sac left out: the rl extra is not installed" in capsys.readouterr().out) == bool(missing)

@@ -20,12 +20,19 @@ are computed there if missing.
 summary.json, convergence.png, anytime.png and anytime.csv (when each run first reached 50 to 99 %
 of reference (b)), joints.png, excitations.png and toss.gif (--no-render skips it).
 --resume keeps the finished runs in --out and continues the others.
+
+Each method and seed is one unit: one after another in this process, or as Ray tasks with --ray
+(this machine's cores) or --ray-address (a cluster); the OpenSim replays then run as Ray tasks
+too. Every run writes its own folder and the table is assembled from the folders, so table.csv is
+the same either way. A run that fails is listed in table.md and summary.json, the others go on,
+the command exits with 1, and --resume retries the failed ones.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from agents.cli.options import RawDescriptionHelpFormatter, add_list_argument, add_out_argument
+from agents.cli.options import (RawDescriptionHelpFormatter, add_fanout_arguments, add_list_argument,
+                                add_out_argument, add_progress_argument, fanout_executor)
 
 
 def register(subparsers) -> None:
@@ -59,6 +66,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-render", action="store_true", help="skip the video")
     p.add_argument("--no-opensim", action="store_true",
                    help="skip the OpenSim replays of the best tosses (done by default where opensim is installed)")
+    add_fanout_arguments(p, "runs (each method and seed)")
+    add_progress_argument(p)
     add_out_argument(p, "runs/compare")
     p.set_defaults(func=run)
 
@@ -70,13 +79,13 @@ def _opensim_installed() -> bool:
 
 
 def run(args) -> int:
-    from agents import compare
+    from agents import compare, policies
     from envs.records import check_output_folder, user_cache
     from envs.task import TossTask
 
     check_output_folder(args.out)
     if args.methods is None:
-        methods = compare.METHODS if not compare.missing_rl_packages() else compare.REFERENCES + compare.SHOOTING
+        methods = compare.METHODS if not policies.missing_rl_packages() else compare.REFERENCES + compare.SHOOTING
         if methods != compare.METHODS:
             print(f"[compare] {', '.join(compare.LEARNED)} left out: the rl extra is not installed", flush=True)
     else:
@@ -87,9 +96,11 @@ def run(args) -> int:
         task=TossTask(model=args.model, model_error=args.model_error), learned_runs=learned, retrain=args.retrain,
         cache=args.cache or str(user_cache("reference")), resume=args.resume, overwrite=args.overwrite,
         render=not args.no_render, opensim=not args.no_opensim and _opensim_installed(),
-        log=lambda line: print(f"[compare] {line}", flush=True))
-    summary = compare.compare(options)
+        progress=not args.no_progress, log=lambda line: print(f"[compare] {line}", flush=True))
+    with fanout_executor(args) as executor:
+        options.executor = executor
+        summary = compare.compare(options)
     print(Path(summary["files"]["table_md"]).read_text())
     print(f"wrote {args.out}/table.md, table.csv, summary.json, " + ", ".join(
         Path(v).name for k, v in summary["files"].items() if not k.startswith("table")))
-    return 0
+    return 1 if summary["failed"] else 0

@@ -182,7 +182,7 @@ def test_compare_seeds_are_a_list_and_a_lone_number_is_one_seed(tmp_path, monkey
         seen.append(options)
         table = tmp_path / "table.md"
         table.write_text("table\n")
-        return {"files": {"table_md": str(table)}}
+        return {"files": {"table_md": str(table)}, "failed": {}}
 
     monkeypatch.setattr("agents.compare.compare", compare)
     for seeds, expected in (("5", (5,)), ("0,2,5", (0, 2, 5)), ("4,", (4,))):

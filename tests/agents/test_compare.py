@@ -1,5 +1,6 @@
 """``predkin compare`` (``agents.compare``): the table, the plots and the video on a short toss,
-references against shooting methods, resume, and bad input.
+references against shooting methods, the same table on Ray, a failed run retried on resume, and
+bad input.
 
 A 0.2-s toss with 150-rollout budgets and a two-guess reference keeps it to seconds; the
 learned methods are covered by test_rl (they train on the default toss only).
@@ -200,8 +201,67 @@ def test_resume_reuses_finished_runs(compared, capsys):
     assert [r["objective_mps"] for r in again["runs"]] == [r["objective_mps"] for r in summary["runs"]]
 
 
+def test_on_ray_the_comparison_writes_the_same_table(compared, local_ray, tmp_path):
+    """Each method and seed a Ray task (reference (b) from the cache: test_sweep solves one on Ray)."""
+    out, cache, _ = compared
+    summary = compare(CompareOptions(out=str(tmp_path), methods=METHODS, task=SHORT, cache=str(cache),
+                                     budget_override=TINY, render=False, executor=local_ray))
+    assert (tmp_path / "table.csv").read_bytes() == (out / "table.csv").read_bytes()
+    assert summary["executor"] == "ray" and summary["failed"] == {}
+    assert list(summary["units"]) == ["reference-spline", "cmaes seed 0", "cmaes seed 1", "pso-20 seed 0",
+                                      "pso-20 seed 1", "slsqp"]
+    assert all(unit["node"] and unit["error"] is None for unit in summary["units"].values())
+    assert [run["reused"] for run in summary["runs"]] == [True] + [False] * 5  # (b) read from the cache
+
+
+def _crash(monkeypatch, method: str) -> None:
+    """``optim.methods.run_method`` raises for ``method`` (its optimizer's name) until the monkeypatch is undone."""
+    import optim.methods
+
+    solve = optim.methods.run_method
+
+    def crashing(name, *args, **kwargs):
+        if name == method:
+            raise RuntimeError("simulated optimizer crash")
+        return solve(name, *args, **kwargs)
+
+    monkeypatch.setattr("optim.methods.run_method", crashing)
+
+
+def test_a_failed_run_is_listed_and_retried_on_resume(compared, tmp_path, monkeypatch):
+    """A run that raises is left out of the table and listed below it; the others finish, and
+    --resume runs only the failed ones, to the table of the comparison that did not fail."""
+    out, cache, _ = compared
+    _crash(monkeypatch, "pso")
+    options = dict(out=str(tmp_path), methods=METHODS, task=SHORT, cache=str(cache), budget_override=TINY,
+                   render=False)
+    first = compare(CompareOptions(**options))
+    crash = "RuntimeError: simulated optimizer crash"
+    assert first["failed"] == {"pso-20 seed 0": crash, "pso-20 seed 1": crash}
+    assert [row["method"] for row in first["table"]] == ["reference-spline", "cmaes", "slsqp"]
+    assert f"- pso-20 seed 1: {crash}" in (tmp_path / "table.md").read_text()
+    assert run_status(tmp_path)["status"] == "complete"
+    monkeypatch.undo()
+    again = compare(CompareOptions(**options, resume=True))
+    assert again["failed"] == {} and list(again["units"]) == ["pso-20 seed 0", "pso-20 seed 1"]
+    assert (tmp_path / "table.csv").read_bytes() == (out / "table.csv").read_bytes()
+    assert [run["reused"] for run in again["runs"]] == [True, True, True, False, False, True]
+
+
+def test_the_command_exits_with_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
+    _crash(monkeypatch, "slsqp")
+    monkeypatch.setitem(__import__("agents.compare").compare.BUDGETS, "quick", TINY)
+    argv = ["compare", "--quick", "--methods", "cmaes,slsqp", "--model-error", "0", "--no-render", "--no-opensim",
+            "--no-progress", "--out", str(tmp_path)]
+    assert predkin(argv) == 1
+    printed = capsys.readouterr().out
+    assert "[compare] slsqp: unit failed: RuntimeError: simulated optimizer crash" in printed
+    assert "| cmaes | 2 |" in printed and "- slsqp: RuntimeError" in printed
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--methods", "cmaes,gradient-descent"], "unknown or no methods"),
+    (["--methods", "cmaes", "--unit-cpus", "2"], "--unit-cpus needs --ray or --ray-address"),
     (["--seeds", "1,1"], "seeds must be distinct non-negative integers"),
     (["--ppo", "no/such/run"], "not a finished `predkin train` folder"),
 ])
