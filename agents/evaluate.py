@@ -162,6 +162,15 @@ from the same definition (``envs.opensim_model``: compliant Thelen tendons, the 
 ellipsoids, the task's stops as CoordinateLimitForces)."""
 
 
+def require_opensim():
+    """The opensim module, or ValueError saying how to install it."""
+    try:
+        import opensim
+    except ImportError:
+        raise ValueError("--simulator opensim needs the optional opensim package (pip install predkin[opensim])") from None
+    return opensim
+
+
 def evaluate_in_opensim(controller: Controller, seed: int = 0) -> ControllerEvaluation:
     """Replay one excitation series of ``controller`` open loop in OpenSim: the same result record
     (objective, every constraint, feasible), with predkin's own replay and the joint-angle
@@ -170,10 +179,7 @@ def evaluate_in_opensim(controller: Controller, seed: int = 0) -> ControllerEval
     from envs.rollout import RolloutEngine
     from optim.result import RunResult
 
-    try:
-        import opensim
-    except ImportError:
-        raise ValueError("--simulator opensim needs the optional opensim package (pip install predkin[opensim])") from None
+    opensim = require_opensim()
     task = controller.task.compile()
     excitations = controller.excitations(1, seed)
     engine = RolloutEngine(task)
@@ -197,20 +203,19 @@ def evaluate_in_opensim(controller: Controller, seed: int = 0) -> ControllerEval
     return ControllerEvaluation(result, replay, task, 0)
 
 
-def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
-             kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False,
-             model_error: float | None = None) -> "RunResult":
-    """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
-    the run folder ``out`` (``envs.records.start_run``: one holding another evaluation is refused
-    unless ``overwrite``) -> RunResult. ``model_error``: judge the controller's excitations on its
-    task with this ``TossTask.model_error`` instead of its own (None: its own)."""
-    from envs.records import check_output_folder, running, start_run
-    from optim.result import run_config, write_run
-
+def prepare_evaluation(path: str | Path, episodes: int = 1, out: str | Path | None = None, kind: str | None = None,
+                       simulator: str = "mujoco", model_error: float | None = None) -> tuple[Controller, Path, Path]:
+    """What :func:`evaluate` checks before it runs: the options, the output folder and the
+    controller -> (controller, its path, the output folder); bad input raises ValueError (or
+    FileNotFoundError) naming it."""
     if simulator not in SIMULATORS:
         raise ValueError(f"unknown simulator {simulator!r}; choose one of {SIMULATORS}")
     if simulator == "opensim" and episodes != 1:
         raise ValueError("--simulator opensim replays one episode; drop --episodes")
+    if simulator == "opensim":
+        require_opensim()
+    from envs.records import check_output_folder
+
     path = controller_path(path)
     out = check_output_folder(default_out(path, simulator) if out is None else out)
     source = Path(path).resolve()
@@ -220,6 +225,20 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
     if model_error is not None:
         controller = replace(controller, task=replace(controller.task, model_error=model_error))
         controller.task.compile()  # the task's own check of the value, before the run folder starts
+    return controller, path, out
+
+
+def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
+             kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False,
+             model_error: float | None = None) -> "RunResult":
+    """Load, evaluate (in ``simulator``) and write ``result.json``, the trajectory and plots into
+    the run folder ``out`` (``envs.records.start_run``: one holding another evaluation is refused
+    unless ``overwrite``) -> RunResult. ``model_error``: judge the controller's excitations on its
+    task with this ``TossTask.model_error`` instead of its own (None: its own)."""
+    from envs.records import running, start_run
+    from optim.result import run_config, write_run
+
+    controller, path, out = prepare_evaluation(path, episodes, out, kind, simulator, model_error)
     options = {"source": str(path), "kind": controller.kind, "episodes": episodes, "seed": seed, "simulator": simulator}
     digest = start_run(out, run_config("evaluate", controller.task, options), overwrite)
     with running(out, digest):
@@ -227,6 +246,37 @@ def evaluate(path: str | Path, episodes: int = 1, seed: int = 0, out: str | Path
             evaluate_controller(controller, episodes, seed)
         write_run(out, evaluation.result, evaluation.task, evaluation.rollouts, best_index=evaluation.index)
     return evaluation.result
+
+
+def evaluate_all(paths: list, episodes: int = 1, seed: int = 0, out: str | Path | None = None,
+                 kind: str | None = None, simulator: str = "mujoco", overwrite: bool = False,
+                 model_error: float | None = None, executor=None) -> list:
+    """:func:`evaluate` of each controller of ``paths`` (each into its default folder; ``out``
+    only for one), each a unit of ``executor`` -> one ``envs.fanout.Outcome`` per path, in order,
+    whose value is the RunResult. Every controller and folder is checked first (bad input raises
+    before anything runs). ``executor`` None or serial: in the engine one after another in this
+    process, in OpenSim in a pool of processes over the cores (``envs.fanout.ProcessExecutor``);
+    on Ray an OpenSim replay takes one CPU."""
+    from envs.fanout import ProcessExecutor, SerialExecutor, Unit
+
+    paths = [str(p) for p in paths]
+    if not paths:
+        raise ValueError("no controller to evaluate")
+    if len(set(paths)) < len(paths):
+        raise ValueError(f"controllers repeat: {sorted({p for p in paths if paths.count(p) > 1})}")
+    if out is not None and len(paths) > 1:
+        raise ValueError("--out names the folder of one evaluation; several controllers go each to its default "
+                         "folder (RUN/evaluate[_opensim])")
+    for path in paths:
+        prepare_evaluation(path, episodes, out, kind, simulator, model_error)
+    units = [Unit(path, evaluate, (path, episodes, seed, out, kind, simulator, overwrite, model_error))
+             for path in paths]
+    name = getattr(executor, "name", "serial")
+    if name == "ray":
+        return executor.run(units, cpus=1) if simulator == "opensim" else executor.run(units)
+    if name == "serial" and simulator == "opensim" and len(units) > 1:
+        executor = ProcessExecutor()
+    return (executor or SerialExecutor()).run(units)
 
 
 def controller_path(path: str | Path) -> Path:

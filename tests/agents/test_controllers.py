@@ -56,6 +56,30 @@ def test_unknown_controllers_are_rejected(tmp_path):
         load_controller(bad, kind="rocket")
 
 
+def test_several_controllers_are_each_evaluated_into_their_own_folder(spline_run, tmp_path, capsys, local_ray):
+    """Each controller a unit, into its default folder; serially and on Ray the same records; every
+    controller is checked before any runs."""
+    import shutil
+
+    from agents.evaluate import evaluate_all
+
+    out, objective = spline_run
+    runs = [tmp_path / "one", tmp_path / "two"]
+    for run in runs:
+        shutil.copytree(out, run, ignore=shutil.ignore_patterns("evaluate*"))
+    assert main(["evaluate", *map(str, runs)]) == 0
+    records = [json.loads((run / "evaluate" / "result.json").read_text()) for run in runs]
+    assert [r["objective_mps"] for r in records] == [pytest.approx(objective, abs=1e-12)] * 2
+    on_ray = evaluate_all([str(run) for run in runs], executor=local_ray, overwrite=True)
+    assert [o.value.objective_mps for o in on_ray] == [r["objective_mps"] for r in records]
+    capsys.readouterr()
+    assert main(["evaluate", str(runs[0]), str(tmp_path / "missing")]) == 2
+    assert "missing does not exist" in capsys.readouterr().err
+    assert main(["evaluate", *map(str, runs), "--out", str(tmp_path / "both")]) == 2
+    assert "--out names the folder of one evaluation" in capsys.readouterr().err
+    assert not (tmp_path / "both").exists()
+
+
 def test_evaluate_and_render_commands(spline_run, tmp_path, capsys):
     out, objective = spline_run
     assert main(["evaluate", str(out), "--out", str(tmp_path / "eval")]) == 0

@@ -87,6 +87,30 @@ def test_a_run_is_judged_by_opensim_too(tmp_path):
     assert (run / "evaluate_opensim" / "trajectory.mot").exists()
 
 
+def test_several_runs_are_replayed_in_opensim_side_by_side(tmp_path):
+    """Two controllers, two OpenSim replays in a pool of processes (OpenSim is single-threaded),
+    each into its own folder, to the same record."""
+    import json
+    import shutil
+
+    from agents.cli import main
+    from optim.result import RunResult, write_config, write_run
+    from optim.spline import SplineParameterization
+
+    task = TossTask(duration=0.2, muscle="thelen").compile()
+    params = np.full(SplineParameterization(task).n_params, 0.3)
+    rollouts = RolloutEngine(task).simulate(SplineParameterization(task).excitations(params))
+    runs = [tmp_path / "one", tmp_path / "two"]
+    write_config(runs[0], "cmaes", task, {"knots": 5})
+    write_run(runs[0], RunResult.from_rollout("cmaes", task, rollouts, seed=0, n_rollouts=1, wall_s=0.0,
+                                              status="test", params=params.tolist()), task, rollouts)
+    shutil.copytree(runs[0], runs[1])
+    assert main(["evaluate", *map(str, runs), "--simulator", "opensim"]) == 0
+    records = [json.loads((run / "evaluate_opensim" / "result.json").read_text()) for run in runs]
+    assert records[0]["extra"]["simulator"] == "opensim" and records[0]["objective_mps"] == records[1]["objective_mps"]
+    assert abs(records[0]["objective_mps"] - records[0]["extra"]["predkin_objective_mps"]) < 0.05
+
+
 def test_export_osim_writes_the_tasks_model(tmp_path):
     from agents.cli import main
 
