@@ -15,23 +15,6 @@ from envs.fanout import (THREADS_VARIABLE, Outcome, ProcessExecutor, RayExecutor
                          check_address, cores, executor)
 
 
-@pytest.fixture(scope="module")
-def two_nodes():
-    """A local Ray cluster of two nodes of one CPU each, connected; -> their node ids."""
-    ray = pytest.importorskip("ray")
-    from ray.cluster_utils import Cluster
-
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    cluster.add_node(num_cpus=1)
-    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
-    try:
-        cluster.wait_for_nodes()
-        yield {node["NodeID"] for node in ray.nodes() if node["Alive"]}
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
-
-
 def test_cores_are_the_machines_unless_the_variable_says(monkeypatch):
     monkeypatch.delenv(THREADS_VARIABLE, raising=False)
     assert cores() == os.cpu_count()
