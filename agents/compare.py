@@ -34,6 +34,13 @@ angles and hand velocity of each method's best run), ``excitations.png`` and, wi
 ``CompareOptions.render``, ``toss.gif`` (each method's best toss beside reference (b), rendered
 offscreen). With ``CompareOptions.resume`` the finished runs in ``out`` are kept and the others
 continued (the population methods from their last generation, training from its last checkpoint).
+
+Each method and seed is one unit of ``envs.fanout`` (:func:`run_unit` of a :class:`RunSpec`), run
+by ``CompareOptions.executor`` (one after another in this process by default, or as Ray tasks);
+reference (a) runs after the others, as it starts from (b) in the cache. Every unit writes its
+run folder, and the table and plots are read back from the folders, so table.csv (which leaves
+wall times to table.md and summary.json) is the same wherever the units ran. A unit that fails
+is left out of the table, listed below it and in ``summary.json`` (``failed``); the others go on.
 """
 from __future__ import annotations
 

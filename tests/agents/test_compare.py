@@ -214,6 +214,19 @@ def test_on_ray_the_comparison_writes_the_same_table(compared, local_ray, tmp_pa
     assert [run["reused"] for run in summary["runs"]] == [True] + [False] * 5  # (b) read from the cache
 
 
+def test_a_serial_comparison_imports_no_ray(tmp_path):
+    import subprocess
+    import sys
+
+    script = ("import sys; from agents.compare import Budget, CompareOptions, compare; from envs.task import TossTask; "
+              "compare(CompareOptions(out=sys.argv[1], methods=('cmaes',), task=TossTask(duration=0.2), cache=None, "
+              "budget_override=Budget(seeds=1, max_rollouts=40, timesteps={}), render=False)); "
+              "assert 'ray' not in sys.modules, 'ray imported'")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["executor"] == "serial"
+
+
 def _crash(monkeypatch, method: str) -> None:
     """``optim.methods.run_method`` raises for ``method`` (its optimizer's name) until the monkeypatch is undone."""
     import optim.methods
