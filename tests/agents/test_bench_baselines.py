@@ -40,10 +40,10 @@ def test_median_over_seeds_and_the_goals():
     assert "cmaes+ipopt" not in goals({"cmaes": fractions["cmaes"]})  # a goal whose method did not run
 
 
-def test_benchmark_on_a_short_toss(tmp_path, monkeypatch):
+def test_benchmark_on_a_short_toss(tmp_path):
     """Each run's fraction at its budget is its record's feasible objective over (b); a method
-    runs its own rollouts; a resumed benchmark reuses every run and gives the same figures."""
-    monkeypatch.setenv("PREDKIN_CACHE", str(tmp_path / "cache"))
+    runs its own rollouts; a resumed benchmark reuses every run and gives the same figures. Its
+    reference (b) goes to the suite's cache (tests/conftest.py), where test_compare finds it."""
     budget = Budget(seeds=2, max_rollouts=150, timesteps={}, method_rollouts={"pso-20": 100},
                     reference={"n_guesses": 2, "extra_guesses": 0})
     out = tmp_path / "bench"

@@ -28,8 +28,11 @@ METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
 
 @pytest.fixture(scope="module")
 def compared(tmp_path_factory):
-    """(output folder, reference cache, summary) of the short comparison; the cache is this module's own."""
-    out, cache = tmp_path_factory.mktemp("compare"), tmp_path_factory.mktemp("reference-cache")
+    """(output folder, reference cache, summary) of the short comparison; the cache is the suite's
+    (tests/conftest.py), which test_bench_baselines's short reference (b), the same, may fill first."""
+    from envs.records import user_cache
+
+    out, cache = tmp_path_factory.mktemp("compare"), user_cache("reference")
     options = CompareOptions(out=str(out), methods=METHODS, task=SHORT, cache=str(cache), budget_override=TINY)
     return out, cache, compare(options)
 
@@ -264,12 +267,12 @@ def test_a_failed_run_is_listed_and_retried_on_resume(compared, tmp_path, monkey
 def test_the_command_exits_with_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
     _crash(monkeypatch, "slsqp")
     monkeypatch.setitem(__import__("agents.compare").compare.BUDGETS, "quick", TINY)
-    argv = ["compare", "--quick", "--methods", "cmaes,slsqp", "--model-error", "0", "--no-render", "--no-opensim",
-            "--no-progress", "--out", str(tmp_path)]
+    argv = ["compare", "--quick", "--methods", "cmaes,slsqp", "--seeds", "0", "--model-error", "0", "--no-render",
+            "--no-opensim", "--no-progress", "--out", str(tmp_path)]
     assert predkin(argv) == 1
     printed = capsys.readouterr().out
     assert "[compare] slsqp: unit failed: RuntimeError: simulated optimizer crash" in printed
-    assert "| cmaes | 2 |" in printed and "- slsqp: RuntimeError" in printed
+    assert "| cmaes | 1 |" in printed and "- slsqp: RuntimeError" in printed
 
 
 @pytest.mark.parametrize("argv, message", [
