@@ -20,7 +20,9 @@ field (:data:`MAGNITUDE_FIELDS`: kg, N, N s/m or N/m).
   on the simulator with IPOPT, from and to the cache ``SweepSettings.cache_dir``), written as a run
   folder (result.json, trajectory CSV/.mot/.sto, plots);
 - ``cmaes/``: CMA-ES from the static pose over the same 32 spline knots (``optim.methods``),
-  its own run folder (checkpoint, history, convergence plot);
+  its own run folder (checkpoint, history, convergence plot), of ``SweepSettings.seed``; with
+  ``SweepSettings.cmaes_seeds`` > 1 also ``cmaes_seed<k>/``, one run per further seed (the row's
+  CMA-ES objective is then the median over the seeds, beside their minimum and maximum);
 - ``condition.json``: the condition's row, written last: the condition is finished.
 
 Each condition is one unit of ``envs.fanout`` (:func:`solve_unit`): the executor runs them one
@@ -213,9 +215,14 @@ class SweepSettings:
     """``optim.reference.settings.ReferenceSettings`` (spline=True); None: its defaults with the spline."""
     cmaes_rollouts: int = FULL_CMAES_ROLLOUTS
     seed: int = 0
+    cmaes_seeds: int = 1
+    """CMA-ES runs per condition, of seeds ``seed`` .. ``seed + cmaes_seeds - 1``."""
     cache_dir: Path | None = field(default_factory=lambda: user_cache("reference"))
     workers: int | None = None
     """Parallel reference guesses (None: one per core, up to the guesses)."""
+
+    def cmaes_seed_list(self) -> list[int]:
+        return [self.seed + k for k in range(self.cmaes_seeds)]
 
     def task_options(self) -> dict:
         """The TossTask fields these settings set beside the condition's own."""
@@ -236,6 +243,8 @@ class SweepSettings:
         if isinstance(self.cmaes_rollouts, bool) or int(self.cmaes_rollouts) != self.cmaes_rollouts \
                 or self.cmaes_rollouts < 1:
             raise ValueError(f"cmaes_rollouts must be a positive integer, got {self.cmaes_rollouts!r}")
+        if isinstance(self.cmaes_seeds, bool) or not isinstance(self.cmaes_seeds, int) or self.cmaes_seeds < 1:
+            raise ValueError(f"cmaes_seeds must be a positive integer, got {self.cmaes_seeds!r}")
         self.resolved_reference()
         from envs.task import TossTask
 
@@ -305,17 +314,33 @@ def solve_condition(condition: Condition, settings: SweepSettings, folder: Path)
     except Exception as err:  # noqa: BLE001
         errors.append(f"reference: {_error(err)}")
     try:
-        start = time.perf_counter()
-        budget = {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed}
-        result, _, _ = run_method("cmaes", compiled, budget, folder / "cmaes")
-        row.update(cmaes_mps=result.objective_mps, cmaes_feasible=result.feasible, cmaes_rollouts=result.n_rollouts,
-                   cmaes_wall_s=time.perf_counter() - start)
+        start, results = time.perf_counter(), []
+        for seed in settings.cmaes_seed_list():
+            budget = {"max_rollouts": settings.cmaes_rollouts, "seed": seed}
+            results.append(run_method("cmaes", compiled, budget, folder / cmaes_folder(settings, seed))[0])
+        row.update(cmaes_summary(results), cmaes_wall_s=time.perf_counter() - start)
     except Exception as err:  # noqa: BLE001
         errors.append(f"cmaes: {_error(err)}")
     if errors:
         row["error"] = "; ".join(errors)
     judge(row)
     return row
+
+
+def cmaes_folder(settings: SweepSettings, seed: int) -> str:
+    """The condition's folder of the CMA-ES run of ``seed``: ``cmaes`` for ``settings.seed``, else ``cmaes_seed<k>``."""
+    return "cmaes" if seed == settings.seed else f"cmaes_seed{seed}"
+
+
+def cmaes_summary(results: list) -> dict:
+    """The row's CMA-ES columns from its runs' records: the median, minimum and maximum objective,
+    whether every run is feasible, the best feasible objective, the median rollouts."""
+    values = [r.objective_mps for r in results if r.objective_mps is not None]
+    feasible = [r.objective_mps for r in results if r.feasible and r.objective_mps is not None]
+    return {"cmaes_runs": len(results), "cmaes_mps": float(np.median(values)) if values else None,
+            "cmaes_min_mps": min(values, default=None), "cmaes_max_mps": max(values, default=None),
+            "cmaes_feasible": all(r.feasible for r in results), "cmaes_best_feasible_mps": max(feasible, default=None),
+            "cmaes_rollouts": int(np.median([r.n_rollouts for r in results]))}
 
 
 UNIT_RECORD = "condition.json"
@@ -393,19 +418,20 @@ def judge(row: dict) -> dict:
     from optim.reference.cache import reference_doubt
 
     row["feasible"] = bool(row.get("reference_feasible"))
-    if row["feasible"] and row.get("cmaes_feasible"):
-        warning = reference_doubt(row["reference_mps"], True, {"CMA-ES": row["cmaes_mps"]})
-        if warning:
-            row["warning"] = warning
-        elif row["reference_mps"] > 0:
-            row["cmaes_fraction"] = row["cmaes_mps"] / row["reference_mps"]
+    best = row.get("cmaes_best_feasible_mps")
+    warning = reference_doubt(row["reference_mps"], True, {"CMA-ES": best}) if row["feasible"] and best is not None \
+        else None
+    if warning:
+        row["warning"] = warning
+    elif row["feasible"] and row.get("cmaes_feasible") and row["reference_mps"] > 0:
+        row["cmaes_fraction"] = row["cmaes_mps"] / row["reference_mps"]
     return row
 
 
 # ---- outputs ------------------------------------------------------------------------------------
 COLUMNS = ("condition", "label", "muscle", "model_error", "gravity_mps2", "load", "load_magnitude", "feasible",
-           "reference_mps", "reference_feasible", "reference_confirmed", "reference_status", "cmaes_mps",
-           "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "shoulder_peak_deg", "shoulder_T_deg",
+           "reference_mps", "reference_feasible", "reference_confirmed", "reference_status", "cmaes_runs", "cmaes_mps",
+           "cmaes_min_mps", "cmaes_max_mps", "cmaes_feasible", "cmaes_fraction", "cmaes_rollouts", "shoulder_peak_deg", "shoulder_T_deg",
            "elbow_min_deg", "elbow_peak_deg", "elbow_T_deg", "hand_rise_m", "hand_drop_m", "onset_s",
            "peak_velocity_s", "mean_excitation", "warning", "error")
 """table.csv's columns: what was solved, so that the same sweep writes the same table.csv wherever and
@@ -416,7 +442,7 @@ RUN_COLUMNS = ("reference_wall_s", "reference_from_cache", "cmaes_wall_s", "wall
 condition's time in this sweep."""
 MARKDOWN_COLUMNS = (("condition", "label", "{}"), ("reference (m/s)", "reference_mps", "{:.3f}"),
                     ("feasible", "reference_feasible", "{}"), ("confirmed", "reference_confirmed", "{}"),
-                    ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"),
+                    ("CMA-ES (m/s)", "cmaes_mps", "{:.3f}"), ("CMA-ES min / max", ("cmaes_min_mps", "cmaes_max_mps"), "{:.3f}"),
                     ("CMA-ES feasible", "cmaes_feasible", "{}"), ("CMA-ES / ref", "cmaes_fraction", "{:.2f}"),
                     ("shoulder peak (deg)", "shoulder_peak_deg", "{:.1f}"),
                     ("elbow min / max / T (deg)", ("elbow_min_deg", "elbow_peak_deg", "elbow_T_deg"), "{:.1f}"),
@@ -540,7 +566,7 @@ def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSetti
     out = Path(out)
     config = {"command": "sweep", "model": settings.model, "duration_s": settings.duration,
               "task_options": settings.task_options(), "reference_settings": asdict(settings.resolved_reference()),
-              "cmaes": {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed},
+              "cmaes": {"max_rollouts": settings.cmaes_rollouts, "seed": settings.seed, "seeds": settings.cmaes_seeds},
               "loads": {c.name: asdict(c.load) for c in condition_list}, "machine": machine_info()}
     if resume and (out / CONFIG).exists():
         digest = resume_run(out, config)
@@ -552,9 +578,11 @@ def sweep(condition_list: list[Condition], out: str | Path, settings: SweepSetti
 
 
 def _log_row(log, k: int, n: int, label: str, r: dict) -> None:
+    seeds = (f" (median of {r['cmaes_runs']}, {_cell(r, 'cmaes_min_mps', '{:.3f}')} to "
+             f"{_cell(r, 'cmaes_max_mps', '{:.3f}')})" if (r.get("cmaes_runs") or 1) > 1 else "")
     log(f"[{k}/{n}] {label}: reference {_cell(r, 'reference_mps', '{:.3f}')} m/s "
         f"(feasible {r.get('reference_feasible')}, {_cell(r, 'reference_wall_s', '{:.0f}')} s"
-        f"{', cached' if r.get('reference_from_cache') else ''}), CMA-ES {_cell(r, 'cmaes_mps', '{:.3f}')} m/s "
+        f"{', cached' if r.get('reference_from_cache') else ''}), CMA-ES {_cell(r, 'cmaes_mps', '{:.3f}')} m/s{seeds} "
         f"(feasible {r.get('cmaes_feasible')}, {_cell(r, 'cmaes_wall_s', '{:.0f}')} s)"
         + "".join(f"; {key}: {r[key]}" for key in ("warning", "error") if r.get(key)), flush=True)
 
@@ -595,7 +623,8 @@ def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, 
     write_json(out / "summary.json", {
         "command": "sweep", "model": settings.model, "duration_s": settings.duration,
         "reference_settings": asdict(settings.resolved_reference()), "cmaes": {
-            "max_rollouts": settings.cmaes_rollouts, "seed": settings.seed, "start": "static-pose knots"},
+            "max_rollouts": settings.cmaes_rollouts, "seed": settings.seed, "seeds": settings.cmaes_seeds,
+            "start": "static-pose knots"},
         "cache": None if settings.cache_dir is None else str(settings.cache_dir),
         "loads": {c.name: asdict(c.load) for c in condition_list}, "conditions": rows,
         "executor": executor.name, "units": units_record,

@@ -7,7 +7,8 @@ other load at the first gravity listed; --product solves every gravity with ever
 
 Per condition, in <out>/<condition>/: reference/, the spline-constrained toss reference (b)
 (multiple shooting, cached under --cache), and cmaes/, CMA-ES from the static pose over the same
-spline knots. Every condition is solved on its model-error set by default (--model-error), so
+spline knots (--cmaes-seeds N: also cmaes_seed<k>/, one run per further seed; the table gives
+their median, minimum and maximum). Every condition is solved on its model-error set by default (--model-error), so
 each predicted toss holds in OpenSim too. --out gets table.md, table.csv, summary.json and plots
 with one line per condition. A line per condition as it ends, and one progress line.
 
@@ -55,6 +56,9 @@ def register(subparsers) -> None:
     p.add_argument("--cmaes-rollouts", type=int, default=None,
                    help=f"CMA-ES rollout budget (default {FULL_CMAES_ROLLOUTS}; --quick {QUICK_CMAES_ROLLOUTS})")
     p.add_argument("--seed", type=int, default=0, help="seed of CMA-ES and of the reference's guesses (default 0)")
+    p.add_argument("--cmaes-seeds", type=int, default=1, metavar="N",
+                   help="CMA-ES runs per condition, of seeds --seed to --seed + N - 1; the table gives their median, "
+                        "minimum and maximum (default 1)")
     p.add_argument("--cache", type=Path, default=None,
                    help="reference cache folder (default: $PREDKIN_CACHE/reference, else the user cache, "
                         "~/.cache/predkin/reference)")
@@ -82,7 +86,8 @@ def run(args) -> int:
     reference = quick_reference_settings() if args.quick else ReferenceSettings(spline=True)
     settings = SweepSettings(model=args.model, duration=args.duration, muscle=args.muscle,
                              model_error=args.model_error, reference=replace(reference, seed=args.seed),
-                             cmaes_rollouts=budget, seed=args.seed, cache_dir=args.cache or user_cache("reference"))
+                             cmaes_rollouts=budget, seed=args.seed, cmaes_seeds=args.cmaes_seeds,
+                             cache_dir=args.cache or user_cache("reference"))
     with fanout_executor(args) as executor:
         rows = sweep(condition_list, out, settings, log=print, overwrite=args.overwrite, resume=args.resume,
                      executor=executor, progress=not args.no_progress)

@@ -170,17 +170,42 @@ def test_a_condition_that_cannot_be_solved_is_a_row_not_a_crash(earth_and_weight
 
 
 def test_a_reference_below_cmaes_is_flagged():
-    """Both search the same spline space: a reference below CMA-ES has not converged."""
-    stuck = judge({"reference_feasible": True, "reference_mps": 0.0, "cmaes_feasible": True, "cmaes_mps": 2.9})
+    """Both search the same spline space: a reference below CMA-ES's best feasible run has not
+    converged; the fraction is of CMA-ES's median."""
+    def row(reference_mps, cmaes_mps, best=None, reference_feasible=True):
+        return {"reference_feasible": reference_feasible, "reference_mps": reference_mps, "cmaes_feasible": True,
+                "cmaes_mps": cmaes_mps, "cmaes_best_feasible_mps": cmaes_mps if best is None else best}
+
+    stuck = judge(row(0.0, 2.9))
     assert stuck["feasible"] and "did not find the optimum" in stuck["warning"] and "cmaes_fraction" not in stuck
-    above = judge({"reference_feasible": True, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 7.2})
+    above = judge(row(7.0, 7.2))
     assert "below CMA-ES's 7.200" in above["warning"] and "cmaes_fraction" not in above  # no fraction > 1
-    tie = judge({"reference_feasible": True, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 7.004})
+    tie = judge(row(7.0, 7.004))
     assert "warning" not in tie and tie["cmaes_fraction"] == pytest.approx(7.004 / 7.0)  # within BEATEN_TOL
-    fine = judge({"reference_feasible": True, "reference_mps": 7.3, "cmaes_feasible": True, "cmaes_mps": 5.1})
+    fine = judge(row(7.3, 5.1))
     assert "warning" not in fine and fine["cmaes_fraction"] == pytest.approx(5.1 / 7.3)
-    infeasible = judge({"reference_feasible": False, "reference_mps": 7.0, "cmaes_feasible": True, "cmaes_mps": 5.0})
+    one_seed_above = judge(row(7.0, 5.0, best=7.5))  # the median below, one seed above
+    assert "below CMA-ES's 7.500" in one_seed_above["warning"] and "cmaes_fraction" not in one_seed_above
+    infeasible = judge(row(7.0, 5.0, reference_feasible=False))
     assert not infeasible["feasible"] and "warning" not in infeasible and "cmaes_fraction" not in infeasible
+
+
+def test_every_cmaes_seed_is_a_run_and_the_row_takes_their_median(earth_and_weightless, tmp_path):
+    """--cmaes-seeds 3: cmaes/ of --seed and cmaes_seed<k>/ of the others, the row their median, min and max."""
+    import statistics
+
+    _, cache, rows = earth_and_weightless
+    out_rows = sweep([Condition(0.0)], tmp_path, _short_settings(cache, cmaes_seeds=3), log=lambda *a, **k: None)
+    row, folder = out_rows[0], tmp_path / Condition(0.0).name
+    objectives = [json.loads((folder / run / "result.json").read_text())["objective_mps"]
+                  for run in ("cmaes", "cmaes_seed1", "cmaes_seed2")]
+    assert len(set(objectives)) == 3 and row["cmaes_runs"] == 3
+    assert row["cmaes_mps"] == statistics.median(objectives)
+    assert (row["cmaes_min_mps"], row["cmaes_max_mps"]) == (min(objectives), max(objectives))
+    assert objectives[0] == rows[1]["cmaes_mps"]  # cmaes/ is the run of --seed, the one-seed sweep's
+    assert "cmaes_runs,cmaes_mps,cmaes_min_mps,cmaes_max_mps" in (tmp_path / "table.csv").read_text()
+    with pytest.raises(ValueError, match="cmaes_seeds must be a positive integer, got 0"):
+        _short_settings(cache, cmaes_seeds=0).validate()
 
 
 def test_command_runs_quick_from_the_cache(earth_and_weightless, tmp_path, predkin, capsys, monkeypatch):
