@@ -103,9 +103,15 @@ def _load_trajectory(path: Path) -> Controller:
         raise ValueError(f"{path}/trajectory.csv has no excitation column for every muscle") from None
     if table.shape[0] != compiled.n_controls + 1:
         raise ValueError(f"{path}/trajectory.csv has {table.shape[0]} rows, the task {compiled.n_controls + 1}")
+    excitations = table[:-1, columns]
+    if (path / "excitations.npy").exists():  # exact, where the CSV holds 10 significant digits (a reference)
+        excitations = np.load(path / "excitations.npy")
+        if excitations.shape != (compiled.n_controls, compiled.n_muscles):
+            raise ValueError(f"{path}/excitations.npy holds {excitations.shape} excitations, the task "
+                             f"{(compiled.n_controls, compiled.n_muscles)}")
     record = read_json(path / "result.json") if (path / "result.json").exists() else {}
     return Controller(kind="trajectory", method=record.get("method", path.name), task=task, source=str(path),
-                      excitations=_tiled(table[:-1, columns]), seed=record.get("seed"),
+                      excitations=_tiled(excitations), seed=record.get("seed"),
                       n_rollouts=int(record.get("n_rollouts") or 0), wall_s=float(record.get("wall_s") or 0.0))
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from envs.records import read_json, user_cache
+from envs.records import atomic_write, read_json, user_cache
 from envs.rollout import RolloutEngine, Rollouts
 from envs.task import CompiledTask, TossTask
 from optim.result import RunResult, replays_to, write_config, write_run
@@ -141,14 +141,20 @@ def succeeded(result: RunResult) -> bool:
 
 
 def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
-    """A run folder of the reference (the files of its cache entry but the excitations and digests),
-    ``predkin evaluate`` and ``predkin render`` take it like any run folder; its result.json's
-    ``extra`` also says where the entry is (``cache``: its folder, None if not stored;
-    ``from_cache``: whether it was read from there) and whether it ``succeeded``
-    (:func:`succeeded`)."""
+    """A run folder of the reference (the files of its cache entry but the digests),
+    ``predkin evaluate`` and ``predkin render`` take it like any run folder, its exact excitations
+    from ``excitations.npy``; its result.json's ``extra`` also says where the entry is (``cache``:
+    its folder, None if not stored; ``from_cache``: whether it was read from there) and whether it
+    ``succeeded`` (:func:`succeeded`)."""
     extra = {**ref.result.extra, "cache": None if ref.path is None else str(ref.path), "from_cache": ref.from_cache,
              "success": succeeded(ref.result)}
-    return _write_entry(folder, replace(ref, result=replace(ref.result, extra=extra)))
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # np.save to a path would add its own suffix
+            np.save(f, ref.excitations)
+
+    paths = _write_entry(folder, replace(ref, result=replace(ref.result, extra=extra)))
+    return {**paths, "excitations": atomic_write(Path(folder) / "excitations.npy", save)}
 
 
 def store_reference(folder: Path, ref: Reference) -> Path:

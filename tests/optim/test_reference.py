@@ -748,8 +748,8 @@ def test_bench_reference_reports_both_times():
 
 
 def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
-    """Written with its config, a reference replays through ``predkin evaluate`` to its objective
-    (to the CSV's 10 significant digits for (a), whose excitations come from trajectory.csv)."""
+    """Written with its config, a reference replays through ``predkin evaluate`` to its objective,
+    exactly: (b) from its knots, (a) from excitations.npy (trajectory.csv holds 10 digits)."""
     from agents.evaluate import evaluate
     from optim.reference.cache import write_reference_run
 
@@ -759,7 +759,7 @@ def test_a_reference_folder_is_a_controller_for_evaluate(short, tmp_path):
         for source in (folder, ref.path):
             replayed = evaluate(source, out=tmp_path / f"{source.name}-{source.parent.name}-evaluated")
             assert replayed.feasible
-            assert replayed.objective_mps == pytest.approx(ref.result.objective_mps, rel=1e-9)
+            assert replayed.objective_mps == ref.result.objective_mps
 
 
 def test_a_start_on_a_bound_is_held_to_the_bound_not_the_margin_at_first():
