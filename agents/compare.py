@@ -380,7 +380,8 @@ def _compare(options: CompareOptions, out: Path) -> dict:
         folder = run_folder_of(out, method, seed)
         if method in options.learned_runs:
             runs[method, seed] = load_run(method, options.learned_runs[method], reused=True, task=task)
-        elif options.resume and (folder / "result.json").exists():
+        elif options.resume and method not in REFERENCES and (folder / "result.json").exists():
+            # A reference is read from the cache again (cheap), its folder rewritten.
             runs[method, seed] = load_run(method, folder, reused=True, task=task)
             log(f"{run_label(method, seed)}: kept from the earlier run")
         else:

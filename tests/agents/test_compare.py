@@ -259,7 +259,8 @@ def test_a_failed_run_is_listed_and_retried_on_resume(compared, tmp_path, monkey
     assert run_status(tmp_path)["status"] == "complete"
     monkeypatch.undo()
     again = compare(CompareOptions(**options, resume=True))
-    assert again["failed"] == {} and list(again["units"]) == ["pso-20 seed 0", "pso-20 seed 1"]
+    # the reference read from the cache again, the failed runs run
+    assert again["failed"] == {} and list(again["units"]) == ["reference-spline", "pso-20 seed 0", "pso-20 seed 1"]
     assert (tmp_path / "table.csv").read_bytes() == (out / "table.csv").read_bytes()
     assert [run["reused"] for run in again["runs"]] == [True, True, True, False, False, True]
 
