@@ -29,7 +29,9 @@ The mapping, per muscle:
 - Activation dynamics: both use ``tau = tau_act (0.5 + 1.5 a)`` when excitation exceeds
   activation and ``tau_deact / (0.5 + 1.5 a)`` otherwise. ``tausmooth`` blends the two over a band
   of excitation-minus-activation, so the dynamics are smooth for finite differences and
-  collocation (pitfall h). Activation is clamped to [0.01, 1], as OpenSim clamps it (pitfall f).
+  collocation (pitfall h). MuJoCo clamps the activation state to [0.01, 1]; OpenSim clamps only
+  the activation its rate and force use, so below 0.01 excitation its state keeps falling and a
+  later rise is delayed (the compliant model, ``envs.thelen``, follows OpenSim; this one does not).
 
 Not captured: tendon compliance (Thelen's tendon strains 3.3 % at Fmax; with long tendons such as
 BIClong's this shifts the fibre operating point), the pennation angle's change with fibre length,

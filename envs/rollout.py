@@ -29,6 +29,7 @@ from mujoco import rollout as mj_rollout
 
 from envs import thelen
 from envs.fanout import cores
+from envs.muscle import MIN_ACTIVATION
 from envs.task import CompiledTask, TaskMetrics, worst_case
 
 MAX_JOINT_SPEED = 500.0
@@ -73,6 +74,7 @@ class Rollouts:
     q: np.ndarray
     qdot: np.ndarray
     activation: np.ndarray
+    """The activation the force sees, in [``MIN_ACTIVATION``, 1] (a compliant muscle's state may lie below)."""
     fiber_length: np.ndarray | None
     """Normalised fibre lengths (compliant muscles); None for the rigid-tendon model."""
     tendon_length: np.ndarray
@@ -186,7 +188,9 @@ class RolloutEngine:
         at = sens[:, idx]
         act_rows = np.concatenate([state0[:, None, s["act"]], state[:, idx[1:] - 1, s["act"]]], axis=1)
         length = at[:, :, self._length_sensors]
-        activation = act_rows[:, :, t.activation_index]
+        # The activation the force sees: OpenSim's rule lets a compliant muscle's state fall below
+        # the minimum (envs/native/thelen.c); the force, and OpenSim's getActivation, clamp it.
+        activation = np.clip(act_rows[:, :, t.activation_index], MIN_ACTIVATION, 1.0)
         if t.compliant:
             # The compliant muscles' path lengths (tabulated paths from the joint angles) and tension.
             length = t.muscle_lengths(q_path[:, idx], length)

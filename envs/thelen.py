@@ -10,9 +10,12 @@ MuJoCo's global ``mjcb_act_dyn`` and ``mjcb_act_bias`` callbacks, so they run in
 force-length, Thelen's force-velocity inverse with its linear extrapolation, the fixed-width
 pennation model and its minimum fibre length), except within ``FV_BLEND`` of isometric, where the
 slope of Thelen's force-velocity inverse halves abruptly and two quintic-blended branches keep the
-dynamics smooth for finite differences and IPOPT. Activation follows MuJoCo's own muscle activation
-dynamics (the same time constants as OpenSim's, blended over ``tausmooth``), clamped to
-[``MIN_ACTIVATION``, 1].
+dynamics smooth for finite differences and IPOPT. Activation follows OpenSim's first-order
+activation dynamics (its time constants, blended over ``tausmooth`` as MuJoCo's muscle blends them,
+abrupt at 0 as in OpenSim). As in OpenSim, the rate and the force use the activation clamped to
+[``MIN_ACTIVATION``, 1] but the state is not clamped below: an excitation under the minimum keeps
+lowering it, and a later rise acts on the force only once it has climbed back (MuJoCo's own muscle,
+the rigid model's, clamps the state instead).
 
 Callbacks are process-global. :func:`install` sets ours once and keeps them set; they act only on
 actuators tagged with :func:`tag` in ``dynprm[9]`` and pass any other user actuator to the

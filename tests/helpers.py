@@ -8,6 +8,11 @@ import numpy as np
 from optim.result import RunResult
 
 TRAIN_ENV = "Arm28Toss-v0"
+SHORT_REFERENCE = {"n_guesses": 4, "extra_guesses": 0}
+"""Reference settings of the short (0.2-s) compliant toss that test_compare and test_bench_baselines
+share through the suite's cache. Four guesses: of the first three (static, two CMA-ES searches)
+every one ends near 4.01 m/s, where a muscle whose activation state has fallen below the minimum
+gets no gradient; the fourth, a random one, reaches 9.16."""
 SMALL_CONFIGS = {
     "ppo": {"n_envs": 2, "eval_freq": 512, "checkpoint_freq": 512, "n_steps": 128, "batch_size": 64, "n_epochs": 2,
             "gamma": 1.0, "env_kwargs": {"dense_reward": True}, "policy_kwargs": {"net_arch": [32, 32]}},

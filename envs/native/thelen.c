@@ -35,8 +35,10 @@
  * path length and activation extrapolated linearly over the step, so that MuJoCo's explicit
  * Euler update lands on the implicit solution. The fibre equation is stiff where activation and tendon slack are small (eigenvalues
  * beyond -1e4 / s); explicit Euler at 1 ms would diverge there. The activation itself is
- * MuJoCo's muscle activation dynamics (mju_muscleDynamics: Millard's time constants, a quintic
- * blend over tausmooth), explicit, clamped to [minimum activation, 1] like actlimited.
+ * OpenSim's first-order activation dynamics (the time constants of mju_muscleDynamics, blended
+ * over tausmooth like it, or switched abruptly as OpenSim does at tausmooth 0), explicit; as in
+ * OpenSim the rate and the force clamp the activation to [minimum activation, 1] and the state is
+ * not clamped below (activation_rate).
  */
 #include <math.h>
 #include <mujoco/mujoco.h>
@@ -221,11 +223,15 @@ static double fiber_step(const Thelen* p, double a0, double a1, double y0, doubl
   return implicit_stage(p, a1, y0 + (1.0 - gamma) * h * k1, lmt1, gamma * h);
 }
 
+/* OpenSim's MuscleFirstOrderActivationDynamicModel::calcDerivative: the activation is clamped to
+ * [minimum activation, 1] inside the rate, the state itself is not, so an excitation below the
+ * minimum keeps lowering the state, and the force (which uses the clamped activation) answers a
+ * later rise in excitation only once the state has climbed back to the minimum. */
 static double activation_rate(const Thelen* p, double u, double a) {
   u = clampd(u, 0.0, 1.0);
-  double ac = clampd(a, 0.0, 1.0);
+  double ac = clampd(a, p->min_act, 1.0);
   double tau_act = p->tau_act * (0.5 + 1.5 * ac), tau_deact = p->tau_deact / (0.5 + 1.5 * ac);
-  double du = u - a, tau;
+  double du = u - ac, tau;
   if (p->tausmooth < mjMINVAL) {
     tau = du > 0 ? tau_act : tau_deact;
   } else {
@@ -316,7 +322,6 @@ mjtNum predkin_thelen_act_dyn(const mjModel* m, const mjData* d, int id) {
   }
   double h = m->opt.timestep;
   double a1 = a + h * adot;
-  if (a1 < p.min_act && adot < 0.0) a1 = a < p.min_act ? a : p.min_act;
   if (a1 > 1.0) a1 = 1.0;
   act_dot[adr] = (a1 - a) / h;
   act_dot[adr + 1] = (fiber_step(&p, a, a1, y, lmt, lmt + h * vmt, h) - y) / h;

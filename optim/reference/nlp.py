@@ -12,7 +12,7 @@ the 10-ms activation time constant are resolved whatever L is:
     minimise  -objective_scale * v_hand,y(s_N)       (m/s)
 
 ``margin`` (1e-6 rad or m) keeps the replay strictly feasible despite the solver's tolerances.
-Only the angles of the nodes are bounded (the simulator keeps the activations in range).
+Only the angles of the nodes are bounded (the simulator keeps the activations in their range).
 KSmax and KSmin are Kreisselmeier-Steinhauser smooth bounds of each coordinate over a segment's
 inner steps, conservative by construction (``MultipleShooting._path``): every step stays in range
 with two rows per coordinate and segment instead of one per step (in the first ``START_WINDOW_S``,
@@ -256,9 +256,10 @@ class MultipleShooting:
         """(lb, ub) of z and (cl, cu) of the constraints."""
         t, seg, mg = self.task, self.seg, self.margin
         q_lo, q_hi = angle_bounds(t, mg)
-        # Node activations are unbounded: MuJoCo clamps them to their range at the first step, so a
-        # solution (zero defects) has them in range anyway, and bounds would only add barrier terms
-        # that pull the solution (docs/decisions.md#transcription).
+        # Node activations are unbounded: the simulator keeps them in their range from the first step
+        # (MuJoCo's muscle in [0.01, 1]; the compliant muscle's at most 1, its state free below 0.01
+        # as OpenSim's is), so a solution (zero defects) has them in range anyway, and bounds would
+        # only add barrier terms that pull the solution (docs/decisions.md#transcription).
         x_lo = np.concatenate([q_lo, np.full(seg.nv + seg.na, -np.inf)])
         x_hi = np.concatenate([q_hi, np.full(seg.nv + seg.na, np.inf)])
         c_lo, c_hi = (np.zeros(self.nc), np.ones(self.nc)) if self.spline is None else self.spline.bounds

@@ -9,8 +9,9 @@ import numpy as np
 from envs.task import TossTask
 from optim.segments import TRANSITION_EPS
 
-VERSION = 12
-"""Bumped when the method changes what it returns; part of the cache key."""
+VERSION = 13
+"""Bumped when the method, or the native muscle it simulates (``envs/native/thelen.c``), changes
+what it returns; part of the cache key."""
 REFERENCE_HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")
 ITERATE_TOL = 1e-6
 """Constraint violation (scaled defects, rad, m) up to which an iterate is a candidate trajectory."""

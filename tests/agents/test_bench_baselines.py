@@ -12,6 +12,8 @@ from agents.cli import main as predkin
 from agents.compare import Budget
 from envs.task import TossTask
 
+from helpers import SHORT_REFERENCE  # tests/helpers.py
+
 NAN = float("nan")
 # rows (rollouts, best feasible so far, best of any kind), as the shooting methods write them
 LATE = np.array([[100, NAN, 1.0], [1_000, 4.0, 4.0], [5_000, 9.0, 9.5], [10_000, 9.6, 9.6]])
@@ -45,7 +47,7 @@ def test_benchmark_on_a_short_toss(tmp_path):
     runs its own rollouts; a resumed benchmark reuses every run and gives the same figures. Its
     reference (b) goes to the suite's cache (tests/conftest.py), where test_compare finds it."""
     budget = Budget(seeds=2, max_rollouts=150, timesteps={}, method_rollouts={"pso-20": 100},
-                    reference={"n_guesses": 2, "extra_guesses": 0})
+                    reference=SHORT_REFERENCE)
     out = tmp_path / "bench"
     kwargs = {"methods": ("cmaes", "pso-20"), "seeds": (0, 1), "task": TossTask(duration=0.2), "budget": budget}
     bench = bench_baselines(out, **kwargs)

@@ -19,10 +19,10 @@ from agents.compare import Budget, CompareOptions, compare
 from envs.records import run_status
 from envs.task import TossTask
 
-from helpers import read_run_result  # tests/helpers.py
+from helpers import SHORT_REFERENCE, read_run_result  # tests/helpers.py
 
 SHORT = TossTask(duration=0.2)
-TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference={"n_guesses": 2, "extra_guesses": 0})
+TINY = Budget(seeds=2, max_rollouts=150, timesteps={}, reference=SHORT_REFERENCE)
 METHODS = ("reference-spline", "cmaes", "pso-20", "slsqp")
 
 

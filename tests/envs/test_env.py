@@ -8,6 +8,7 @@ import pytest
 
 import envs  # noqa: F401 - registers the environments
 from envs.mjcf import HandLoad
+from envs.muscle import MIN_ACTIVATION
 from envs.rollout import RolloutEngine
 from envs.toss_env import ArmTossEnv
 
@@ -56,7 +57,8 @@ def test_env_and_engine_give_the_same_trajectory(env):
     qpos, act, _, _, _, info = _episode(env, actions)
     r = RolloutEngine(task).simulate(actions)
     np.testing.assert_array_equal(qpos, r.q[0])
-    np.testing.assert_array_equal(act[:, task.activation_index], r.activation[0])
+    # The record's activation is the one the force sees, the state clamped to [MIN_ACTIVATION, 1].
+    np.testing.assert_array_equal(np.clip(act[:, task.activation_index], MIN_ACTIVATION, 1.0), r.activation[0])
     np.testing.assert_array_equal(act[:, task.fiber_index], r.fiber_length[0])
     assert info["objective_mps"] == r.metrics.objective[0]
     assert info["violation"] == r.metrics.violation[0] > 0  # these random actions break a constraint

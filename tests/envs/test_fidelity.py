@@ -35,6 +35,21 @@ def test_forces_torques_and_angles_follow_opensim(compliant28, case):
     assert max(result.rms_deg.values()) < 3.0
 
 
+def test_activation_below_its_minimum_follows_opensim():
+    """Every muscle at zero excitation for 0.8 s, then a ramp to 0.4: OpenSim's activation state
+    falls below the minimum activation and the force waits for it to climb back. predkin, with
+    OpenSim's abrupt switch, follows (measured: activations within 0.0008, angles 0.009 / 0.026 deg
+    RMS; with the state clamped at the minimum, as MuJoCo's muscle clamps it: 0.019 and 0.37 deg)."""
+    task = TossTask(model="arm28", muscle="thelen", tausmooth=0.0).compile()
+    t = task.control_times[:-1, None]
+    exc = np.where(t < 0.8, 0.0, np.minimum(0.4, 0.5 * (t - 0.8))) * np.ones(task.n_muscles)
+    with RolloutEngine(task, nthread=1) as engine:
+        mj = engine.simulate(exc[None])
+    os_run = forward_simulate_opensim(task, exc)
+    assert np.abs(mj.activation[0] - os_run.activation).max() < 0.003
+    assert np.degrees(np.sqrt(np.mean((mj.q[0] - os_run.q) ** 2, axis=0))).max() < 0.1
+
+
 @pytest.mark.parametrize("case", ["random:0", "random:2"])
 def test_arm26_follows_opensim_off_its_path_glitches(case):
     """Arm26's long heads follow OpenSim's own tabulated paths. OpenSim's motion in random:0 crosses

@@ -31,7 +31,7 @@ from optim.reference.settings import ITERATE_TOL, PATH_SHARPNESS, REPLAY_TOL, SC
 from optim.segments import Segments, muscle_step_derivatives
 from optim.spline import SplineParameterization
 
-from helpers import dense_jacobian, read_run_result, sparse_to_dense  # tests/helpers.py
+from helpers import SHORT_REFERENCE, dense_jacobian, read_run_result, sparse_to_dense  # tests/helpers.py
 
 SHORT = TossTask(muscle="rigid", duration=0.2)
 FAST = ReferenceSettings(n_guesses=2, extra_guesses=0)
@@ -44,8 +44,9 @@ ROBUST_REPLAYS_TO = 1e-4
 IPOPT's barrier keeps below the chains' minimum: measured on the short robust (b), the chains'
 minimum replays to 4e-8, and t lies 1.5e-5 below it."""
 FROZEN = {("rigid", "spline"): 7.060395, ("rigid", "free"): 7.293469, ("rigid", "robust spline"): 6.978602,
-          ("thelen", "spline"): 9.217024, ("thelen", "free"): 9.263520}
-"""Objectives (m/s) of the short references: a frozen copy of this code's output at commit 237ff95 (a
+          ("thelen", "spline"): 9.163808, ("thelen", "free"): 9.263520}
+"""Objectives (m/s) of the short references: a frozen copy of this code's output (rigid at commit 237ff95, compliant
+since its activation state follows OpenSim's below the minimum, with four guesses; a
 regression check, not an independent value), to be met to FROZEN_TOL, on NumPy's AVX2 path (tests/conftest.py)."""
 FROZEN_TOL = 1e-3
 """The method's own confirm_tol: solves this close count as one optimum."""
@@ -673,13 +674,13 @@ def test_short_compliant_references_replay_their_objective_and_are_feasible(tmp_
     """Solved into a fresh cache (tmp_path), so the solve itself is checked, never a cache entry."""
     task = TossTask(duration=0.2)
     assert task.muscle == "thelen"
-    settings = replace(FAST, fit_free_round=False)  # two guesses each, confirmed or not
+    settings = replace(FAST, fit_free_round=False, **SHORT_REFERENCE)  # four guesses each, confirmed or not
     spline = reference(task, replace(settings, spline=True), tmp_path, workers=1)
     free = reference(task, settings, tmp_path, workers=1)
     assert not spline.from_cache and free.result.extra["warm_start"]["from_cache"]
     for ref, kind in ((spline, "spline"), (free, "free")):
         _check_replay(ref)
-        assert ref.result.extra["spread"]["n"] == 2 + (ref is free)
+        assert ref.result.extra["spread"]["n"] == settings.n_guesses + (ref is free)
         assert ref.result.objective_mps == pytest.approx(FROZEN["thelen", kind], rel=FROZEN_TOL)
         assert ref.result.extra["max_defect"] <= ITERATE_TOL
         assert ref.rollouts.fiber_length.shape[-1] == task.compile().n_muscles
