@@ -44,7 +44,6 @@ is left out of the table, listed below it and in ``summary.json`` (``failed``); 
 """
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -59,6 +58,7 @@ from agents.shipped import is_shipped, shipped_policy
 from envs import ENV_IDS
 from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, user_cache
+from envs.tables import check_seeds, fmt, spread, write_csv
 
 REFERENCES = ("reference-spline", "reference-free")  # (b) first: (a) starts from it too
 SHOOTING = ("ipopt", "slsqp", "cmaes", "cmaes-ipop", "cmaes-bipop", "cmaes+ipopt", "pso-20", "pso-95", "ngopt")
@@ -305,10 +305,7 @@ class CompareOptions:
         if learned:
             require_rl(f"the learned methods ({', '.join(learned)})")
         if self.seeds is not None:
-            self.seeds = tuple(self.seeds)
-            if not self.seeds or len(set(self.seeds)) < len(self.seeds) or any(
-                    isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in self.seeds):
-                raise ValueError(f"seeds must be distinct non-negative integers, at least one, got {self.seeds!r}")
+            self.seeds = check_seeds(self.seeds)
         for method, folder in self.learned_runs.items():
             if method not in LEARNED:
                 raise ValueError(f"learned_runs: {method!r} is not one of {', '.join(LEARNED)}")
@@ -364,7 +361,7 @@ def run_folder_of(out: Path, method: str, seed: int) -> Path:
 
 
 def _compare(options: CompareOptions, out: Path) -> dict:
-    from envs.fanout import SerialExecutor, Unit, logger
+    from envs.fanout import SerialExecutor, Unit, failures, logger, units_record
     from envs.records import CONFIG, machine_info, write_json
 
     budget, task = options.budget, options.task
@@ -387,7 +384,7 @@ def _compare(options: CompareOptions, out: Path) -> dict:
         else:
             specs[method, seed] = RunSpec(method, seed, folder, task, budget, cache, options.resume, options.overwrite)
 
-    done = logger(log, lambda r: f"{_fmt(r['objective_mps'])} m/s, feasible {r['feasible']}, "
+    done = logger(log, lambda r: f"{fmt(r['objective_mps'])} m/s, feasible {r['feasible']}, "
                                  f"{r['n_rollouts']} rollouts, {r['wall_s']:.1f} s of its own")
 
     # (a) starts from (b) (from the cache): it runs after everything else.
@@ -398,11 +395,10 @@ def _compare(options: CompareOptions, out: Path) -> dict:
         for key, outcome in zip(wave, executor.run(units, shared=out / CONFIG, on_done=done,
                                                    progress=options.progress)):
             outcomes[key] = outcome
-    failed = {specs[k].label: o.error for k, o in outcomes.items() if not o.ok}
+    failed = failures(outcomes.values())
     for key, outcome in outcomes.items():
         if outcome.ok:  # the table is assembled from the run folders
             runs[key] = load_run(key[0], specs[key].folder, task=task)
-    units_record = {specs[k].label: {"node": o.node, "wall_s": o.wall_s, "error": o.error} for k, o in outcomes.items()}
     runs = [runs[k] for k in order if k in runs]
     if not runs:
         raise RuntimeError("every run of the comparison failed: "
@@ -436,7 +432,7 @@ def _compare(options: CompareOptions, out: Path) -> dict:
     if options.render:
         paths["video"] = render_comparison(out / "toss.gif", best_runs(runs), compiled)
     summary = {"model": options.model, "task": task.to_dict(), "budget": budget_name(options),
-               "budgets": asdict(budget), "failed": failed, "executor": executor.name, "units": units_record,
+               "budgets": asdict(budget), "failed": failed, "executor": executor.name, "units": units_record(outcomes.values()),
                "wall_s": wall, "reference_spline_mps": reference_mps, "warning": warning, "table": rows,
                "runs": [{**r.result.to_dict(), "label": r.result.method, "method": r.method, "seed": r.seed,
                          "path": str(r.path), "reused": r.reused} for r in runs],
@@ -468,7 +464,7 @@ def unconfirmed_note(runs: list[MethodRun]) -> str | None:
         return None
     spread = spline_ref.result.extra.get("spread", {})
     return (f"reference (b) was reached by one of its {spread.get('n', '?')} guesses only (they ended at "
-            f"{_fmt(spread.get('worst_mps'))} to {_fmt(spread.get('best_mps'))} m/s): a better optimum may exist, "
+            f"{fmt(spread.get('worst_mps'))} to {fmt(spread.get('best_mps'))} m/s): a better optimum may exist, "
             f"so the fractions are upper bounds")
 
 
@@ -487,17 +483,13 @@ def judge_in_opensim(task, excitation: np.ndarray) -> dict:
 
 
 def opensim_judgements(runs: list[MethodRun], compiled, executor=None) -> dict:
-    """method -> OpenSim's objective and feasibility of its best toss, each replay a unit of
-    ``executor`` if it runs on Ray (one CPU each: OpenSim is single-threaded), else of a pool of
-    processes over this machine's cores (``envs.fanout.ProcessExecutor``); a failed replay gives its
-    ``opensim_error``."""
-    from envs.fanout import ProcessExecutor, Unit
+    """method -> OpenSim's objective and feasibility of its best toss, each replay a unit of one
+    core (OpenSim is single-threaded) of ``executor.sized(1)`` (None: ``SerialExecutor``'s, a pool
+    of processes over this machine's cores); a failed replay gives its ``opensim_error``."""
+    from envs.fanout import SerialExecutor, Unit
 
     units = [Unit(r.method, judge_in_opensim, (compiled.task, r.rollouts.excitation[0])) for r in runs]
-    if getattr(executor, "name", None) == "ray":
-        outcomes = executor.run(units, cpus=1)
-    else:
-        outcomes = ProcessExecutor().run(units)
+    outcomes = (executor or SerialExecutor()).sized(1).run(units)
     return {o.key: o.value if o.ok else {"opensim_error": o.error} for o in outcomes}
 
 
@@ -514,15 +506,11 @@ def table_rows(runs: list[MethodRun], reference_mps: float | None) -> list[dict]
     rows = []
     for method in dict.fromkeys(r.method for r in runs):
         group = [r for r in runs if r.method == method]
-        values = np.array([np.nan if r.result.objective_mps is None else r.result.objective_mps for r in group])
-        median = float(np.nanmedian(values)) if np.isfinite(values).any() else None
+        values = spread(r.result.objective_mps for r in group)
+        median = values["median"]
         rows.append({
             "method": method, "runs": len(group),
-            "objective_median_mps": median,
-            "objective_min_mps": float(np.nanmin(values)) if median is not None else None,
-            "objective_max_mps": float(np.nanmax(values)) if median is not None else None,
-            "objective_q1_mps": float(np.nanpercentile(values, 25)) if median is not None else None,
-            "objective_q3_mps": float(np.nanpercentile(values, 75)) if median is not None else None,
+            **{f"objective_{k}_mps": values[k] for k in ("median", "min", "max", "q1", "q3")},
             "fraction_of_spline_reference": (median / reference_mps if median is not None and reference_mps
                                              else None),
             "feasible_fraction": float(np.mean([r.result.feasible for r in group])),
@@ -533,24 +521,13 @@ def table_rows(runs: list[MethodRun], reference_mps: float | None) -> list[dict]
     return rows
 
 
-def _fmt(value, digits: int = 3) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
-
-
 CSV_LEFT_OUT = ("wall_s_median", "reused", "opensim_wall_s")
 """Row keys table.csv leaves to table.md and summary.json: they depend on where and when the runs
 ran, and the same comparison gives the same table.csv serially and on Ray."""
 
 
 def write_table_csv(path: Path, rows: list[dict]) -> Path:
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in CSV_LEFT_OUT], extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-
-    atomic_write(path, write)
-    return path
+    return write_csv(path, rows, [k for k in rows[0] if k not in CSV_LEFT_OUT])
 
 
 def learned_budgets(options: CompareOptions) -> list[str]:
@@ -592,7 +569,7 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              *([f"**Warning: {warning}.**", ""] if warning else []),
              f"Hand vertical velocity at T = {options.task.duration:g} s (m/s), every result replayed open loop "
              f"through the same engine. "
-             f"Fraction: median over seeds / reference (b) = {_fmt(reference_mps, 4)} m/s. "
+             f"Fraction: median over seeds / reference (b) = {fmt(reference_mps, 4)} m/s. "
              f"Shooting: {shooting_budget_clause(budget)}, cold from the static pose; "
              + (f"learned: {', '.join(learned)} (rollouts = training episodes); " if learned else "")
              + f"{seeds_clause(options)}. "
@@ -606,13 +583,13 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              + (" OpenSim m/s | OpenSim feasible |" if options.opensim else ""),
              "|---|---:|---|---:|---:|---:|---:|" + ("---:|---:|" if options.opensim else "")]
     for r in rows:
-        spread = (f"{_fmt(r['objective_median_mps'])} ({_fmt(r['objective_min_mps'])} - "
-                  f"{_fmt(r['objective_max_mps'])}) [{_fmt(r['objective_q1_mps'])} - {_fmt(r['objective_q3_mps'])}]"
-                  if r["runs"] > 1 else _fmt(r["objective_median_mps"]))
+        spread = (f"{fmt(r['objective_median_mps'])} ({fmt(r['objective_min_mps'])} - "
+                  f"{fmt(r['objective_max_mps'])}) [{fmt(r['objective_q1_mps'])} - {fmt(r['objective_q3_mps'])}]"
+                  if r["runs"] > 1 else fmt(r["objective_median_mps"]))
         share = r["fraction_of_spline_reference"]
         fraction = "-" if share is None else f"{100 * share:.1f}%"
         note = " (reused)" if r["reused"] else ""
-        judged = (f" {_fmt(r.get('opensim_objective_mps'))} | {r.get('opensim_feasible', '-')} |"
+        judged = (f" {fmt(r.get('opensim_objective_mps'))} | {r.get('opensim_feasible', '-')} |"
                   if options.opensim else "")
         lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |" + judged)
@@ -666,7 +643,7 @@ def plot_joints(path: Path, runs: list[MethodRun], task) -> Path:
                                         "ls": "--" if run.method in REFERENCES else "-"}
         for j, name in enumerate(task.coordinates):
             axes[j].plot(t, np.degrees(run.rollouts.q[0, :, task.model.joint(name).qposadr[0]]), **style)
-        axes[-1].plot(t, run.rollouts.hand_vel[0, :, 1], label=f"{run.method} ({_fmt(run.result.objective_mps, 2)})",
+        axes[-1].plot(t, run.rollouts.hand_vel[0, :, 1], label=f"{run.method} ({fmt(run.result.objective_mps, 2)})",
                       **style)
     for j, name in enumerate(task.coordinates):
         axes[j].set_title(name)
@@ -709,7 +686,7 @@ def render_comparison(path: Path, runs: list[MethodRun], task, size: int = 240, 
     tiles = []
     for run in ordered:
         m = run.rollouts.metrics.record(0)
-        label = f"{run.method} {_fmt(m['objective_mps'], 2)}" + ("" if m["feasible"] else " (inf.)")
+        label = f"{run.method} {fmt(m['objective_mps'], 2)}" + ("" if m["feasible"] else " (inf.)")
         tiles.append(render_frames(task, run.rollouts, width=size, height=size, every=every, label=label))
     cols = min(len(tiles), 3)
     blank = np.zeros_like(tiles[0][0])

@@ -254,10 +254,10 @@ def evaluate_all(paths: list, episodes: int = 1, seed: int = 0, out: str | Path 
     """:func:`evaluate` of each controller of ``paths`` (each into its default folder; ``out``
     only for one), each a unit of ``executor`` -> one ``envs.fanout.Outcome`` per path, in order,
     whose value is the RunResult. Every controller and folder is checked first (bad input raises
-    before anything runs). ``executor`` None or serial: in the engine one after another in this
-    process, in OpenSim in a pool of processes over the cores (``envs.fanout.ProcessExecutor``);
-    on Ray an OpenSim replay takes one CPU."""
-    from envs.fanout import ProcessExecutor, SerialExecutor, Unit
+    before anything runs). ``executor`` (None: ``SerialExecutor``) runs the engine's evaluations;
+    several OpenSim replays, one core each (OpenSim is single-threaded), run on
+    ``executor.sized(1)``: on Ray tasks of one CPU, serially a pool of processes over the cores."""
+    from envs.fanout import SerialExecutor, Unit
 
     paths = [str(p) for p in paths]
     if not paths:
@@ -271,12 +271,10 @@ def evaluate_all(paths: list, episodes: int = 1, seed: int = 0, out: str | Path 
         prepare_evaluation(path, episodes, out, kind, simulator, model_error)
     units = [Unit(path, evaluate, (path, episodes, seed, out, kind, simulator, overwrite, model_error))
              for path in paths]
-    name = getattr(executor, "name", "serial")
-    if name == "ray":
-        return executor.run(units, cpus=1) if simulator == "opensim" else executor.run(units)
-    if name == "serial" and simulator == "opensim" and len(units) > 1:
-        executor = ProcessExecutor()
-    return (executor or SerialExecutor()).run(units)
+    executor = executor or SerialExecutor()
+    if simulator == "opensim" and len(units) > 1:
+        executor = executor.sized(1)
+    return executor.run(units)
 
 
 def controller_path(path: str | Path) -> Path:

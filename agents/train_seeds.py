@@ -16,7 +16,6 @@ listed in table.md and summary.json (``failed``) and the others go on; resuming 
 """
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, replace
@@ -27,17 +26,9 @@ import numpy as np
 from agents.train import TrainOptions, read_curve
 from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write
+from envs.tables import check_seeds, fmt, spread, write_csv
 
 COLUMNS = ("seed", "objective_mps", "feasible", "episodes", "timesteps", "best_at_timesteps")
-
-
-def check_seeds(seeds) -> tuple[int, ...]:
-    """``seeds`` as a tuple if they are distinct non-negative integers, at least one, else ValueError."""
-    seeds = tuple(seeds)
-    if not seeds or len(set(seeds)) < len(seeds) or any(
-            isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in seeds):
-        raise ValueError(f"--seeds must be distinct non-negative integers, at least one, got {seeds!r}")
-    return tuple(int(s) for s in seeds)
 
 
 def seed_folder(out, seed: int) -> Path:
@@ -80,7 +71,7 @@ def train_seeds(options: TrainOptions, seeds, executor=None, progress: bool = Fa
     from agents.train import load_config
     from envs.records import CONFIG, machine_info, resume_run, running, start_run
 
-    seeds = check_seeds(seeds)
+    seeds = check_seeds(seeds, "--seeds")
     out = Path(options.out)
     config = load_config(options.algo, options.env, options.config)  # a bad config fails before any folder
     target = options.timesteps or config.n_timesteps
@@ -97,7 +88,7 @@ def train_seeds(options: TrainOptions, seeds, executor=None, progress: bool = Fa
 
 def _train_seeds(options: TrainOptions, seeds: tuple, out: Path, target: int, executor, progress: bool,
                  log) -> dict:
-    from envs.fanout import SerialExecutor, Unit, logger
+    from envs.fanout import SerialExecutor, Unit, failures, logger, units_record
     from envs.records import CONFIG, machine_info, write_json
 
     executor = executor or SerialExecutor()
@@ -119,16 +110,16 @@ def _train_seeds(options: TrainOptions, seeds: tuple, out: Path, target: int, ex
     done = logger(log, lambda r: f"{r['objective_mps']} m/s, feasible {r['feasible']}, {r['episodes']} episodes")
 
     outcomes = {o.key: o for o in executor.run(units, shared=out / CONFIG, on_done=done, progress=progress)}
-    failed = {key: o.error for key, o in outcomes.items() if not o.ok}
+    failed = failures(outcomes.values())
     rows = [seed_row(seed, seed_folder(out, seed)) for seed in seeds if f"seed {seed}" not in failed]
     summary = {"command": "train-seeds", "algo": options.algo, "env_id": options.env, "seeds": list(seeds),
                "timesteps": target, "rows": rows, "statistics": statistics(rows), "failed": failed,
                "executor": executor.name, "kept": kept,
-               "units": {key: {"node": o.node, "wall_s": o.wall_s, "error": o.error} for key, o in outcomes.items()},
+               "units": units_record(outcomes.values()),
                "wall_s": time.perf_counter() - start, "machine": machine_info(),
                "files": {"table_md": str(out / "table.md"), "table_csv": str(out / "table.csv")}}
     if rows:
-        write_table_csv(out / "table.csv", rows)
+        write_csv(out / "table.csv", rows, COLUMNS)
         summary["files"]["learning_curves"] = str(plot_learning_curves(out / "learning_curves.png", out, rows,
                                                                        f"{options.algo} on {options.env}"))
     write_table_md(out / "table.md", rows, summary)
@@ -138,28 +129,10 @@ def _train_seeds(options: TrainOptions, seeds: tuple, out: Path, target: int, ex
 
 def statistics(rows: list[dict]) -> dict:
     """Median, minimum and maximum over the seeds of the best snapshot's objective; the feasible fraction."""
-    values = np.array([np.nan if r["objective_mps"] is None else r["objective_mps"] for r in rows], float)
-    if not np.isfinite(values).any():
-        return {"objective_median_mps": None, "objective_min_mps": None, "objective_max_mps": None,
-                "feasible_fraction": float(np.mean([r["feasible"] for r in rows])) if rows else None}
-    return {"objective_median_mps": float(np.nanmedian(values)), "objective_min_mps": float(np.nanmin(values)),
-            "objective_max_mps": float(np.nanmax(values)),
-            "feasible_fraction": float(np.mean([r["feasible"] for r in rows]))}
-
-
-def write_table_csv(path: Path, rows: list[dict]) -> Path:
-    """The rows without their wall times: the same seeds give the same file wherever they ran."""
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-
-    return atomic_write(path, write)
-
-
-def _fmt(value, digits: int = 3) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
+    values = spread(r["objective_mps"] for r in rows)
+    return {"objective_median_mps": values["median"], "objective_min_mps": values["min"],
+            "objective_max_mps": values["max"],
+            "feasible_fraction": float(np.mean([r["feasible"] for r in rows])) if rows else None}
 
 
 def write_table_md(path: Path, rows: list[dict], summary: dict) -> Path:
@@ -169,11 +142,11 @@ def write_table_md(path: Path, rows: list[dict], summary: dict) -> Path:
              f"{summary['timesteps']:,} decision steps per seed; ran {summary['executor']}.", "",
              "| seed | objective m/s | feasible | episodes | decision steps | best at step | wall s |",
              "|---:|---:|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['seed']} | {_fmt(r['objective_mps'])} | {r['feasible']} | {r['episodes']} | {r['timesteps']} | "
+    lines += [f"| {r['seed']} | {fmt(r['objective_mps'])} | {r['feasible']} | {r['episodes']} | {r['timesteps']} | "
               f"{r['best_at_timesteps']} | {r['wall_s']:.0f} |" for r in rows]
     if rows:
-        lines += ["", f"Median {_fmt(stats['objective_median_mps'])} m/s (min {_fmt(stats['objective_min_mps'])}, "
-                      f"max {_fmt(stats['objective_max_mps'])}); feasible {stats['feasible_fraction']:.2f}."]
+        lines += ["", f"Median {fmt(stats['objective_median_mps'])} m/s (min {fmt(stats['objective_min_mps'])}, "
+                      f"max {fmt(stats['objective_max_mps'])}); feasible {stats['feasible_fraction']:.2f}."]
     if summary["failed"]:
         lines += ["", "Failed, not in the table (rerun with --resume to retry them):", "",
                   *(f"- {key}: {error}" for key, error in summary["failed"].items())]

@@ -21,6 +21,9 @@ Threads: :func:`cores` is how many cores one predkin process uses (the rollout e
 vector env's thread pools, a reference's parallel guesses): ``$PREDKIN_THREADS`` if set, else
 every core of the machine. A Ray task sets it to the CPUs Ray assigned it, so MuJoCo's thread
 pools inside workers do not oversubscribe a node.
+``executor.sized(cpus)`` is the same kind of executor for units of
+``cpus`` cores each (an OpenSim replay: one): on Ray, tasks of that many CPUs; on this machine, a
+pool of processes sharing its cores.
 
 Progress: one tqdm line for the whole study (units done of all, elapsed and time left, and how
 many run, wait and failed; on Ray, running is the units that fit the cluster's CPUs).
@@ -31,7 +34,8 @@ import os
 import platform
 import re
 import time
-from collections.abc import Callable
+import copy
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,6 +133,19 @@ def _check_keys(units: list[Unit]) -> None:
         raise ValueError(f"unit keys repeat: {sorted({k for k in keys if keys.count(k) > 1})}")
 
 
+def units_record(outcomes: Iterable[Outcome], kept: Iterable[str] = ()) -> dict:
+    """A study's ``units`` record (summary.json): per unit, where and how long it ran and its error;
+    ``kept``: the keys of units kept from an earlier run of the study, ``{"reused": True}``."""
+    record = {key: {"reused": True} for key in kept}
+    record.update({o.key: {"reused": False, "node": o.node, "wall_s": o.wall_s, "error": o.error} for o in outcomes})
+    return record
+
+
+def failures(outcomes: Iterable[Outcome]) -> dict:
+    """Unit key -> error, for the units that failed."""
+    return {o.key: o.error for o in outcomes if not o.ok}
+
+
 def logger(log: Callable[[str], None], headline: Callable[[object], str]) -> Callable[[Outcome, int], None]:
     """An ``on_done`` that logs 'KEY: headline(value) (N s)' for a unit that ended, 'KEY: unit
     failed: ERROR' for one that did not."""
@@ -156,6 +173,12 @@ class SerialExecutor(_LocalExecutor):
 
     name = "serial"
 
+    def sized(self, cpus: int) -> "SerialExecutor | ProcessExecutor":
+        """The executor for units of ``cpus`` cores each: a pool of processes sharing this
+        machine's cores (:func:`cores`) if more than one such unit fits, else this one."""
+        workers = cores() // _check_cpus(cpus)
+        return ProcessExecutor(workers) if workers > 1 else self
+
     def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
             progress: bool = False) -> list[Outcome]:
         """Every unit's outcome, in order; ``on_done(outcome, finished)`` hears each as it ends."""
@@ -169,6 +192,12 @@ class SerialExecutor(_LocalExecutor):
         finally:
             bar.close()
         return outcomes
+
+
+def _check_cpus(cpus) -> int:
+    if isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1:
+        raise ValueError(f"--unit-cpus must be a positive integer, got {cpus!r}")
+    return cpus
 
 
 def _set_threads(threads: int) -> None:
@@ -187,6 +216,10 @@ class ProcessExecutor(_LocalExecutor):
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
             raise ValueError(f"workers must be a positive integer, got {workers!r}")
         self.workers = workers
+
+    def sized(self, cpus: int) -> "ProcessExecutor":
+        """The pool for units of ``cpus`` cores each: as many processes as such units fit in :func:`cores`."""
+        return ProcessExecutor(max(1, cores() // _check_cpus(cpus)))
 
     def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
             progress: bool = False) -> list[Outcome]:
@@ -256,8 +289,7 @@ class RayExecutor:
 
     def __init__(self, address: str | None = None, cpus: int = 1, num_cpus: int | None = None):
         self.address = None if address is None else check_address(address)
-        if isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1:
-            raise ValueError(f"--unit-cpus must be a positive integer, got {cpus!r}")
+        _check_cpus(cpus)
         self.ray = require_ray()
         self.cpus, self.num_cpus, self._started = cpus, num_cpus, False
 
@@ -290,17 +322,24 @@ class RayExecutor:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def sized(self, cpus: int) -> "RayExecutor":
+        """This executor with tasks of ``cpus`` CPUs each, on the same connection (use it while this
+        one is started; this one closes it)."""
+        view = copy.copy(self)
+        view.cpus, view._started = _check_cpus(cpus), False
+        return view
+
     def node_cpus(self) -> list[int]:
         """The CPUs of every live node of the cluster."""
         return [int(node["Resources"].get("CPU", 0)) for node in self.ray.nodes() if node.get("Alive")]
 
     def run(self, units: list[Unit], shared=None, on_done: Callable[[Outcome, int], None] | None = None,
-            progress: bool = False, cpus: int | None = None) -> list[Outcome]:
+            progress: bool = False) -> list[Outcome]:
         """Every unit's outcome, in the units' order; ``on_done(outcome, finished)`` hears each as it
-        ends, in the order they end; ``cpus``: each task's CPUs this time (None: the executor's)."""
+        ends, in the order they end."""
         _check_keys(units)
         self.start()
-        ray, nodes, cpus = self.ray, self.node_cpus(), cpus or self.cpus
+        ray, nodes, cpus = self.ray, self.node_cpus(), self.cpus
         task = ray.remote(_ray_call)
         refs = {task.options(num_cpus=cpus, max_retries=0, name=unit.key).remote(
             unit, None if shared is None else str(shared)): k for k, unit in enumerate(units)}

@@ -55,7 +55,6 @@ bad settings raise ValueError.
 """
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -68,6 +67,7 @@ from envs.mjcf import LOAD_KINDS, HandLoad
 from envs.models import MODELS
 from envs.plotting import pyplot, save_figure
 from envs.records import atomic_write, user_cache
+from envs.tables import spread, write_csv
 
 EARTH = 9.80665
 DEFAULT_GRAVITIES = "9.81,3.71,1.62,0"
@@ -335,10 +335,10 @@ def cmaes_folder(settings: SweepSettings, seed: int) -> str:
 def cmaes_summary(results: list) -> dict:
     """The row's CMA-ES columns from its runs' records: the median, minimum and maximum objective,
     whether every run is feasible, the best feasible objective, the median rollouts."""
-    values = [r.objective_mps for r in results if r.objective_mps is not None]
+    values = spread(r.objective_mps for r in results)
     feasible = [r.objective_mps for r in results if r.feasible and r.objective_mps is not None]
-    return {"cmaes_runs": len(results), "cmaes_mps": float(np.median(values)) if values else None,
-            "cmaes_min_mps": min(values, default=None), "cmaes_max_mps": max(values, default=None),
+    return {"cmaes_runs": len(results), "cmaes_mps": values["median"],
+            "cmaes_min_mps": values["min"], "cmaes_max_mps": values["max"],
             "cmaes_feasible": all(r.feasible for r in results), "cmaes_best_feasible_mps": max(feasible, default=None),
             "cmaes_rollouts": int(np.median([r.n_rollouts for r in results]))}
 
@@ -463,13 +463,7 @@ def _cell(row: dict, key, fmt: str) -> str:
 
 def write_tables(out: Path, rows: list[dict]) -> None:
     """table.csv and table.md, each written to a temporary name and renamed."""
-    def write_csv(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows({k: row.get(k) for k in COLUMNS} for row in rows)
-
-    atomic_write(out / "table.csv", write_csv)
+    write_csv(out / "table.csv", rows, COLUMNS)
     lines = ["| " + " | ".join(h for h, _, _ in MARKDOWN_COLUMNS) + " |",
              "|" + "---|" * len(MARKDOWN_COLUMNS)]
     lines += ["| " + " | ".join(_cell(row, key, fmt) for _, key, fmt in MARKDOWN_COLUMNS) + " |" for row in rows]
@@ -589,7 +583,7 @@ def _log_row(log, k: int, n: int, label: str, r: dict) -> None:
 
 def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, log, executor, resume: bool,
            progress: bool) -> list[dict]:
-    from envs.fanout import Unit
+    from envs.fanout import Unit, units_record
     from envs.records import CONFIG, machine_info, read_json, write_json
 
     start, n = time.perf_counter(), len(condition_list)
@@ -605,7 +599,7 @@ def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, 
         _log_row(log, len(kept) + finished, n, by_name[outcome.key].label, row)
 
     outcomes = {o.key: o for o in executor.run(units, shared=out / CONFIG, on_done=done, progress=progress)}
-    solved, units_record = [], {}
+    solved = []
     for condition in condition_list:
         folder, outcome = out / condition.name, outcomes.get(condition.name)
         if outcome is None or outcome.ok:
@@ -614,9 +608,6 @@ def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, 
             task = condition.task(settings.model, settings.duration, **settings.task_options())
             row = {**condition_row(condition, task), "error": f"unit failed: {outcome.error}", "wall_s": outcome.wall_s}
         solved.append(load_solved(row, folder))
-        units_record[condition.name] = ({"reused": True} if outcome is None else
-                                        {"reused": False, "node": outcome.node, "wall_s": outcome.wall_s,
-                                         "error": outcome.error})
     rows = [s.row for s in solved]
     write_tables(out, rows)
     plots = plot_sweep(out, solved)
@@ -627,7 +618,7 @@ def _sweep(condition_list: list[Condition], out: Path, settings: SweepSettings, 
             "start": "static-pose knots"},
         "cache": None if settings.cache_dir is None else str(settings.cache_dir),
         "loads": {c.name: asdict(c.load) for c in condition_list}, "conditions": rows,
-        "executor": executor.name, "units": units_record,
+        "executor": executor.name, "units": units_record(outcomes.values(), kept),
         "tables": ["table.md", "table.csv"], "plots": plots, "wall_s": time.perf_counter() - start,
         "machine": machine_info()})
     log(f"wrote {out}/table.md, table.csv, summary.json, {', '.join(plots)}", flush=True)

@@ -83,9 +83,10 @@ def run(args) -> int:
 
 
 def _train_seeds(args, options) -> int:
-    from agents.train_seeds import check_seeds, train_seeds
+    from agents.train_seeds import train_seeds
+    from envs.tables import check_seeds
 
-    seeds = check_seeds(args.seeds)
+    seeds = check_seeds(args.seeds, "--seeds")
     with fanout_executor(args) as executor:
         summary = train_seeds(options, seeds, executor, progress=not args.no_progress,
                               log=lambda line: print(f"[train] {line}", flush=True))

@@ -8,8 +8,9 @@ import pytest
 
 from agents.cli import main as predkin
 from agents.train import TrainOptions
-from agents.train_seeds import check_seeds, train_seeds
+from agents.train_seeds import train_seeds
 from envs.records import run_status
+from envs.tables import check_seeds
 
 from helpers import SMALL_CONFIGS, write_config  # tests/helpers.py
 
@@ -80,7 +81,7 @@ def test_a_failed_seed_is_listed_and_trained_on_resume(two_seeds, tmp_path, monk
 def test_bad_seeds_and_options_are_clear_errors(tmp_path, capsys):
     for seeds in ((), (1, 1), (-1,), (True,)):
         with pytest.raises(ValueError, match="--seeds must be distinct non-negative integers"):
-            check_seeds(seeds)
+            check_seeds(seeds, "--seeds")
     out = str(tmp_path / "out")
     assert predkin(["train", "--algo", "ppo", "--seed", "1", "--seeds", "0,1", "--out", out]) == 2
     assert "give --seed or --seeds, not both" in capsys.readouterr().err

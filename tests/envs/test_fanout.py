@@ -12,7 +12,7 @@ import time
 import pytest
 
 from envs.fanout import (THREADS_VARIABLE, Outcome, ProcessExecutor, RayExecutor, SerialExecutor, Unit,
-                         check_address, cores, executor)
+                         check_address, cores, executor, failures, units_record)
 
 
 def test_cores_are_the_machines_unless_the_variable_says(monkeypatch):
@@ -56,6 +56,26 @@ def test_the_process_pool_shares_the_cores_and_reports_failures_and_a_dead_proce
         ProcessExecutor(workers=0)
 
 
+def test_each_executor_sizes_itself_to_units_of_some_cores(monkeypatch):
+    """``sized(cpus)``: serially, a pool of the units that fit this machine's cores (none: itself);
+    a pool, as many processes as fit; bad sizes are refused."""
+    monkeypatch.setenv(THREADS_VARIABLE, "4")
+    serial = SerialExecutor()
+    assert serial.sized(1).workers == 4 and serial.sized(2).workers == 2 and serial.sized(3) is serial
+    assert ProcessExecutor(workers=1).sized(2).workers == 2 and ProcessExecutor().sized(8).workers == 1
+    for cpus in (0, 1.5, True):
+        with pytest.raises(ValueError, match="--unit-cpus must be a positive integer"):
+            serial.sized(cpus)
+
+
+def test_the_units_record_and_failures_of_outcomes():
+    outcomes = [Outcome("a", 1, node="n1", wall_s=2.0), Outcome("b", error="ValueError: x", node="n2")]
+    assert units_record(outcomes, kept=["c"]) == {
+        "c": {"reused": True}, "a": {"reused": False, "node": "n1", "wall_s": 2.0, "error": None},
+        "b": {"reused": False, "node": "n2", "wall_s": 0.0, "error": "ValueError: x"}}
+    assert failures(outcomes) == {"b": "ValueError: x"}
+
+
 def test_ray_tasks_get_their_cpus_and_report_failures_and_killed_workers(two_nodes):
     """A unit's threads are the CPUs of its task; an error, and a worker that dies, are that unit's
     outcome, and the other units finish."""
@@ -63,6 +83,10 @@ def test_ray_tasks_get_their_cpus_and_report_failures_and_killed_workers(two_nod
              Unit("good", int, ("7",))]
     with RayExecutor() as ray_executor:
         outcomes = ray_executor.run(units)
+        one_cpu = ray_executor.sized(1)  # on the same connection, which it leaves open
+        assert isinstance(one_cpu, RayExecutor) and one_cpu.run(units[:1])[0].value == 1
+        one_cpu.close()
+        assert ray_executor.run(units[-1:])[0].value == 7
     assert [o.key for o in outcomes] == [u.key for u in units]
     assert outcomes[0].value == 1 and outcomes[0].node in two_nodes
     assert outcomes[1].error == "ValueError: invalid literal for int() with base 10: 'x'"

@@ -27,7 +27,7 @@ def compliant28():
 @pytest.mark.parametrize("case", ["const:0.5", "random:1"])
 def test_forces_torques_and_angles_follow_opensim(compliant28, case):
     """Measured: const:0.5 forces 0.03 %, torques 0.68 / 0.01 %, angles 0.02 deg; random:1 forces
-    0.04 %, torques 0.6 / 0.01 %, angles 1.0 deg."""
+    0.04 %, torques 0.6 / 0.01 %, angles 0.94 deg."""
     task, engine = compliant28
     result, _, _ = compare_case(task, engine, Case.parse(case), timing_repeats=1)
     assert max(result.force_rms_pct.values()) < 2.0
