@@ -20,21 +20,20 @@ unit check that it sees ``FILE``, written there by the driver, and fail naming i
 Threads: :func:`cores` is how many cores one predkin process uses (the rollout engine's and the
 vector env's thread pools, a reference's parallel guesses): ``$PREDKIN_THREADS`` if set, else
 every core of the machine. A Ray task sets it to the CPUs Ray assigned it, so MuJoCo's thread
-pools inside workers do not oversubscribe a node.
-``executor.sized(cpus)`` is the same kind of executor for units of
-``cpus`` cores each (an OpenSim replay: one): on Ray, tasks of that many CPUs; on this machine, a
-pool of processes sharing its cores.
+pools inside workers do not oversubscribe a node. ``executor.sized(cpus)`` is the executor for
+units of ``cpus`` cores each (an OpenSim replay: one): on Ray, tasks of that many CPUs; on this
+machine, a pool of processes sharing its cores.
 
 Progress: one tqdm line for the whole study (units done of all, elapsed and time left, and how
 many run, wait and failed; on Ray, running is the units that fit the cluster's CPUs).
 """
 from __future__ import annotations
 
+import copy
 import os
 import platform
 import re
 import time
-import copy
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
