@@ -462,9 +462,9 @@ def unconfirmed_note(runs: list[MethodRun]) -> str | None:
     spline_ref = next((r for r in runs if r.method == "reference-spline"), None)
     if spline_ref is None or spline_ref.result.extra.get("confirmed", True):
         return None
-    spread = spline_ref.result.extra.get("spread", {})
-    return (f"reference (b) was reached by one of its {spread.get('n', '?')} guesses only (they ended at "
-            f"{fmt(spread.get('worst_mps'))} to {fmt(spread.get('best_mps'))} m/s): a better optimum may exist, "
+    guesses = spline_ref.result.extra.get("spread", {})
+    return (f"reference (b) was reached by one of its {guesses.get('n', '?')} guesses only (they ended at "
+            f"{fmt(guesses.get('worst_mps'))} to {fmt(guesses.get('best_mps'))} m/s): a better optimum may exist, "
             f"so the fractions are upper bounds")
 
 
@@ -583,15 +583,15 @@ def write_table_md(path: Path, rows: list[dict], options: CompareOptions, refere
              + (" OpenSim m/s | OpenSim feasible |" if options.opensim else ""),
              "|---|---:|---|---:|---:|---:|---:|" + ("---:|---:|" if options.opensim else "")]
     for r in rows:
-        spread = (f"{fmt(r['objective_median_mps'])} ({fmt(r['objective_min_mps'])} - "
-                  f"{fmt(r['objective_max_mps'])}) [{fmt(r['objective_q1_mps'])} - {fmt(r['objective_q3_mps'])}]"
-                  if r["runs"] > 1 else fmt(r["objective_median_mps"]))
+        objective = (f"{fmt(r['objective_median_mps'])} ({fmt(r['objective_min_mps'])} - "
+                     f"{fmt(r['objective_max_mps'])}) [{fmt(r['objective_q1_mps'])} - {fmt(r['objective_q3_mps'])}]"
+                     if r["runs"] > 1 else fmt(r["objective_median_mps"]))
         share = r["fraction_of_spline_reference"]
         fraction = "-" if share is None else f"{100 * share:.1f}%"
         note = " (reused)" if r["reused"] else ""
         judged = (f" {fmt(r.get('opensim_objective_mps'))} | {r.get('opensim_feasible', '-')} |"
                   if options.opensim else "")
-        lines.append(f"| {r['method']} | {r['runs']} | {spread} | {fraction} | {r['feasible_fraction']:.2f} | "
+        lines.append(f"| {r['method']} | {r['runs']} | {objective} | {fraction} | {r['feasible_fraction']:.2f} | "
                      f"{r['rollouts_median']:.0f} | {r['wall_s_median']:.1f}{note} |" + judged)
     if failed:
         lines += ["", "Failed, not in the table (rerun with --resume to retry them):", "",

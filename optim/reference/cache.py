@@ -129,9 +129,15 @@ def load_reference(folder: Path | str, task: TossTask, compiled: CompiledTask | 
 
 
 def _write_entry(folder: Path | str, ref: Reference) -> dict[str, Path]:
-    """config.json (task, settings), result.json (the reference's RunResult), trajectory, plots."""
+    """config.json (task, settings), result.json (the reference's RunResult), trajectory, plots and
+    the exact excitations (excitations.npy)."""
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # np.save to a path would add its own suffix
+            np.save(f, ref.excitations)
+
     write_config(folder, ref.result.method, ref.task, ref.result.extra["settings"])
-    return write_run(folder, ref.result, ref.task, ref.rollouts)
+    paths = write_run(folder, ref.result, ref.task, ref.rollouts)
+    return {**paths, "excitations": atomic_write(Path(folder) / "excitations.npy", save)}
 
 
 def succeeded(result: RunResult) -> bool:
@@ -148,13 +154,7 @@ def write_reference_run(folder: Path | str, ref: Reference) -> dict[str, Path]:
     ``succeeded`` (:func:`succeeded`)."""
     extra = {**ref.result.extra, "cache": None if ref.path is None else str(ref.path), "from_cache": ref.from_cache,
              "success": succeeded(ref.result)}
-
-    def save(tmp: Path) -> None:
-        with open(tmp, "wb") as f:  # np.save to a path would add its own suffix
-            np.save(f, ref.excitations)
-
-    paths = _write_entry(folder, replace(ref, result=replace(ref.result, extra=extra)))
-    return {**paths, "excitations": atomic_write(Path(folder) / "excitations.npy", save)}
+    return _write_entry(folder, replace(ref, result=replace(ref.result, extra=extra)))
 
 
 def store_reference(folder: Path, ref: Reference) -> Path:
@@ -167,7 +167,6 @@ def store_reference(folder: Path, ref: Reference) -> Path:
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the cache from the user's group
     ref.result.extra["task"] = ref.task.task.to_dict()
-    np.save(tmp / "excitations.npy", ref.excitations)
     _write_entry(tmp, ref)
     digests = {p.name: _sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
     (tmp / DIGESTS).write_text(json.dumps(digests, indent=2) + "\n")
