@@ -104,7 +104,7 @@ def _train_seeds(options: TrainOptions, seeds: tuple, out: Path, target: int, ex
         continuing = options.resume and any((folder / "checkpoints").glob("*.zip"))
         # The seed folders belong to this study: a seed that starts again replaces what it left.
         unit_options = replace(options, seed=seed, out=str(folder), resume=continuing, overwrite=not continuing,
-                               progress_bar=options.progress_bar and executor.name == "serial")
+                               progress_bar=options.progress_bar and executor.in_process)
         units.append(Unit(f"seed {seed}", train_unit, (unit_options,)))
 
     done = logger(log, lambda r: f"{r['objective_mps']} m/s, feasible {r['feasible']}, {r['episodes']} episodes")

@@ -171,6 +171,8 @@ class SerialExecutor(_LocalExecutor):
     """The units one after another in this process, in order (every core for each)."""
 
     name = "serial"
+    in_process = True
+    """Units run in this process, so their own progress bars reach this terminal."""
 
     def sized(self, cpus: int) -> "SerialExecutor | ProcessExecutor":
         """The executor for units of ``cpus`` cores each: a pool of processes sharing this
@@ -210,6 +212,7 @@ class ProcessExecutor(_LocalExecutor):
     still to run in the broken pool."""
 
     name = "processes"
+    in_process = False
 
     def __init__(self, workers: int | None = None):
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -285,6 +288,7 @@ class RayExecutor:
     connection made by the caller is used and left open."""
 
     name = "ray"
+    in_process = False
 
     def __init__(self, address: str | None = None, cpus: int = 1, num_cpus: int | None = None):
         self.address = None if address is None else check_address(address)

@@ -32,13 +32,15 @@
  * mode 0: act_dot is the continuous derivative (for collocation and RK4). mode 1: the fibre
  * state is integrated implicitly within the actuator: act_dot[adr + 1] is the secant (y1 - y0) / h
  * of one step h = opt.timestep of a second-order L-stable implicit scheme (fiber_step), with the
- * path length and activation extrapolated linearly over the step, so that MuJoCo's explicit
- * Euler update lands on the implicit solution. The fibre equation is stiff where activation and tendon slack are small (eigenvalues
- * beyond -1e4 / s); explicit Euler at 1 ms would diverge there. The activation itself is
+ * path length extrapolated and the activation interpolated linearly over the step, so that
+ * MuJoCo's explicit Euler update lands on the implicit solution. The fibre equation is stiff
+ * where activation and tendon slack are small (eigenvalues beyond -1e4 / s); explicit Euler at
+ * 1 ms would diverge there. The activation itself is
  * OpenSim's first-order activation dynamics (the time constants of mju_muscleDynamics, blended
- * over tausmooth like it, or switched abruptly as OpenSim does at tausmooth 0), explicit; as in
- * OpenSim the rate and the force clamp the activation to [minimum activation, 1] and the state is
- * not clamped below (activation_rate).
+ * over tausmooth like it, or switched abruptly as OpenSim does at tausmooth 0), stepped over h at
+ * the step's constant excitation to within 1e-5 (activation_step); as in OpenSim the rate and the
+ * force clamp the activation to [minimum activation, 1] and the state is not clamped below
+ * (activation_rate).
  */
 #include <math.h>
 #include <mujoco/mujoco.h>
@@ -46,6 +48,7 @@
 #define PREDKIN_THELEN_TAG 2003.0
 #define PREDKIN_COMPANION_TAG 2004.0
 #define NEWTON_ITERATIONS 40
+#define ACTIVATION_SUBSTEPS 2
 
 static mjfAct previous_dyn = 0, previous_bias = 0;
 
@@ -242,6 +245,27 @@ static double activation_rate(const Thelen* p, double u, double a) {
   return du / (tau > mjMINVAL ? tau : mjMINVAL);
 }
 
+/* The activation after a step h at the constant excitation u, from a. Below the minimum the clamp
+ * holds the rate constant, so that stretch is exact; from the minimum on, classic RK4 in
+ * ACTIVATION_SUBSTEPS substeps, where the rate is continuous (at the abrupt switch too, since it
+ * vanishes at a = u) and its time constant is no shorter than 5 ms. An explicit Euler step of the
+ * activation at 1 ms errs by up to 0.05 when the excitation jumps (docs/decisions.md). */
+static double activation_step(const Thelen* p, double u, double a, double h) {
+  if (a < p->min_act) {
+    double rate = activation_rate(p, u, a);
+    if (rate <= 0.0 || a + h * rate <= p->min_act) return a + h * rate;
+    h -= (p->min_act - a) / rate;
+    a = p->min_act;
+  }
+  double hs = h / ACTIVATION_SUBSTEPS;
+  for (int k = 0; k < ACTIVATION_SUBSTEPS; k++) {
+    double k1 = activation_rate(p, u, a), k2 = activation_rate(p, u, a + 0.5 * hs * k1);
+    double k3 = activation_rate(p, u, a + 0.5 * hs * k2), k4 = activation_rate(p, u, a + hs * k3);
+    a += hs / 6.0 * (k1 + 2.0 * (k2 + k3) + k4);
+  }
+  return a;
+}
+
 /* Cubic Hermite interpolation of values v with slopes dv on a uniform grid, linear beyond it; NaN at NaN. */
 static double hermite(double start, double step, int n, const mjtNum* v, const mjtNum* dv, double q) {
   if (isnan(q)) return NAN; /* a diverged state: no grid index to read */
@@ -313,16 +337,14 @@ mjtNum predkin_thelen_act_dyn(const mjModel* m, const mjData* d, int id) {
   int adr = m->actuator_actadr[id];
   double a = d->act[adr], y = d->act[adr + 1];
   double vmt, slope, lmt = path(m, d, id, &vmt, &slope);
-  double adot = activation_rate(&p, d->ctrl[id], a);
   mjtNum* act_dot = ((mjData*)d)->act_dot;
   if (m->actuator_dynprm[id * mjNDYN + 4] == 0.0) {
-    act_dot[adr] = adot;
+    act_dot[adr] = activation_rate(&p, d->ctrl[id], a);
     act_dot[adr + 1] = fiber(&p, a, y, lmt).fiber_rate;
     return 0.0;
   }
   double h = m->opt.timestep;
-  double a1 = a + h * adot;
-  if (a1 > 1.0) a1 = 1.0;
+  double a1 = activation_step(&p, d->ctrl[id], a, h);
   act_dot[adr] = (a1 - a) / h;
   act_dot[adr + 1] = (fiber_step(&p, a, a1, y, lmt, lmt + h * vmt, h) - y) / h;
   return 0.0;

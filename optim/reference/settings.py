@@ -9,7 +9,7 @@ import numpy as np
 from envs.task import TossTask
 from optim.segments import TRANSITION_EPS
 
-VERSION = 13
+VERSION = 14
 """Bumped when the method, or the native muscle it simulates (``envs/native/thelen.c``), changes
 what it returns; part of the cache key."""
 REFERENCE_HESSIANS = ("block-bfgs", "finite-difference", "limited-memory")

@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import opensim
 import pytest
+from scipy.integrate import solve_ivp
 
 from envs import thelen
 from envs.bench import smooth_random_excitations
@@ -95,7 +96,8 @@ def test_implicit_fibre_step_converges_with_the_step(arm28_thelen):
     """The task's 1-ms step against 0.1 ms on random excitations (the whole step: arm, activation and
     the implicit fibre): no rollout fails where the stiff fibre would defeat an explicit step, RMS
     joint angles agree within 0.5 deg, tendon forces within 2 % of their RMS and the objective
-    within 0.002 m/s (measured: 0.26 deg, 0.27 % and 3.5e-4 m/s). Forces are compared off the
+    within 0.003 m/s (measured: 0.29 deg, 0.27 % and 2.0e-3 m/s; the objective's error is the
+    arm's first-order step, halving with the step: 9e-4 at 0.5 ms, 3e-4 at 0.2 ms). Forces are compared off the
     strikes of the joint stops (the 10-ms sample at which a joint enters its stop and the next):
     a strike is an impact the two steps resolve differently (the third rollout's elbow strikes at
     0.68 s, and DeltAnt's force there differs by 1.3 kN, 2.5 % of its RMS with those samples)."""
@@ -117,18 +119,46 @@ def test_implicit_fibre_step_converges_with_the_step(arm28_thelen):
     for i in range(len(exc)):
         f, f_ref = coarse.muscle_force[i, ~strike[i]], ref.muscle_force[i, ~strike[i]]
         assert (np.sqrt(np.mean((f - f_ref) ** 2, axis=0)) / np.sqrt(np.mean(f_ref ** 2, axis=0))).max() < 0.02
-    np.testing.assert_allclose(coarse.metrics.objective, ref.metrics.objective, atol=0.002)
+    np.testing.assert_allclose(coarse.metrics.objective, ref.metrics.objective, atol=0.003)
 
 
-def test_activation_dynamics_above_the_minimum_are_the_rigid_models():
-    """Where the excitation stays at or above the minimum activation, activation does not depend on
-    the muscle model: the same excitations give the rigid MuJoCo muscle's activations (measured:
-    equal to 1e-16)."""
-    rigid = TossTask(model="arm28", muscle="rigid", start_activation=0.05).compile()
-    compliant = TossTask(model="arm28", muscle="thelen", start_activation=0.05).compile()
-    exc = np.maximum(smooth_random_excitations(rigid, 2, seed=3), MIN_ACTIVATION)
-    with RolloutEngine(rigid, nthread=1) as r, RolloutEngine(compliant, nthread=1) as c:
-        np.testing.assert_allclose(c.simulate(exc).activation, r.simulate(exc).activation, rtol=0, atol=1e-12)
+def _opensim_activation_rate(u, a, tau_act, tau_deact):
+    """MuscleFirstOrderActivationDynamicModel::calcDerivative (the abrupt switch)."""
+    ac = np.clip(a, MIN_ACTIVATION, 1.0)
+    return (u - ac) / np.where(u > ac, tau_act * (0.5 + 1.5 * ac), tau_deact / (0.5 + 1.5 * ac))
+
+
+def test_activation_step_is_exact_under_jumping_excitations():
+    """The 1-ms step's activation against OpenSim's activation equation integrated to 1e-12 over
+    each 10-ms interval of held excitation, for excitations that jump between 0, the minimum, 1
+    and random levels: within 5e-5 at every physics step (measured 6.3e-6), where one explicit
+    Euler step at 1 ms errs by up to 0.04."""
+    task = TossTask(model="arm28", muscle="thelen", start_activation=0.05, tausmooth=0.0,
+                    duration=0.5).compile()
+    rng = np.random.default_rng(7)
+    levels = np.array([0.0, MIN_ACTIVATION, 1.0])
+    exc = np.where(rng.random((1, task.n_controls, task.n_muscles)) < 0.75,
+                   levels[rng.integers(0, 3, (1, task.n_controls, task.n_muscles))],
+                   rng.random((1, task.n_controls, task.n_muscles)))
+    with RolloutEngine(task, nthread=1) as engine:
+        _, state, _ = engine.raw(exc)
+    native = state[0, :, engine._slices["act"]][:, task.activation_index]
+    specs = [task.definition.muscle(m) for m in task.muscles]
+    tau_act = np.array([m.activation_time_constant for m in specs])
+    tau_deact = np.array([m.deactivation_time_constant for m in specs])
+    a, exact = np.full(task.n_muscles, 0.05), []
+    for u in exc[0]:
+        times = np.arange(1, task.n_substeps + 1) * task.model.opt.timestep
+        sol = solve_ivp(lambda t, y: _opensim_activation_rate(u, y, tau_act, tau_deact), (0, times[-1]), a,
+                        t_eval=times, method="DOP853", rtol=1e-12, atol=1e-14)
+        exact.append(sol.y.T)
+        a = sol.y[:, -1]
+    exact = np.concatenate(exact)
+    assert np.abs(native[: len(exact)] - exact).max() < 5e-5
+    euler = np.concatenate([[np.full(task.n_muscles, 0.05)], exact[:-1]])
+    euler = euler + task.model.opt.timestep * _opensim_activation_rate(np.repeat(exc[0], task.n_substeps, axis=0),
+                                                                  euler, tau_act, tau_deact)
+    assert np.abs(euler - exact).max() > 0.01  # the excitations are hard enough to defeat Euler
 
 
 def test_activation_state_falls_below_the_minimum_as_in_opensim():

@@ -44,9 +44,9 @@ ROBUST_REPLAYS_TO = 1e-4
 IPOPT's barrier keeps below the chains' minimum: measured on the short robust (b), the chains'
 minimum replays to 4e-8, and t lies 1.5e-5 below it."""
 FROZEN = {("rigid", "spline"): 7.060395, ("rigid", "free"): 7.293469, ("rigid", "robust spline"): 6.978602,
-          ("thelen", "spline"): 9.163808, ("thelen", "free"): 9.263520}
+          ("thelen", "spline"): 9.137119, ("thelen", "free"): 9.243165}
 """Objectives (m/s) of the short references: a frozen copy of this code's output (rigid at commit 237ff95, compliant
-since its activation state follows OpenSim's below the minimum, with four guesses; a
+since its activation is stepped exactly within each physics step, with four guesses; a
 regression check, not an independent value), to be met to FROZEN_TOL, on NumPy's AVX2 path (tests/conftest.py)."""
 FROZEN_TOL = 1e-3
 """The method's own confirm_tol: solves this close count as one optimum."""
@@ -502,16 +502,25 @@ def test_jacobian_gradient_and_fd_hessian_match_differences(spline, differences,
     engine.close()
 
 
-def test_segments_reproduce_the_engine(arm28, engine28):
-    """Segments started from the engine's own states land on its states (to rounding)."""
+def test_segments_reproduce_the_engine():
+    """Segments started from the engine's own states land on its states (to rounding). A node's
+    state (qpos, qvel, act) does not carry MuJoCo's constraint warm start, on which the solver's
+    answer depends to its tolerance while a stop is active (this toss's elbow rests in its stop:
+    with the warm start, 2.5e-9 rad/s apart), so both run without it."""
+    import mujoco
+
+    task = TossTask(model="arm28").compile()
+    task.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_WARMSTART
     rng = np.random.default_rng(0)
-    exc = np.clip(arm28.static_excitations() + rng.uniform(0, 0.2, (arm28.n_controls, arm28.n_muscles)), 0, 1)
-    state0, state, _ = engine28.raw(exc[None])
-    seg = Segments(arm28, block=4)
-    rows = np.arange(0, arm28.n_controls + 1, 4) * arm28.n_substeps - 1
+    exc = np.clip(task.static_excitations() + rng.uniform(0, 0.2, (task.n_controls, task.n_muscles)), 0, 1)
+    with RolloutEngine(task) as engine:
+        state0, state, _ = engine.raw(exc[None])
+    seg = Segments(task, block=4)
+    rows = np.arange(0, task.n_controls + 1, 4) * task.n_substeps - 1
     nodes = np.vstack([state0[:, seg.state_index], state[0, rows[1:]][:, seg.state_index]])
-    end, q = seg.run(nodes[:-1], exc.reshape(-1, 4, arm28.n_muscles))
-    np.testing.assert_allclose(end, nodes[1:], rtol=0, atol=1e-9)
+    end, q = seg.run(nodes[:-1], exc.reshape(-1, 4, task.n_muscles))
+    assert np.degrees(state[0, :, seg._qpos[1]].min()) < -5.0  # the elbow in its stop
+    np.testing.assert_allclose(end, nodes[1:], rtol=0, atol=1e-12)
     inner = state[0, : rows[1]][:, seg._qpos]
     np.testing.assert_allclose(q[0], inner, rtol=0, atol=1e-12)
     seg.close()
@@ -687,12 +696,14 @@ def test_short_compliant_references_replay_their_objective_and_are_feasible(tmp_
     assert free.result.objective_mps >= spline.result.objective_mps - 1e-9
 
 
-@pytest.mark.parametrize("differences, tol", [("central", 1e-2), ("forward", 0.2)])
+@pytest.mark.parametrize("differences, tol", [("central", 1e-2), ("forward", 0.3)])
 def test_compliant_segment_jacobians_against_differences_of_the_segment_map(differences, tol):
     """The compliant fibre's step is stiff and curved (Thelen's force-velocity slope halves within
     FV_BLEND of isometric): the chained one-step derivatives of a 10-ms segment agree with central
-    differences of the whole segment to 0.4 % with central transition differences, but only to
-    4 to 14 % with forward ones (docs/decisions.md: the references converge either way)."""
+    differences of the whole segment to 0.4 % with central transition differences (measured 0.09
+    to 0.40 %), but only to 1 to 25 % with forward ones (measured 1.3, 1.3 and 24.8 %, the largest
+    the elbow's velocity against DeltAnt's fibre length; docs/decisions.md: the references converge
+    either way)."""
     task = TossTask(duration=0.07).compile()
     engine = RolloutEngine(task)
     rng = np.random.default_rng(3)
