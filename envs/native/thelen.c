@@ -35,12 +35,11 @@
  * path length extrapolated and the activation interpolated linearly over the step, so that
  * MuJoCo's explicit Euler update lands on the implicit solution. The fibre equation is stiff
  * where activation and tendon slack are small (eigenvalues beyond -1e4 / s); explicit Euler at
- * 1 ms would diverge there. The activation itself is
- * OpenSim's first-order activation dynamics (the time constants of mju_muscleDynamics, blended
- * over tausmooth like it, or switched abruptly as OpenSim does at tausmooth 0), stepped over h at
- * the step's constant excitation to within 1e-5 (activation_step); as in OpenSim the rate and the
- * force clamp the activation to [minimum activation, 1] and the state is not clamped below
- * (activation_rate).
+ * 1 ms would diverge there. The activation itself is OpenSim's first-order activation dynamics
+ * (the time constants of mju_muscleDynamics, blended over tausmooth like it, or switched abruptly
+ * as OpenSim does at tausmooth 0), stepped over h at the step's constant excitation to within
+ * 1e-5 (activation_step); as in OpenSim the rate and the force clamp the activation to [minimum
+ * activation, 1] and the state is not clamped below (activation_rate).
  */
 #include <math.h>
 #include <mujoco/mujoco.h>
@@ -249,7 +248,7 @@ static double activation_rate(const Thelen* p, double u, double a) {
  * holds the rate constant, so that stretch is exact; from the minimum on, classic RK4 in
  * ACTIVATION_SUBSTEPS substeps, where the rate is continuous (at the abrupt switch too, since it
  * vanishes at a = u) and its time constant is no shorter than 5 ms. An explicit Euler step of the
- * activation at 1 ms errs by up to 0.05 when the excitation jumps (docs/decisions.md). */
+ * activation at 1 ms errs by up to 0.04 when the excitation jumps (docs/decisions.md). */
 static double activation_step(const Thelen* p, double u, double a, double h) {
   if (a < p->min_act) {
     double rate = activation_rate(p, u, a);

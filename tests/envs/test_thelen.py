@@ -17,7 +17,7 @@ from envs.bench import smooth_random_excitations
 from envs.models import ARM26, ARM28
 from envs.muscle import MIN_ACTIVATION
 from envs.opensim_model import build_opensim_model
-from envs.rollout import RolloutEngine
+from envs.rollout import RolloutEngine, state_slices
 from envs.task import TossTask
 
 
@@ -142,7 +142,7 @@ def test_activation_step_is_exact_under_jumping_excitations():
                    rng.random((1, task.n_controls, task.n_muscles)))
     with RolloutEngine(task, nthread=1) as engine:
         _, state, _ = engine.raw(exc)
-    native = state[0, :, engine._slices["act"]][:, task.activation_index]
+    native = state[0, :, state_slices(task.model)["act"]][:, task.activation_index]
     specs = [task.definition.muscle(m) for m in task.muscles]
     tau_act = np.array([m.activation_time_constant for m in specs])
     tau_deact = np.array([m.deactivation_time_constant for m in specs])
@@ -175,7 +175,7 @@ def test_activation_state_falls_below_the_minimum_as_in_opensim():
     with RolloutEngine(task, nthread=1) as engine:
         _, state, _ = engine.raw(np.stack([zero, held]))
         rollouts = engine.simulate(np.stack([zero, held]))
-    raw = state[:, :, engine._slices["act"]][:, :, task.activation_index]
+    raw = state[:, :, state_slices(task.model)["act"]][:, :, task.activation_index]
     deact = np.array([task.definition.muscle(m).deactivation_time_constant for m in task.muscles])
     step = 399  # the state after the physics step that ends at 0.4 s
     expected = MIN_ACTIVATION - 0.4 * MIN_ACTIVATION * (0.5 + 1.5 * MIN_ACTIVATION) / deact
